@@ -1,0 +1,46 @@
+# skidsync_ros developer commands. Every target sets up .venv when it is missing.
+# DDS discovery stays on this machine: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST.
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export MPLBACKEND := Agg
+
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: venv demo offline test lint colcon-check bench clean
+
+$(STAMP): setup.py package.xml requirements-dev.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip 'setuptools<80' wheel
+	$(PY) -m pip install --quiet -r requirements-dev.txt
+	$(PY) -m pip install --quiet --no-deps -e .
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+## The main job: the paper's experiment end to end (offline phase, runs, report).
+demo: $(STAMP)
+	$(VENV)/bin/offline config/paper_scenario.yaml -o results/paper_delays.yaml
+
+## Regenerate the shipped delays file from the shipped scenario.
+offline: $(STAMP)
+	$(VENV)/bin/offline config/paper_scenario.yaml -o config/paper_delays.yaml
+
+## The test suite (core tests without ROS, node tests on rclpy executors, lint).
+test: $(STAMP)
+	$(PY) -m pytest -q test
+
+lint: $(STAMP)
+	$(PY) -m flake8 skidsync_ros test benchmarks
+	$(PY) -m pydocstyle skidsync_ros
+
+## colcon build in a scratch workspace, and check the installed executables.
+colcon-check: $(STAMP)
+	bash .ci/colcon_check.sh
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_windows.py
+
+clean:
+	rm -rf build install log results .pytest_cache

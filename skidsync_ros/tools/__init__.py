@@ -1,0 +1,1 @@
+"""Command-line tools of skidsync_ros (offline phase, experiment)."""
