@@ -1,0 +1,60 @@
+"""Test fixtures: small, hand-made delays data for node and scheduler tests.
+
+The gain here is a plain proportional tracking law (not a synthesised one) so that node
+tests do not depend on the LMI synthesis; the real gain is tested in test_tube.py.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+from skidsync_ros.core.delays import DelaysData, Interval, TubeData
+from skidsync_ros.core.trajectory import TimedTrajectory
+
+
+def proportional_gain(delay_steps: int, k_x: float = 0.5, k_y: float = 0.4,
+                      k_theta: float = 1.0) -> np.ndarray:
+    """du = K xi with K acting on the error only: dv = -k_x ex, dw = -k_y ey - k_th eth."""
+    gain = np.zeros((2, 3 + 2 * delay_steps))
+    gain[0, 0] = -k_x
+    gain[1, 1] = -k_y
+    gain[1, 2] = -k_theta
+    return gain
+
+
+def make_delays(waypoints: dict[str, list[list[float]]],
+                windows: Optional[dict[tuple[str, str], list[Interval]]] = None,
+                speed: float = 0.2, delay_steps: int = 4,
+                sampling_time: float = 0.1) -> DelaysData:
+    """Build a consistent DelaysData for the given robots and windows."""
+    robots = list(waypoints)
+    n = len(robots)
+    windows = dict(windows or {})
+    lower = np.zeros((n, n))
+    upper = np.zeros((n, n))
+    full: dict[tuple[str, str], list[Interval]] = {}
+    for (first, second), intervals in windows.items():
+        full[(first, second)] = list(intervals)
+        full[(second, first)] = [(-hi, -lo) for lo, hi in reversed(intervals)]
+    for (first, second), intervals in full.items():
+        i, j = robots.index(first), robots.index(second)
+        lower[i, j] = min(lo for lo, _ in intervals)
+        upper[i, j] = max(hi for _, hi in intervals)
+    dim = 3 + 2 * delay_steps
+    shape_matrix = np.diag([1 / 0.2 ** 2, 1 / 0.3 ** 2, 1 / 0.5 ** 2] + [1 / 0.2 ** 2] * (dim - 3))
+    trajectories = {name: TimedTrajectory.from_waypoints(np.asarray(points), speed)
+                    for name, points in waypoints.items()}
+    return DelaysData(
+        robots=robots, gamma=0.4301, safety_distance=0.8602, nominal_speed=speed,
+        sampling_time=sampling_time, delay_steps=delay_steps, track_gauge=0.45,
+        gear_radius=0.08, delta_lower=lower, delta_upper=upper, windows=full,
+        trajectories=trajectories,
+        tube_levels={name: np.array([[0.0, 1.0]]) for name in robots},
+        tube=TubeData(gain=proportional_gain(delay_steps), shape_matrix=shape_matrix,
+                      xy_shape=np.diag([0.2 ** 2, 0.3 ** 2]), contraction=0.95,
+                      margin=0.05, corner_level_max=4.0),
+        error_box=(0.35, 0.45, np.radians(60.0)), speed_min=0.0, speed_max=0.4,
+        yaw_rate_max=np.radians(35.0), method='exact', scenario_name='fixture',
+        scenario_digest='fixture')
