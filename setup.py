@@ -6,9 +6,12 @@ from setuptools import find_packages, setup
 
 PACKAGE_NAME = 'skidsync_ros'
 
-# The entry points are added by the issue that builds each executable.
 CONSOLE_SCRIPTS = [
-    'offline = skidsync_ros.tools.offline:main',
+    'offline = skidsync_ros.tools.offline:console_main',
+    'coordinator = skidsync_ros.nodes.coordinator:main',
+    'tracker = skidsync_ros.nodes.tracker:main',
+    'simulation = skidsync_ros.nodes.simulation:main',
+    'monitor = skidsync_ros.nodes.monitor:main',
 ]
 
 setup(

@@ -26,14 +26,18 @@ Layout (documented in ``docs/delays-file.md``)::
 
 Entry ``[i][j]`` of ``delta_lower``/``delta_upper`` (eq. 36) is the hull of the forbidden
 offsets ``start_j - start_i``. A pair that never conflicts has no ``windows`` entry and
-``delta_lower[i][j] == delta_upper[i][j] == 0``: the empty open interval (0, 0).
+``delta_lower[i][j] == delta_upper[i][j] == 0``: the empty open interval (0, 0); when no
+pair conflicts, ``windows`` is left out altogether (rcl cannot parse an empty mapping).
 Infinite bounds (a robot parked at its start or goal in another's way) are ``.inf``.
+:func:`parse_delays` checks every key and the consistency of the matrices with the
+windows; :func:`write_delays` refuses data that would not load back.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 import math
+import numbers
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
@@ -42,6 +46,7 @@ import yaml
 
 from skidsync_ros.core.errors import InputError
 from skidsync_ros.core.fileio import atomic_write_text
+from skidsync_ros.core.scenario import read_yaml, valid_robot_name
 from skidsync_ros.core.trajectory import TimedTrajectory
 
 FORMAT_VERSION = 1
@@ -92,7 +97,7 @@ class DelaysData:
         return self.robots.index(robot)
 
     def pair_windows(self, first: str, second: str) -> list[Interval]:
-        """Merged forbidden intervals of ``start_second - start_first`` (may be empty)."""
+        """Return the merged forbidden intervals of ``start_second - start_first`` (or [])."""
         if (first, second) in self.windows:
             return list(self.windows[(first, second)])
         if (second, first) in self.windows:
@@ -100,7 +105,7 @@ class DelaysData:
         return []
 
     def pair_hull(self, first: str, second: str) -> Optional[Interval]:
-        """The paper's [lower, upper] of ``start_second - start_first``, None if no conflict."""
+        """Return the paper's [lower, upper] of ``start_second - start_first``, or None."""
         i, j = self.index(first), self.index(second)
         lo, hi = float(self.delta_lower[i, j]), float(self.delta_upper[i, j])
         return None if lo >= hi else (lo, hi)
@@ -116,8 +121,21 @@ def _flat(matrix: np.ndarray) -> list[float]:
     return [float(v) for v in np.asarray(matrix, dtype=float).ravel()]
 
 
+def _plain(value: Any) -> Any:
+    """Plain Python types for YAML (numpy scalars and arrays, tuples in ``extra``)."""
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Mapping):
+        return {key: _plain(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(item) for item in value]
+    return value
+
+
 def delays_to_parameters(data: DelaysData) -> dict[str, Any]:
-    """The ``ros__parameters`` mapping of a delays file (plain Python types only)."""
+    """Build the ``ros__parameters`` mapping of a delays file (plain Python types only)."""
     windows: dict[str, dict[str, list[float]]] = {}
     for (first, second), intervals in data.windows.items():
         if intervals:
@@ -157,31 +175,88 @@ def delays_to_parameters(data: DelaysData) -> dict[str, Any]:
             'speed_max': float(data.speed_max),
             'yaw_rate_max': float(data.yaw_rate_max),
         },
-        **data.extra,
+        **_plain(data.extra),
     }
 
 
+# Plain scalars that rcl's parameter-file parser reads as a bool or a number, although
+# YAML 1.1 (PyYAML) reads them as strings: such strings must be quoted in the file.
+_RCL_BOOLEANS = {'y', 'yes', 'true', 'on', 'n', 'no', 'false', 'off'}
+
+
+def _rcl_would_retype(text: str) -> bool:
+    if text.lower() in _RCL_BOOLEANS or text.lower().lstrip('+-').startswith('0x'):
+        return True
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+class _ParameterDumper(yaml.SafeDumper):
+    """YAML for rcl: quote every string that rcl would otherwise read as a bool or number."""
+
+
+def _represent_str(dumper: yaml.SafeDumper, text: str) -> yaml.ScalarNode:
+    if _rcl_would_retype(text):
+        return dumper.represent_scalar('tag:yaml.org,2002:str', text, style="'")
+    return dumper.represent_str(text)
+
+
+_ParameterDumper.add_representer(str, _represent_str)
+
+
+def _prune_empty(value: Any) -> Any:
+    """Drop empty mappings and lists: rcl cannot read them from a parameter file."""
+    if isinstance(value, Mapping):
+        pruned = {key: _prune_empty(item) for key, item in value.items()}
+        return {key: item for key, item in pruned.items() if item != {} and item != []}
+    return value
+
+
 def write_delays(path: str | Path, data: DelaysData, header: str = '') -> None:
-    """Write a delays file atomically, as a ROS 2 parameter file for every node."""
-    document = {'/**': {'ros__parameters': delays_to_parameters(data)}}
-    text = yaml.safe_dump(document, sort_keys=False, default_flow_style=None, width=99)
+    """Validate ``data`` and write it atomically, as a ROS 2 parameter file for every node.
+
+    The file holds exactly what :func:`parse_delays` accepts back: the data are checked
+    with it before anything is written, so a bad file is never produced. Empty mappings
+    and lists (``windows`` when no pair conflicts) are left out, because rcl's
+    parameter-file parser rejects them.
+
+    Raises:
+        InputError: ``data`` would not load back (naming the key, with ``path`` as file).
+
+    """
+    parameters = delays_to_parameters(data)
+    parse_delays(parameters, file=str(path))
+    document = {'/**': {'ros__parameters': _prune_empty(parameters)}}
+    text = yaml.dump(document, Dumper=_ParameterDumper, sort_keys=False,
+                     default_flow_style=None, width=99)
     prefix = ''.join(f'# {line}\n' if line else '#\n' for line in header.splitlines())
     atomic_write_text(path, prefix + text)
 
 
-def _nest(flat: Mapping[str, Any]) -> dict[str, Any]:
-    """Turn rclpy's dotted parameter names into nested mappings."""
-    nested: dict[str, Any] = {}
-    for key, value in flat.items():
-        node = nested
-        parts = key.split('.')
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                break
-        else:
-            node[parts[-1]] = value
-    return nested
+_KNOWN = ('format_version', 'scenario_name', 'scenario_digest', 'method', 'robots', 'gamma',
+          'safety_distance', 'nominal_speed', 'sampling_time', 'delay_steps', 'track_gauge',
+          'gear_radius', 'delta_lower', 'delta_upper', 'windows', 'tube', 'trajectories',
+          'tube_levels', 'limits')
+_TUBE_KEYS = ('xy', 'K', 'K_shape', 'P', 'P_shape', 'lambda', 'margin', 'corner_level_max')
+_LIMIT_KEYS = ('error_box', 'speed_min', 'speed_max', 'yaw_rate_max')
+
+
+def _show(value: Any) -> str:
+    """Show a bad value on one short line."""
+    if value is None:
+        return 'null (an empty value)'
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + '...'
+
+
+def _close(a: float, b: float) -> bool:
+    """Equal to 1e-6 relative (and exactly equal when infinite)."""
+    if math.isinf(a) or math.isinf(b):
+        return a == b
+    return abs(a - b) <= 1e-6 * max(1.0, abs(a), abs(b))
 
 
 class _Checker:
@@ -196,44 +271,235 @@ class _Checker:
             raise self.fail(prefix + key, 'missing required key')
         return data[key]
 
+    def mapping(self, value: Any, key: str, what: str) -> Mapping[str, Any]:
+        if not isinstance(value, Mapping):
+            raise self.fail(key, f'expected {what}, got {_show(value)}')
+        return value
+
+    def known(self, data: Mapping[str, Any], allowed: Sequence[str], prefix: str) -> None:
+        for key in data:
+            if key not in allowed:
+                raise self.fail(prefix + str(key), f'unknown key: expected one of '
+                                f'{", ".join(allowed)}')
+
     def number(self, data: Mapping[str, Any], key: str, prefix: str = '',
-               positive: bool = False) -> float:
+               positive: bool = False, nonnegative: bool = False) -> float:
         value = self.get(data, key, prefix)
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.fail(prefix + key, f'expected a number, got {value!r}')
-        if not math.isfinite(float(value)):
-            raise self.fail(prefix + key, f'expected a finite number, got {value}')
-        if positive and float(value) <= 0:
-            raise self.fail(prefix + key, f'expected a number > 0, got {value}')
-        return float(value)
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+            raise self.fail(prefix + key, f'expected a number, got {_show(value)}')
+        try:
+            number = float(value)
+        except (OverflowError, ValueError):
+            raise self.fail(prefix + key, 'expected a finite number, got an integer too '
+                            'large for a float') from None
+        if not math.isfinite(number):
+            raise self.fail(prefix + key, f'expected a finite number, got {number}')
+        if positive and number <= 0:
+            raise self.fail(prefix + key, f'expected a number > 0, got {number:g}')
+        if nonnegative and number < 0:
+            raise self.fail(prefix + key, f'expected a number >= 0, got {number:g}')
+        return number
+
+    def string(self, data: Mapping[str, Any], key: str, default: str,
+               nonempty: bool = False) -> str:
+        value = data.get(key, default)
+        if not isinstance(value, str) or (nonempty and not value):
+            raise self.fail(key, f'expected a{" non-empty" if nonempty else ""} string, got '
+                            f'{_show(value)}')
+        return value
 
     def numbers(self, value: Any, key: str, length: Optional[int] = None,
                 allow_inf: bool = False, robot: Optional[str] = None) -> np.ndarray:
-        if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)):
-            raise self.fail(key, 'expected a list of numbers', robot)
+        if isinstance(value, np.ndarray):
+            value = value.ravel().tolist()
+        if (isinstance(value, (str, bytes, bytearray, memoryview))
+                or not isinstance(value, Sequence)):
+            raise self.fail(key, f'expected a list of numbers, got {_show(value)}', robot)
         out = []
         for item in value:
-            if isinstance(item, bool) or not isinstance(item, (int, float)):
-                raise self.fail(key, f'expected a list of numbers, found {item!r}', robot)
-            number = float(item)
+            if isinstance(item, (bool, np.bool_)) or not isinstance(item, numbers.Real):
+                raise self.fail(key, f'expected a list of numbers, found {_show(item)}', robot)
+            try:
+                number = float(item)
+            except (OverflowError, ValueError):
+                raise self.fail(key, 'expected finite numbers, found an integer too large '
+                                'for a float', robot) from None
             if math.isnan(number) or (not allow_inf and math.isinf(number)):
-                raise self.fail(key, f'expected finite numbers, found {number}', robot)
+                raise self.fail(key, f'expected {"numbers" if allow_inf else "finite numbers"}'
+                                f', found {number}', robot)
             out.append(number)
         if length is not None and len(out) != length:
             raise self.fail(key, f'expected {length} numbers, got {len(out)}', robot)
         return np.asarray(out, dtype=float)
 
     def matrix(self, data: Mapping[str, Any], key: str, prefix: str,
-               shape: Optional[tuple[int, int]] = None) -> np.ndarray:
+               shape: Optional[tuple[int, int]] = None, allow_inf: bool = False) -> np.ndarray:
         if shape is None:
             shape_value = self.get(data, key + '_shape', prefix)
             dims = self.numbers(shape_value, prefix + key + '_shape', 2)
             if np.any(dims < 1) or np.any(dims != np.round(dims)):
-                raise self.fail(prefix + key + '_shape', 'expected two positive integers')
+                raise self.fail(prefix + key + '_shape', 'expected two positive integers, got '
+                                f'{_show(shape_value)}')
             shape = (int(dims[0]), int(dims[1]))
-        values = self.numbers(self.get(data, key, prefix), prefix + key,
-                              shape[0] * shape[1])
+        size = shape[0] * shape[1]
+        values = self.numbers(self.get(data, key, prefix), prefix + key, allow_inf=allow_inf)
+        if len(values) != size:
+            raise self.fail(prefix + key, f'expected {size} numbers (a {shape[0]} x {shape[1]} '
+                            f'matrix, row-major), got {len(values)}')
         return values.reshape(shape)
+
+    def symmetric_positive(self, matrix: np.ndarray, key: str) -> None:
+        scale = float(np.max(np.abs(matrix)))
+        if not np.allclose(matrix, matrix.T, rtol=0.0, atol=1e-6 * scale):
+            raise self.fail(key, 'expected a symmetric matrix')
+        try:
+            with np.errstate(all='ignore'):
+                smallest = float(np.linalg.eigvalsh(0.5 * (matrix + matrix.T)).min())
+        except np.linalg.LinAlgError:
+            smallest = math.nan
+        if not smallest > 0.0:
+            raise self.fail(key, 'expected a positive definite matrix')
+
+
+def _insert(check: _Checker, nested: dict[str, Any], parts: list[str], value: Any) -> None:
+    """Put ``value`` at ``parts`` in ``nested``; a name given twice is an error."""
+    node = nested
+    for depth, part in enumerate(parts[:-1]):
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise check.fail('.'.join(parts[:depth + 1]), 'given both as a value and as a '
+                             f'prefix of {".".join(parts)!r}')
+        node = child
+    last = parts[-1]
+    if isinstance(value, Mapping):
+        target = node.setdefault(last, {})
+        if not isinstance(target, dict):
+            raise check.fail('.'.join(parts), 'given twice: as a value and as a mapping')
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise check.fail('.'.join(parts) + f'.{key}',
+                                 f'expected a text key, got {_show(key)}')
+            _insert(check, nested, parts + key.split('.'), item)
+        return
+    if last in node:
+        raise check.fail('.'.join(parts), 'given twice (as a dotted name and nested)')
+    node[last] = value
+
+
+def _nest(flat: Mapping[str, Any], check: Optional[_Checker] = None) -> dict[str, Any]:
+    """Turn rclpy's dotted parameter names (``tube.K``) into nested mappings.
+
+    Nested and dotted forms may be mixed. For the delays file's own keys a name given
+    twice, or both as a value and as a prefix, is an error. Other parameters (a node's
+    own, such as ``use_sim_time`` or ``qos_overrides./clock...``) are kept as they are.
+    """
+    check = check or _Checker('<delays>')
+    nested: dict[str, Any] = {}
+    for key, value in flat.items():
+        if not isinstance(key, str):
+            raise check.fail(str(key), f'expected a text parameter name, got {_show(key)}')
+        parts = key.split('.')
+        if parts[0] in _KNOWN:
+            _insert(check, nested, parts, value)
+        else:
+            nested[key] = value
+    return nested
+
+
+def _parse_robots(check: _Checker, params: Mapping[str, Any]) -> list[str]:
+    value = check.get(params, 'robots')
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if (not isinstance(value, Sequence) or isinstance(value, (str, bytes, bytearray))
+            or not value):
+        raise check.fail('robots', f'expected a non-empty list of robot names, got '
+                         f'{_show(value)}')
+    for name in value:
+        if not valid_robot_name(name):
+            raise check.fail('robots', 'expected ROS name tokens (an ASCII letter, then ASCII '
+                             f'letters, digits or single underscores), got {_show(name)}')
+    robots = [str(name) for name in value]
+    for index, name in enumerate(robots):
+        if name in robots[:index]:
+            raise check.fail('robots', f'duplicate robot name {name!r}: expected unique names',
+                             name)
+    return robots
+
+
+def _parse_windows(check: _Checker, params: Mapping[str, Any],
+                   robots: list[str]) -> dict[tuple[str, str], list[Interval]]:
+    windows: dict[tuple[str, str], list[Interval]] = {}
+    windows_value = check.mapping(params.get('windows', {}), 'windows',
+                                  'a mapping robot -> robot -> intervals')
+    for first, row in windows_value.items():
+        if first not in robots:
+            raise check.fail(f'windows.{first}', 'expected a robot listed in robots',
+                             str(first))
+        row = check.mapping(row, f'windows.{first}', 'a mapping robot -> intervals')
+        for second, flat in row.items():
+            key = f'windows.{first}.{second}'
+            if second not in robots or second == first:
+                raise check.fail(key, 'expected another robot listed in robots', str(second))
+            values = check.numbers(flat, key, allow_inf=True, robot=second)
+            if len(values) % 2 or not len(values):
+                raise check.fail(key, 'expected pairs [lo1, hi1, lo2, hi2, ...]', second)
+            pairs = [(float(values[k]), float(values[k + 1])) for k in range(0, len(values), 2)]
+            for (lo, hi), following in zip(pairs, pairs[1:] + [None]):
+                if not lo < hi or (following is not None and not hi < following[0]):
+                    raise check.fail(key, 'expected sorted, disjoint intervals with lo < hi '
+                                     '(seconds; only the first lo may be -.inf and only the '
+                                     'last hi .inf)', second)
+            windows[(first, second)] = pairs
+    for (first, second), pairs in windows.items():
+        mirror = windows.get((second, first))
+        expected = [(-hi, -lo) for lo, hi in reversed(pairs)]
+        if mirror is not None and (len(mirror) != len(expected) or not all(
+                _close(a, b) for got, want in zip(mirror, expected)
+                for a, b in zip(got, want))):
+            raise check.fail(f'windows.{second}.{first}', 'expected the mirror image of '
+                             f'windows.{first}.{second} (intervals of start_{first} - '
+                             f'start_{second}: negated and in reverse order)', first)
+    return windows
+
+
+def _check_matrices(check: _Checker, robots: list[str], lower: np.ndarray, upper: np.ndarray,
+                    windows: Mapping[tuple[str, str], list[Interval]]) -> None:
+    """Check the eq. 36 matrices: zero diagonal, antisymmetric, covering every window."""
+    for i, first in enumerate(robots):
+        if lower[i, i] != 0.0 or upper[i, i] != 0.0:
+            raise check.fail('delta_lower' if lower[i, i] != 0.0 else 'delta_upper',
+                             f'expected 0 on the diagonal (entry [{i}][{i}])', first)
+        for j, second in enumerate(robots):
+            if i == j:
+                continue
+            lo, hi = float(lower[i, j]), float(upper[i, j])
+            where = f'entry [{i}][{j}] ({first}, {second})'
+            if lo > hi or (lo == hi and lo != 0.0) or lo == math.inf or hi == -math.inf:
+                raise check.fail('delta_lower', f'expected lower <= upper at {where}, with '
+                                 f'(0, 0) for a pair that never conflicts; got ({lo:g}, '
+                                 f'{hi:g})', second)
+            if not _close(float(lower[j, i]), -hi):
+                raise check.fail('delta_lower', f'expected delta_lower[{j}][{i}] = '
+                                 f'-delta_upper[{i}][{j}] = {-hi:g} (antisymmetry of eq. 36), '
+                                 f'got {float(lower[j, i]):g}', second)
+            if i > j:
+                continue
+            pairs = windows.get((first, second))
+            if pairs is None and (second, first) in windows:
+                pairs = [(-b, -a) for a, b in reversed(windows[(second, first)])]
+            if not pairs:
+                if lo < hi:
+                    raise check.fail(f'windows.{first}.{second}', f'missing: delta_lower and '
+                                     f'delta_upper at {where} say the pair conflicts for '
+                                     f'offsets in ({lo:g}, {hi:g}) s', second)
+                continue
+            low, high = pairs[0][0], pairs[-1][1]
+            if not (lo <= low or _close(lo, low)) or not (hi >= high or _close(hi, high)):
+                raise check.fail('delta_lower' if not (lo <= low or _close(lo, low))
+                                 else 'delta_upper',
+                                 f'expected the hull at {where} to contain windows.{first}.'
+                                 f'{second} = ({low:g} ... {high:g}), got ({lo:g}, {hi:g})',
+                                 second)
 
 
 def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> DelaysData:
@@ -245,117 +511,130 @@ def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> Delay
     """
     check = _Checker(file)
     if not isinstance(parameters, Mapping):
-        raise check.fail('ros__parameters', 'expected a mapping')
-    params = _nest(parameters) if any('.' in str(k) for k in parameters) else dict(parameters)
+        raise check.fail('ros__parameters', f'expected a mapping, got {_show(parameters)}')
+    params = _nest(parameters, check)
     version = check.get(params, 'format_version')
-    if version != FORMAT_VERSION:
-        raise check.fail('format_version', f'expected {FORMAT_VERSION}, got {version!r}')
-    robots_value = check.get(params, 'robots')
-    if (not isinstance(robots_value, (Sequence, np.ndarray)) or isinstance(robots_value, str)
-            or not robots_value or not all(isinstance(r, str) and r for r in robots_value)):
-        raise check.fail('robots', 'expected a non-empty list of robot names')
-    robots = [str(r) for r in robots_value]
-    if len(set(robots)) != len(robots):
-        raise check.fail('robots', 'expected unique robot names')
+    if (isinstance(version, (bool, np.bool_)) or not isinstance(version, numbers.Integral)
+            or version != FORMAT_VERSION):
+        raise check.fail('format_version', f'expected {FORMAT_VERSION}, got {_show(version)}')
+    robots = _parse_robots(check, params)
     n = len(robots)
-    lower = check.matrix(params, 'delta_lower', '', (n, n)) if n else np.zeros((0, 0))
-    upper = check.matrix(params, 'delta_upper', '', (n, n)) if n else np.zeros((0, 0))
+    lower = check.matrix(params, 'delta_lower', '', (n, n), allow_inf=True)
+    upper = check.matrix(params, 'delta_upper', '', (n, n), allow_inf=True)
+    windows = _parse_windows(check, params, robots)
+    _check_matrices(check, robots, lower, upper, windows)
 
-    windows: dict[tuple[str, str], list[Interval]] = {}
-    windows_value = params.get('windows', {}) or {}
-    if not isinstance(windows_value, Mapping):
-        raise check.fail('windows', 'expected a mapping robot -> robot -> intervals')
-    for first, row in windows_value.items():
-        if first not in robots:
-            raise check.fail(f'windows.{first}', 'robot not listed in robots', first)
-        if not isinstance(row, Mapping):
-            raise check.fail(f'windows.{first}', 'expected a mapping robot -> intervals', first)
-        for second, flat in row.items():
-            key = f'windows.{first}.{second}'
-            if second not in robots or second == first:
-                raise check.fail(key, 'expected another robot listed in robots', second)
-            values = check.numbers(flat, key, allow_inf=True, robot=second)
-            if len(values) % 2 or not len(values):
-                raise check.fail(key, 'expected pairs [lo1, hi1, lo2, hi2, ...]', second)
-            pairs = [(float(values[k]), float(values[k + 1])) for k in range(0, len(values), 2)]
-            for (lo, hi), following in zip(pairs, pairs[1:] + [None]):
-                if not lo < hi or (following is not None and not hi < following[0]):
-                    raise check.fail(key, 'expected sorted, disjoint intervals with lo < hi',
-                                     second)
-            windows[(first, second)] = pairs
-
-    tube_value = check.get(params, 'tube')
-    if not isinstance(tube_value, Mapping):
-        raise check.fail('tube', 'expected a mapping')
+    delay_steps = check.number(params, 'delay_steps', nonnegative=True)
+    if delay_steps != int(delay_steps) or delay_steps > 1000:
+        raise check.fail('delay_steps', f'expected an integer >= 0, got {delay_steps:g}')
+    dim = 3 + 2 * int(delay_steps)
+    tube_value = check.mapping(check.get(params, 'tube'), 'tube', 'a mapping')
+    check.known(tube_value, _TUBE_KEYS, 'tube.')
     gain = check.matrix(tube_value, 'K', 'tube.')
     shape_matrix = check.matrix(tube_value, 'P', 'tube.')
-    if shape_matrix.shape[0] != shape_matrix.shape[1] or gain.shape != (2, shape_matrix.shape[0]):
-        raise check.fail('tube.K_shape', 'expected K of shape [2, n] with P of shape [n, n]')
-    if np.linalg.eigvalsh(0.5 * (shape_matrix + shape_matrix.T)).min() <= 0:
-        raise check.fail('tube.P', 'expected a positive definite matrix')
-    tube = TubeData(
-        gain=gain, shape_matrix=shape_matrix,
-        xy_shape=check.matrix(tube_value, 'xy', 'tube.', (2, 2)),
-        contraction=check.number(tube_value, 'lambda', 'tube.', positive=True),
-        margin=check.number(tube_value, 'margin', 'tube.'),
-        corner_level_max=check.number(tube_value, 'corner_level_max', 'tube.', positive=True),
-    )
+    if shape_matrix.shape != (dim, dim):
+        raise check.fail('tube.P_shape', f'expected [{dim}, {dim}] (xi has 3 + 2 * '
+                         f'delay_steps = {dim} entries), got {list(shape_matrix.shape)}')
+    if gain.shape != (2, dim):
+        raise check.fail('tube.K_shape', f'expected [2, {dim}] for delay_steps = '
+                         f'{int(delay_steps)}, got {list(gain.shape)}')
+    check.symmetric_positive(shape_matrix, 'tube.P')
+    xy_shape = check.matrix(tube_value, 'xy', 'tube.', (2, 2))
+    check.symmetric_positive(xy_shape, 'tube.xy')
+    contraction = check.number(tube_value, 'lambda', 'tube.', positive=True)
+    if contraction >= 1.0:
+        raise check.fail('tube.lambda', f'expected a contraction rate < 1, got {contraction:g}')
+    corner_level_max = check.number(tube_value, 'corner_level_max', 'tube.', positive=True)
+    if corner_level_max < 1.0:
+        raise check.fail('tube.corner_level_max', f'expected a level >= 1, got '
+                         f'{corner_level_max:g}')
+    tube = TubeData(gain=gain, shape_matrix=shape_matrix, xy_shape=xy_shape,
+                    contraction=contraction,
+                    margin=check.number(tube_value, 'margin', 'tube.', nonnegative=True),
+                    corner_level_max=corner_level_max)
+
+    limits = check.mapping(check.get(params, 'limits'), 'limits', 'a mapping')
+    check.known(limits, _LIMIT_KEYS, 'limits.')
+    box = check.numbers(check.get(limits, 'error_box', 'limits.'), 'limits.error_box', 3)
+    if not np.all(box > 0.0):
+        raise check.fail('limits.error_box', 'expected three bounds > 0 [ex m, ey m, eth rad]')
+    speed_min = check.number(limits, 'speed_min', 'limits.', nonnegative=True)
+    speed_max = check.number(limits, 'speed_max', 'limits.', positive=True)
+    nominal_speed = check.number(params, 'nominal_speed', positive=True)
+    if not speed_min < nominal_speed < speed_max:
+        raise check.fail('nominal_speed', f'expected a speed strictly between limits.speed_min '
+                         f'({speed_min:g}) and limits.speed_max ({speed_max:g}), got '
+                         f'{nominal_speed:g}')
+    gamma = check.number(params, 'gamma', positive=True)
+    safety_distance = check.number(params, 'safety_distance', positive=True)
+    if safety_distance < 2.0 * gamma * (1.0 - 1e-9):
+        raise check.fail('safety_distance', f'expected at least 2 gamma = {2.0 * gamma:g} m, '
+                         f'got {safety_distance:g}')
 
     trajectories: dict[str, TimedTrajectory] = {}
     levels: dict[str, np.ndarray] = {}
-    traj_value = check.get(params, 'trajectories')
-    level_value = check.get(params, 'tube_levels')
+    traj_value = check.mapping(check.get(params, 'trajectories'), 'trajectories',
+                               'a mapping robot -> [x0, y0, t0, ...]')
+    level_value = check.mapping(check.get(params, 'tube_levels'), 'tube_levels',
+                                'a mapping robot -> [t0, c0, ...]')
+    for section, value in (('trajectories', traj_value), ('tube_levels', level_value)):
+        for name in value:
+            if name not in robots:
+                raise check.fail(f'{section}.{name}', 'expected a robot listed in robots',
+                                 str(name))
     for robot in robots:
-        if not isinstance(traj_value, Mapping) or robot not in traj_value:
-            raise check.fail(f'trajectories.{robot}', 'missing trajectory', robot)
-        flat = check.numbers(traj_value[robot], f'trajectories.{robot}', robot=robot)
+        key = f'trajectories.{robot}'
+        if robot not in traj_value:
+            raise check.fail(key, 'missing trajectory', robot)
+        flat = check.numbers(traj_value[robot], key, robot=robot)
         if len(flat) < 6 or len(flat) % 3:
-            raise check.fail(f'trajectories.{robot}', 'expected [x0, y0, t0, x1, y1, t1, ...] '
-                             'with at least two waypoints', robot)
+            raise check.fail(key, 'expected [x0, y0, t0, x1, y1, t1, ...] with at least two '
+                             'waypoints', robot)
         table = flat.reshape(-1, 3)
         if table[0, 2] != 0.0 or np.any(np.diff(table[:, 2]) <= 0):
-            raise check.fail(f'trajectories.{robot}', 'expected times starting at 0 and '
-                             'strictly increasing', robot)
+            raise check.fail(key, 'expected times starting at 0 and strictly increasing',
+                             robot)
+        with np.errstate(all='ignore'):
+            speeds = np.hypot(*np.diff(table[:, :2], axis=0).T) / np.diff(table[:, 2])
+        if not np.all(speeds <= speed_max * (1.0 + 1e-9)):
+            segment = int(np.argmax(~(speeds <= speed_max * (1.0 + 1e-9))))
+            raise check.fail(key, f'expected segment speeds <= limits.speed_max '
+                             f'({speed_max:g} m/s), segment {segment} needs '
+                             f'{speeds[segment]:g} m/s', robot)
         trajectories[robot] = TimedTrajectory.from_flat(list(flat))
-        if not isinstance(level_value, Mapping) or robot not in level_value:
-            raise check.fail(f'tube_levels.{robot}', 'missing level schedule', robot)
-        lv = check.numbers(level_value[robot], f'tube_levels.{robot}', robot=robot)
+        key = f'tube_levels.{robot}'
+        if robot not in level_value:
+            raise check.fail(key, 'missing level schedule', robot)
+        lv = check.numbers(level_value[robot], key, robot=robot)
         if len(lv) < 2 or len(lv) % 2:
-            raise check.fail(f'tube_levels.{robot}', 'expected [t0, c0, t1, c1, ...]', robot)
-        levels[robot] = lv.reshape(-1, 2)
+            raise check.fail(key, 'expected [t0, c0, t1, c1, ...]', robot)
+        schedule = lv.reshape(-1, 2)
+        if np.any(np.diff(schedule[:, 0]) <= 0):
+            raise check.fail(key, 'expected strictly increasing times', robot)
+        if np.any(schedule[:, 1] < 1.0) or np.any(schedule[:, 1] > corner_level_max
+                                                  * (1.0 + 1e-9)):
+            raise check.fail(key, f'expected levels in [1, tube.corner_level_max = '
+                             f'{corner_level_max:g}]', robot)
+        levels[robot] = schedule
 
-    limits = check.get(params, 'limits')
-    if not isinstance(limits, Mapping):
-        raise check.fail('limits', 'expected a mapping')
-    box = check.numbers(check.get(limits, 'error_box', 'limits.'), 'limits.error_box', 3)
-    known = {'format_version', 'scenario_name', 'scenario_digest', 'method', 'robots', 'gamma',
-             'safety_distance', 'nominal_speed', 'sampling_time', 'delay_steps',
-             'track_gauge', 'gear_radius', 'delta_lower', 'delta_upper', 'windows', 'tube',
-             'trajectories', 'tube_levels', 'limits'}
-    delay_steps = check.number(params, 'delay_steps')
-    if delay_steps < 0 or delay_steps != int(delay_steps):
-        raise check.fail('delay_steps', 'expected a non-negative integer')
-    if gain.shape[1] != 3 + 2 * int(delay_steps):
-        raise check.fail('tube.K_shape', f'expected [2, {3 + 2 * int(delay_steps)}] for '
-                         f'delay_steps = {int(delay_steps)}')
     return DelaysData(
         robots=robots,
-        gamma=check.number(params, 'gamma', positive=True),
-        safety_distance=check.number(params, 'safety_distance', positive=True),
-        nominal_speed=check.number(params, 'nominal_speed', positive=True),
+        gamma=gamma,
+        safety_distance=safety_distance,
+        nominal_speed=nominal_speed,
         sampling_time=check.number(params, 'sampling_time', positive=True),
         delay_steps=int(delay_steps),
         track_gauge=check.number(params, 'track_gauge', positive=True),
         gear_radius=check.number(params, 'gear_radius', positive=True),
         delta_lower=lower, delta_upper=upper, windows=windows, trajectories=trajectories,
         tube_levels=levels, tube=tube, error_box=(float(box[0]), float(box[1]), float(box[2])),
-        speed_min=check.number(limits, 'speed_min', 'limits.'),
-        speed_max=check.number(limits, 'speed_max', 'limits.', positive=True),
+        speed_min=speed_min,
+        speed_max=speed_max,
         yaw_rate_max=check.number(limits, 'yaw_rate_max', 'limits.', positive=True),
-        method=str(params.get('method', 'exact')),
-        scenario_name=str(params.get('scenario_name', '')),
-        scenario_digest=str(params.get('scenario_digest', '')),
-        extra={k: v for k, v in params.items() if k not in known},
+        method=check.string(params, 'method', 'exact', nonempty=True),
+        scenario_name=check.string(params, 'scenario_name', ''),
+        scenario_digest=check.string(params, 'scenario_digest', ''),
+        extra={k: v for k, v in params.items() if k not in _KNOWN},
     )
 
 
@@ -367,22 +646,11 @@ def load_delays(path: str | Path) -> DelaysData:
 
     """
     file = str(path)
-    try:
-        text = Path(path).read_text(encoding='utf-8')
-    except OSError as error:
-        raise InputError(f'cannot read delays file: {error.strerror}', file=file) from None
-    except UnicodeDecodeError:
-        raise InputError('expected a UTF-8 text file', file=file) from None
-    try:
-        document = yaml.safe_load(text)
-    except yaml.YAMLError as error:
-        mark = getattr(error, 'problem_mark', None)
-        where = f' at line {mark.line + 1}' if mark else ''
-        raise InputError(f'malformed YAML{where}', file=file) from None
+    document, _ = read_yaml(path, 'delays')
     if not isinstance(document, Mapping) or len(document) != 1:
         raise InputError('expected one node key (/**) holding ros__parameters', file=file)
-    node_value = next(iter(document.values()))
+    node_key, node_value = next(iter(document.items()))
     if not isinstance(node_value, Mapping) or 'ros__parameters' not in node_value:
         raise InputError('expected ros__parameters under the node key', file=file,
-                         key=str(next(iter(document))))
+                         key=str(node_key))
     return parse_delays(node_value['ros__parameters'], file=file)

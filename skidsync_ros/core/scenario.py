@@ -8,15 +8,20 @@ carries its unit in its key name (``_m``, ``_s``, ``_mps``, ``_deg``, ``_degps``
 The full schema is documented in ``docs/scenario.md``.
 
 Validation is strict. Every mistake raises :class:`~skidsync_ros.core.errors.InputError`
-naming the file, the key, the robot and the waypoint, and saying what was expected.
+naming the file, the key, the robot and the waypoint, and saying what was expected. A key
+given twice, an unknown key inside a section (a misspelt optional key must not fall back
+to its default), a non-finite number and starts or goals closer than 2 gamma are errors.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import difflib
 import hashlib
 import math
+import numbers
 from pathlib import Path
+import re
 from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
@@ -74,6 +79,7 @@ class TubeOptions:
     lambda_grid: tuple[float, ...] = (0.80, 0.85, 0.88, 0.91, 0.93, 0.95, 0.965, 0.975,
                                       0.985, 0.992)
     level_excess_ratio: float = 0.25
+    max_turn_rate: float = math.radians(8.0)
 
 
 @dataclass(frozen=True)
@@ -134,6 +140,55 @@ class Scenario:
         return self.geometry.gamma
 
 
+# Keys of every mapping of the schema ('' is the top level; '[]' marks list items).
+_SCHEMA: dict[str, tuple[str, ...]] = {
+    '': ('name', 'robot', 'nominal_speed_mps', 'control', 'limits', 'initial_error', 'tube',
+         'environment', 'robots'),
+    'robot': ('footprint_width_m', 'footprint_length_m', 'track_gauge_m', 'gear_radius_m'),
+    'control': ('sampling_time_s', 'max_delay_s', 'slip_band', 'odometry_noise_xy_m',
+                'odometry_noise_theta_rad'),
+    'limits': ('error_x_m', 'error_y_m', 'error_theta_deg', 'speed_min_mps', 'speed_max_mps',
+               'yaw_rate_max_degps'),
+    'initial_error': ('x_m', 'y_m', 'theta_deg'),
+    'tube': ('corner_level_max', 'lambda_grid', 'level_excess_ratio', 'max_turn_rate_degps'),
+    'environment': ('bounds_m', 'slip_variation_period_s', 'default_mu', 'default_variation',
+                    'areas'),
+    'environment.areas[]': ('name', 'polygon_m', 'mu_left', 'mu_right', 'variation'),
+    'robots[]': ('name', 'waypoints_m'),
+}
+
+#: Largest admissible |coordinate| in metres: room for UTM-sized map frames, and far from
+#: the floating-point overflow that squared distances would hit.
+COORDINATE_LIMIT_M = 1.0e7
+#: Largest admissible number of sampling periods of control-channel delay (Nbar).
+MAX_DELAY_STEPS = 10
+
+_ROBOT_NAME = re.compile(r'[A-Za-z][A-Za-z0-9_]*')
+_NUMERIC_TEXT = re.compile(r'[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?')
+_MERGE_TAG = 'tag:yaml.org,2002:merge'
+
+
+def valid_robot_name(name: Any) -> bool:
+    """Check the ROS 2 name-token rules for a robot name.
+
+    An ASCII letter first, then ASCII letters, digits or underscores, and no repeated
+    underscores: the name becomes a namespace (``/<robot>/odom``), a frame prefix
+    (``<robot>/base_link``) and a parameter-name token (``windows.<robot>.<robot>``).
+    """
+    return (isinstance(name, str) and _ROBOT_NAME.fullmatch(name) is not None
+            and '__' not in name)
+
+
+def _show(value: Any) -> str:
+    """Show a bad value on one short line."""
+    if value is None:
+        return 'null (an empty value)'
+    if isinstance(value, (bytes, bytearray)):
+        return f'binary data ({len(value)} bytes)'
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + '...'
+
+
 class _Reader:
     """Typed access to a YAML mapping with precise errors."""
 
@@ -144,10 +199,32 @@ class _Reader:
              waypoint: Optional[int] = None) -> InputError:
         return InputError(message, file=self.file, key=key, robot=robot, waypoint=waypoint)
 
-    def mapping(self, data: Any, key: str) -> Mapping[str, Any]:
+    def mapping(self, data: Any, key: str, robot: Optional[str] = None) -> Mapping[str, Any]:
         if not isinstance(data, Mapping):
-            raise self.fail(key, f'expected a mapping, got {type(data).__name__}')
+            raise self.fail(key, f'expected a mapping of keys to values, got {_show(data)}',
+                            robot)
         return data
+
+    def known(self, data: Mapping[Any, Any], section: str, prefix: str,
+              robot: Optional[str] = None, strict: bool = True) -> None:
+        """Reject keys the schema does not know (a typo must not fall back to a default).
+
+        With ``strict=False`` (the top level) only keys that look like a misspelt known
+        key are rejected; other sections are left to other tools (``Scenario.raw``).
+        """
+        allowed = _SCHEMA[section]
+        for key in data:
+            if not isinstance(key, str):
+                raise self.fail(prefix + str(key), f'expected a text key, got {_show(key)}',
+                                robot)
+            if key in allowed:
+                continue
+            close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.75)
+            if not strict and not close:
+                continue
+            hint = f'; did you mean {close[0]!r}?' if close else ''
+            raise self.fail(prefix + key, f'unknown key: expected one of {", ".join(allowed)}'
+                            f'{hint}', robot)
 
     def section(self, data: Mapping[str, Any], key: str, prefix: str = '',
                 optional: bool = False) -> Mapping[str, Any]:
@@ -156,7 +233,9 @@ class _Reader:
             if optional:
                 return {}
             raise self.fail(full, 'missing required section')
-        return self.mapping(data[key], full)
+        section = self.mapping(data[key], full)
+        self.known(section, full, full + '.')
+        return section
 
     def number(self, data: Mapping[str, Any], key: str, prefix: str = '', *,
                positive: bool = False, nonnegative: bool = False,
@@ -172,10 +251,20 @@ class _Reader:
 
     def check_number(self, value: Any, key: str, *, positive: bool = False,
                      nonnegative: bool = False, robot: Optional[str] = None,
-                     waypoint: Optional[int] = None, upper: Optional[float] = None) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.fail(key, f'expected a number, got {value!r}', robot, waypoint)
-        number = float(value)
+                     waypoint: Optional[int] = None, upper: Optional[float] = None,
+                     magnitude: Optional[float] = None) -> float:
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+            hint = ''
+            if isinstance(value, str) and _NUMERIC_TEXT.fullmatch(value.strip()):
+                hint = (' (a quoted number, or an exponent without a decimal point such as '
+                        '4e-1, is text in YAML: write 0.4 or 4.0e-1)')
+            raise self.fail(key, f'expected a number, got {_show(value)}{hint}', robot,
+                            waypoint)
+        try:
+            number = float(value)
+        except (OverflowError, ValueError):
+            raise self.fail(key, 'expected a finite number, got an integer too large for '
+                            'a float', robot, waypoint) from None
         if not math.isfinite(number):
             raise self.fail(key, f'expected a finite number, got {number}', robot, waypoint)
         if positive and number <= 0.0:
@@ -185,6 +274,9 @@ class _Reader:
         if upper is not None and number > upper:
             raise self.fail(key, f'expected a number <= {upper:g}, got {number:g}', robot,
                             waypoint)
+        if magnitude is not None and abs(number) > magnitude:
+            raise self.fail(key, f'expected a coordinate within +-{magnitude:g} m, got '
+                            f'{number:g}', robot, waypoint)
         return number
 
     def string(self, data: Mapping[str, Any], key: str, prefix: str = '') -> str:
@@ -193,34 +285,89 @@ class _Reader:
             raise self.fail(full, 'missing required string')
         value = data[key]
         if not isinstance(value, str) or not value.strip():
-            raise self.fail(full, f'expected a non-empty string, got {value!r}')
+            raise self.fail(full, f'expected a non-empty string, got {_show(value)}')
+        return value
+
+    def sequence(self, value: Any, key: str, what: str,
+                 robot: Optional[str] = None) -> Sequence[Any]:
+        if isinstance(value, np.ndarray):
+            value = value.tolist()
+        if (not isinstance(value, Sequence)
+                or isinstance(value, (str, bytes, bytearray, memoryview))):
+            raise self.fail(key, f'expected {what}, got {_show(value)}', robot)
         return value
 
     def points(self, value: Any, key: str, robot: Optional[str] = None,
                minimum: int = 1) -> np.ndarray:
-        if not isinstance(value, Sequence) or isinstance(value, str):
-            raise self.fail(key, 'expected a list of [x, y] points', robot)
+        """Read a list of [x, y]; a bad point is named as a waypoint of ``robot``.
+
+        Without a robot (bounds, polygons) the point's index goes into the key instead.
+        """
+        value = self.sequence(value, key, 'a list of [x, y] points', robot)
         if len(value) < minimum:
             raise self.fail(key, f'expected at least {minimum} points [x, y], got {len(value)}',
                             robot)
+
+        def where(index: int) -> str:
+            return key if robot is not None else f'{key}[{index}]'
+
+        def waypoint(index: int) -> Optional[int]:
+            return index if robot is not None else None
+
         rows = []
         for index, point in enumerate(value):
-            if (not isinstance(point, Sequence) or isinstance(point, str)
+            if isinstance(point, np.ndarray):
+                point = point.tolist()
+            if (not isinstance(point, Sequence)
+                    or isinstance(point, (str, bytes, bytearray, memoryview))
                     or len(point) != 2):
-                raise self.fail(key, f'expected a point [x, y], got {point!r}', robot, index)
-            rows.append([self.check_number(coordinate, key, robot=robot, waypoint=index)
+                raise self.fail(where(index), f'expected a point [x, y], got '
+                                f'{_show(point)}', robot, waypoint(index))
+            rows.append([self.check_number(coordinate, where(index), robot=robot,
+                                           waypoint=waypoint(index),
+                                           magnitude=COORDINATE_LIMIT_M)
                          for coordinate in point])
         return np.asarray(rows, dtype=float)
 
 
 def _name_ok(name: str) -> bool:
-    """ROS 2 name token rules: a letter first, then letters, digits or underscores."""
-    return bool(name) and name[0].isalpha() and all(c.isalnum() or c == '_' for c in name)
+    """ROS 2 name token rules (see :func:`valid_robot_name`)."""
+    return valid_robot_name(name)
 
 
 def _polygon_area(polygon: np.ndarray) -> float:
     x, y = polygon[:, 0], polygon[:, 1]
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def _segments_touch(p: np.ndarray, q: np.ndarray, r: np.ndarray, s: np.ndarray) -> bool:
+    """Check whether the closed segments pq and rs share a point (orientation tests)."""
+    def orientation(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> float:
+        return float((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+
+    def within(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
+        return bool(min(a[0], b[0]) <= c[0] <= max(a[0], b[0])
+                    and min(a[1], b[1]) <= c[1] <= max(a[1], b[1]))
+
+    o1, o2 = orientation(p, q, r), orientation(p, q, s)
+    o3, o4 = orientation(r, s, p), orientation(r, s, q)
+    if o1 * o2 < 0 and o3 * o4 < 0:
+        return True
+    return ((o1 == 0 and within(p, q, r)) or (o2 == 0 and within(p, q, s))
+            or (o3 == 0 and within(r, s, p)) or (o4 == 0 and within(r, s, q)))
+
+
+def _self_intersection(polygon: np.ndarray) -> Optional[tuple[int, int]]:
+    """Find the first pair of non-adjacent edges (by start vertex) that touch."""
+    count = len(polygon)
+    for first in range(count):
+        for second in range(first + 2, count):
+            if first == 0 and second == count - 1:
+                continue    # adjacent through the closing edge
+            if _segments_touch(polygon[first], polygon[(first + 1) % count],
+                               polygon[second], polygon[(second + 1) % count]):
+                return first, second
+    return None
 
 
 def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Scenario:
@@ -231,7 +378,11 @@ def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Sce
 
     """
     reader = _Reader(file)
+    if data is None:
+        raise reader.fail('<top level>', 'the document is empty: expected a scenario mapping '
+                          '(name, robot, nominal_speed_mps, control, ...)')
     root = reader.mapping(data, '<top level>')
+    reader.known(root, '', '', strict=False)
     name = reader.string(root, 'name')
 
     robot = reader.section(root, 'robot')
@@ -253,10 +404,15 @@ def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Sce
         noise_theta=reader.number(control, 'odometry_noise_theta_rad', 'control.',
                                   nonnegative=True),
     )
-    if control_spec.delay_steps > 10:
+    # Checked on the ratio before ControlSpec.delay_steps is used: ceil() of an infinite
+    # ratio (1e300 s of delay at 1e-10 s sampling) would raise OverflowError.
+    ratio = control_spec.max_delay / control_spec.sampling_time
+    if not ratio <= MAX_DELAY_STEPS + 1e-9:
         raise reader.fail('control.max_delay_s',
-                          'expected at most 10 sampling periods of delay (the augmented '
-                          f'state would have {3 + 2 * control_spec.delay_steps} entries)')
+                          f'expected at most {MAX_DELAY_STEPS} sampling periods of delay, '
+                          f'max_delay_s <= {MAX_DELAY_STEPS * control_spec.sampling_time:g} '
+                          f'(Nbar = ceil(max_delay_s / sampling_time_s) sets the size '
+                          f'3 + 2 Nbar of the augmented state), got {control_spec.max_delay:g}')
 
     limits = reader.section(root, 'limits')
     limits_spec = Limits(
@@ -281,16 +437,20 @@ def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Sce
         reader.number(initial, 'y_m', 'initial_error.', nonnegative=True),
         math.radians(reader.number(initial, 'theta_deg', 'initial_error.', nonnegative=True)),
     )
-    for axis, (value, bound) in enumerate(zip(initial_error, limits_spec.error_box)):
+    axes = (('initial_error.x_m', 'limits.error_x_m', 1.0),
+            ('initial_error.y_m', 'limits.error_y_m', 1.0),
+            ('initial_error.theta_deg', 'limits.error_theta_deg', 180.0 / math.pi))
+    for (key, limit_key, scale), value, bound in zip(axes, initial_error,
+                                                     limits_spec.error_box):
         if value >= bound:
-            key = ('initial_error.x_m', 'initial_error.y_m', 'initial_error.theta_deg')[axis]
-            raise reader.fail(key, 'expected an initial error smaller than its Table I limit')
+            raise reader.fail(key, f'expected an initial error smaller than its Table I '
+                              f'limit {limit_key} = {bound * scale:g}, got {value * scale:g}')
 
     tube = reader.section(root, 'tube', optional=True)
     defaults = TubeOptions()
-    grid_value = tube.get('lambda_grid', list(defaults.lambda_grid))
-    if (not isinstance(grid_value, Sequence) or isinstance(grid_value, str)
-            or not grid_value):
+    grid_value = reader.sequence(tube.get('lambda_grid', list(defaults.lambda_grid)),
+                                 'tube.lambda_grid', 'a non-empty list of numbers in (0, 1)')
+    if not grid_value:
         raise reader.fail('tube.lambda_grid', 'expected a non-empty list of numbers in (0, 1)')
     lambda_grid = tuple(reader.check_number(value, 'tube.lambda_grid', positive=True)
                         for value in grid_value)
@@ -302,12 +462,16 @@ def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Sce
         lambda_grid=lambda_grid,
         level_excess_ratio=reader.number(tube, 'level_excess_ratio', 'tube.', positive=True,
                                          default=defaults.level_excess_ratio, upper=0.9),
+        max_turn_rate=math.radians(reader.number(
+            tube, 'max_turn_rate_degps', 'tube.', positive=True,
+            default=math.degrees(defaults.max_turn_rate), upper=90.0)),
     )
     if tube_options.corner_level_max < 1.0:
-        raise reader.fail('tube.corner_level_max', 'expected a level >= 1')
+        raise reader.fail('tube.corner_level_max',
+                          f'expected a level >= 1, got {tube_options.corner_level_max:g}')
 
     environment = _parse_environment(reader, root, control_spec.slip_band)
-    robots = _parse_robots(reader, root, environment)
+    robots = _parse_robots(reader, root, environment, geometry.gamma)
 
     return Scenario(name=name, source=file, digest=digest, geometry=geometry,
                     nominal_speed=nominal_speed, control=control_spec, limits=limits_spec,
@@ -318,8 +482,10 @@ def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Sce
 def _parse_environment(reader: _Reader, root: Mapping[str, Any],
                        slip_band: float) -> Environment:
     env = reader.section(root, 'environment')
-    bounds_value = env.get('bounds_m')
-    bounds = reader.points(bounds_value, 'environment.bounds_m', minimum=2)
+    if 'bounds_m' not in env:
+        raise reader.fail('environment.bounds_m',
+                          'missing required [[x_min, y_min], [x_max, y_max]]')
+    bounds = reader.points(env['bounds_m'], 'environment.bounds_m', minimum=2)
     if bounds.shape[0] != 2 or not np.all(bounds[1] > bounds[0]):
         raise reader.fail('environment.bounds_m',
                           'expected [[x_min, y_min], [x_max, y_max]] with max > min')
@@ -329,19 +495,32 @@ def _parse_environment(reader: _Reader, root: Mapping[str, Any],
                                       nonnegative=True, default=slip_band)
     _check_slip_range(reader, 'environment.default_mu', default_mu, default_variation,
                       slip_band)
-    areas_value = env.get('areas', [])
-    if not isinstance(areas_value, Sequence) or isinstance(areas_value, str):
-        raise reader.fail('environment.areas', 'expected a list of areas')
+    areas_value = reader.sequence(env.get('areas', []), 'environment.areas',
+                                  'a list of areas (write [] for none)')
     areas = []
     seen: set[str] = set()
     for index, area_value in enumerate(areas_value):
         prefix = f'environment.areas[{index}].'
         area = reader.mapping(area_value, prefix.rstrip('.'))
+        reader.known(area, 'environment.areas[]', prefix)
         area_name = reader.string(area, 'name', prefix)
         if area_name in seen:
             raise reader.fail(prefix + 'name', f'duplicate area name {area_name!r}')
         seen.add(area_name)
-        polygon = reader.points(area.get('polygon_m'), prefix + 'polygon_m', minimum=3)
+        if 'polygon_m' not in area:
+            raise reader.fail(prefix + 'polygon_m', 'missing required polygon [[x, y], ...]')
+        polygon = reader.points(area['polygon_m'], prefix + 'polygon_m', minimum=3)
+        for vertex in range(len(polygon)):
+            if np.array_equal(polygon[vertex], polygon[(vertex + 1) % len(polygon)]):
+                repeated = (vertex + 1) % len(polygon)
+                raise reader.fail(f'{prefix}polygon_m[{repeated}]', 'repeated vertex: '
+                                  'expected distinct consecutive vertices (the polygon closes '
+                                  'itself; do not repeat the first vertex at the end)')
+        crossing = _self_intersection(polygon)
+        if crossing is not None:
+            raise reader.fail(prefix + 'polygon_m', f'expected a simple polygon, but edge '
+                              f'{crossing[0]} (from vertex {crossing[0]}) touches edge '
+                              f'{crossing[1]} (from vertex {crossing[1]})')
         if abs(_polygon_area(polygon)) < 1e-9:
             raise reader.fail(prefix + 'polygon_m', 'expected a polygon with non-zero area')
         variation = reader.number(area, 'variation', prefix, nonnegative=True)
@@ -364,13 +543,11 @@ def _check_slip_range(reader: _Reader, key: str, mu: float, variation: float,
                                f'{1.0 + slip_band:g}] that the tube absorbs')
 
 
-def _parse_robots(reader: _Reader, root: Mapping[str, Any],
-                  environment: Environment) -> tuple[RobotPlan, ...]:
-    robots_value = root.get('robots')
-    if robots_value is None:
+def _parse_robots(reader: _Reader, root: Mapping[str, Any], environment: Environment,
+                  gamma: float) -> tuple[RobotPlan, ...]:
+    if 'robots' not in root:
         raise reader.fail('robots', 'missing required list of robots')
-    if not isinstance(robots_value, Sequence) or isinstance(robots_value, str):
-        raise reader.fail('robots', 'expected a list of robots')
+    robots_value = reader.sequence(root['robots'], 'robots', 'a list of robots')
     if not robots_value:
         raise reader.fail('robots', 'expected at least one robot')
     robots: list[RobotPlan] = []
@@ -379,22 +556,25 @@ def _parse_robots(reader: _Reader, root: Mapping[str, Any],
     for index, robot_value in enumerate(robots_value):
         prefix = f'robots[{index}].'
         robot = reader.mapping(robot_value, prefix.rstrip('.'))
+        named = robot.get('name') if valid_robot_name(robot.get('name')) else None
+        reader.known(robot, 'robots[]', prefix, robot=named)
         robot_name = reader.string(robot, 'name', prefix)
-        if not _name_ok(robot_name):
-            raise reader.fail(prefix + 'name', 'expected a ROS name token (a letter, then '
-                              f'letters, digits or underscores), got {robot_name!r}')
+        if not valid_robot_name(robot_name):
+            raise reader.fail(prefix + 'name', 'expected a ROS name token (an ASCII letter, '
+                              'then ASCII letters, digits or single underscores), got '
+                              f'{robot_name!r}')
         if robot_name in seen:
-            raise reader.fail(prefix + 'name', f'duplicate robot name {robot_name!r}',
-                              robot=robot_name)
+            raise reader.fail(prefix + 'name', f'duplicate robot name {robot_name!r}: '
+                              'expected unique names', robot=robot_name)
         seen.add(robot_name)
         key = prefix + 'waypoints_m'
         if 'waypoints_m' not in robot:
             raise reader.fail(key, 'missing required list of waypoints', robot=robot_name)
-        waypoints = reader.points(robot['waypoints_m'], key, robot_name, minimum=1)
+        waypoints = reader.points(robot['waypoints_m'], key, robot_name, minimum=0)
         if waypoints.shape[0] < 2:
-            raise reader.fail(key, 'expected at least 2 waypoints (one segment), got 1',
-                              robot=robot_name)
-        lengths = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
+            raise reader.fail(key, 'expected at least 2 waypoints (one segment), got '
+                              f'{waypoints.shape[0]}', robot=robot_name)
+        lengths = np.hypot(*np.diff(waypoints, axis=0).T)
         for segment, length in enumerate(lengths):
             if length < 1e-6:
                 raise reader.fail(key, 'zero-length segment: expected consecutive waypoints '
@@ -405,17 +585,107 @@ def _parse_robots(reader: _Reader, root: Mapping[str, Any],
                                   'environment.bounds_m', robot=robot_name,
                                   waypoint=point_index)
         robots.append(RobotPlan(robot_name, waypoints))
-    for first in range(len(robots)):
-        for second in range(first + 1, len(robots)):
-            a, b = robots[first], robots[second]
-            for label, index_a, index_b in (('start', 0, 0), ('goal', -1, -1)):
-                if np.linalg.norm(a.waypoints[index_a] - b.waypoints[index_b]) < 1e-6:
-                    raise reader.fail(f'robots[{second}].waypoints_m',
-                                      f'{label} shared with robot {a.name!r}: the paper '
-                                      'requires distinct starts and goals',
-                                      robot=b.name,
-                                      waypoint=0 if index_b == 0 else len(b.waypoints) - 1)
+    _check_ends(reader, robots, gamma)
     return tuple(robots)
+
+
+def _check_ends(reader: _Reader, robots: Sequence[RobotPlan], gamma: float) -> None:
+    """Reject starts (and goals) closer than 2 gamma: the footprints would overlap.
+
+    Every robot waits at its start before departure and stays at its goal after arrival,
+    so two starts (or two goals) closer than the safety distance 2 gamma collide whatever
+    the departure times.
+    """
+    for second in range(len(robots)):
+        for first in range(second):
+            a, b = robots[first], robots[second]
+            for label, index in (('start', 0), ('goal', -1)):
+                distance = float(np.hypot(*(a.waypoints[index] - b.waypoints[index])))
+                if distance >= 2.0 * gamma:
+                    continue
+                waypoint = 0 if index == 0 else len(b.waypoints) - 1
+                what = (f'{label} shared with robot {a.name!r}' if distance < 1e-6 else
+                        f'{label} {distance:.4g} m from the {label} of robot {a.name!r}')
+                raise reader.fail(f'robots[{second}].waypoints_m',
+                                  f'{what}: expected distinct {label}s at least 2 gamma = '
+                                  f'{2.0 * gamma:.4f} m apart (the paper requires distinct '
+                                  f'starts and goals; closer footprints overlap)',
+                                  robot=b.name, waypoint=waypoint)
+
+
+def _first_duplicate_key(root: Optional[yaml.Node]) -> Optional[tuple[Any, Any, Any]]:
+    """Find a mapping that repeats a key (PyYAML would silently keep the last value)."""
+    stack = [root] if root is not None else []
+    visited: set[int] = set()
+    while stack:
+        node = stack.pop()
+        if id(node) in visited:
+            continue
+        visited.add(id(node))
+        if isinstance(node, yaml.MappingNode):
+            first_marks: dict[tuple[str, str], Any] = {}
+            for key_node, value_node in node.value:
+                if isinstance(key_node, yaml.ScalarNode) and key_node.tag != _MERGE_TAG:
+                    identity = (key_node.tag, key_node.value)
+                    if identity in first_marks:
+                        return key_node.value, first_marks[identity], key_node.start_mark
+                    first_marks[identity] = key_node.start_mark
+                stack.extend((value_node, key_node))
+        elif isinstance(node, yaml.SequenceNode):
+            stack.extend(reversed(node.value))
+    return None
+
+
+def read_yaml(path: str | Path, what: str = 'scenario') -> tuple[Any, bytes]:
+    """Read a UTF-8 YAML file strictly: its parsed document and its raw bytes.
+
+    Duplicate mapping keys are rejected (PyYAML keeps the last one silently).
+
+    Raises:
+        InputError: the file is missing or unreadable, is not UTF-8, is not valid YAML,
+            nests too deeply, or repeats a key; the message names the file and the line.
+
+    """
+    file = str(path)
+    try:
+        raw = Path(path).read_bytes()
+    except (OSError, ValueError) as error:
+        reason = getattr(error, 'strerror', None) or str(error)
+        raise InputError(f'cannot read {what} file: {reason}', file=file) from None
+    try:
+        text = raw.decode('utf-8')
+    except UnicodeDecodeError as error:
+        line = raw[:error.start].count(b'\n') + 1
+        raise InputError(f'expected a UTF-8 text file, found byte 0x{raw[error.start]:02x} '
+                         f'at line {line}', file=file) from None
+    loader: Optional[yaml.SafeLoader] = None
+    try:
+        loader = yaml.SafeLoader(text)
+        node = loader.get_single_node()
+        duplicate = _first_duplicate_key(node)
+        if duplicate is not None:
+            key, first, again = duplicate
+            raise InputError(f'malformed YAML at line {again.line + 1}, column '
+                             f'{again.column + 1}: duplicate key {key!r} (first at line '
+                             f'{first.line + 1}); expected each key once', file=file)
+        data = loader.construct_document(node) if node is not None else None
+    except yaml.reader.ReaderError as error:
+        line = text[:error.position].count('\n') + 1
+        character = error.character
+        code = character if isinstance(character, int) else ord(str(character)[:1] or '?')
+        raise InputError(f'malformed YAML at line {line}: {error.reason} (character '
+                         f'U+{code:04X})', file=file) from None
+    except yaml.YAMLError as error:
+        mark = getattr(error, 'problem_mark', None)
+        where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
+        problem = getattr(error, 'problem', None) or 'not a YAML document'
+        raise InputError(f'malformed YAML{where}: {problem}', file=file) from None
+    except RecursionError:
+        raise InputError('malformed YAML: nested too deeply', file=file) from None
+    finally:
+        if loader is not None:
+            loader.dispose()
+    return data, raw
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -425,19 +695,6 @@ def load_scenario(path: str | Path) -> Scenario:
         InputError: the file is missing, is not valid YAML, or fails validation.
 
     """
-    file = str(path)
-    try:
-        text = Path(path).read_bytes()
-    except OSError as error:
-        raise InputError(f'cannot read scenario file: {error.strerror}', file=file) from None
-    try:
-        data = yaml.safe_load(text.decode('utf-8'))
-    except UnicodeDecodeError:
-        raise InputError('expected a UTF-8 text file', file=file) from None
-    except yaml.YAMLError as error:
-        mark = getattr(error, 'problem_mark', None)
-        where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
-        problem = getattr(error, 'problem', None) or 'malformed YAML'
-        raise InputError(f'malformed YAML{where}: {problem}', file=file) from None
-    digest = hashlib.sha256(text).hexdigest()
-    return parse_scenario(data, file=file, digest=digest)
+    data, raw = read_yaml(path, 'scenario')
+    digest = hashlib.sha256(raw).hexdigest()
+    return parse_scenario(data, file=str(path), digest=digest)

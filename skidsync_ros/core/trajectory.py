@@ -78,16 +78,54 @@ class TimedTrajectory:
         index = int(np.searchsorted(self.times, t, side='right')) - 1
         return min(max(index, 0), self.segment_count - 1)
 
+    def blend_half_width(self, vertex: int) -> float:
+        """Half-width (s) of the heading blend around interior waypoint ``vertex``."""
+        durations = np.diff(self.times)
+        return 0.5 * float(min(durations[vertex - 1], durations[vertex]))
+
+    def heading_and_rate_at(self, t: float) -> tuple[float, float]:
+        """Reference heading (rad) and yaw rate w_D (rad/s) at time t after departure.
+
+        The heading is continuous: around each interior waypoint it turns at a constant
+        rate from the incoming to the outgoing segment heading, over a window of half a
+        segment duration (the shorter one) on either side. A filleted corner (a polyline
+        of chords of one control period each) is thereby an arc followed with the
+        feed-forward yaw rate ``w_D`` (paper-notes 2, corners).
+        """
+        count = self.segment_count
+        if count == 1 or t <= 0.0 or t >= self.duration:
+            segment = 0 if t <= 0.0 else count - 1
+            return float(self.headings[segment]), 0.0
+        segment = self.segment_at(t)
+        for vertex in (segment, segment + 1):
+            if 1 <= vertex <= count - 1:
+                half = self.blend_half_width(vertex)
+                start = self.times[vertex] - half
+                if start <= t < self.times[vertex] + half:
+                    turn = wrap_angle(self.headings[vertex] - self.headings[vertex - 1])
+                    rate = turn / (2.0 * half)
+                    return float(self.headings[vertex - 1] + rate * (t - start)), float(rate)
+        return float(self.headings[segment]), 0.0
+
     def reference_at(self, t: float) -> tuple[np.ndarray, float, int]:
         """Desired position, heading and segment index at time t after departure.
 
-        Before departure the reference is the start; after arrival it is the goal.
+        The position moves along the polyline at vD; the heading is the blended one of
+        :meth:`heading_and_rate_at`. Before departure the reference is the start; after
+        arrival it is the goal.
         """
         segment = self.segment_at(t)
         t0, t1 = self.times[segment], self.times[segment + 1]
         fraction = min(max((t - t0) / (t1 - t0), 0.0), 1.0)
         a, b = self.waypoints[segment], self.waypoints[segment + 1]
-        return a + fraction * (b - a), float(self.headings[segment]), segment
+        heading, _ = self.heading_and_rate_at(t)
+        return a + fraction * (b - a), heading, segment
+
+    def max_turn_rate(self) -> float:
+        """Largest |w_D| of the blended heading (rad/s)."""
+        rates = [abs(wrap_angle(self.headings[k] - self.headings[k - 1]))
+                 / (2.0 * self.blend_half_width(k)) for k in range(1, self.segment_count)]
+        return max(rates, default=0.0)
 
     def as_flat(self) -> list[float]:
         """``[x0, y0, t0, x1, y1, t1, ...]``, the delays-file form."""

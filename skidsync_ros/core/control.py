@@ -1,0 +1,323 @@
+"""The tracker's control law: error, augmented state, du = K xi, saturation, motor speeds.
+
+One :class:`TrackingController` runs on each robot. Given the timed reference granted by
+the coordinator (a :class:`~skidsync_ros.core.trajectory.TimedTrajectory` and a start
+time) and the measured pose, each control step
+
+1. takes the reference position, heading theta_seg and segment at ``tau = t - start``
+   (eqs. 16, 19-21);
+2. expresses the error in the current segment frame L (eqs. 6-7):
+   ``[ex, ey] = R(theta_seg)' (p - p_ref)``, ``eth = wrap(theta - theta_seg)``. Since
+   ``p_ref = q0 + vD t [cos, sin]``, this is exactly ``q_L - q_D`` of the paper;
+3. builds the augmented state ``xi = [e_k; u_{k-1}; ...; u_{k-Nbar}]`` (paper-notes 1),
+   where ``u = du = u_hat - [vD, 0]`` are the deviations of the commands sent before.
+   They are frame independent, so nothing is rotated at a segment switch;
+4. applies the synthesised gain, ``du = K xi`` (eqs. 9-11: the synthesis absorbs the slip
+   of eq. 5 and the channel delay, so the law itself has no slip estimate), and
+   ``u_hat = [vD, w_D] + du`` with the feed-forward yaw rate w_D of filleted corners;
+5. saturates ``u_hat`` to the Table I box (``speed_min <= v <= speed_max``,
+   ``|w| <= yaw_rate_max``) and stores the *applied* deviation in the history;
+6. converts ``u_hat`` into the motor speeds of eq. 3, ``rho = T^-1 u_hat``
+   (:func:`skidsync_ros.core.physics.motor_speeds`);
+7. reports the normalised tube level ``xi' P xi / c(tau)`` (design.md, tube levels),
+   which stays <= 1 while the guarantee of eq. 15 holds.
+
+Departures from the printed paper and modelling choices:
+
+- At departure the history is ``[-vD, 0]`` in every slot: before departure the robot was
+  sent zero commands (``u_hat - [vD, 0] = [-vD, 0]``), which may still be in the channel
+  for up to tau_max. The synthesis puts these departure states inside the level
+  ``corner_level_max`` of the tube, from where the level contracts back to 1
+  (:func:`skidsync_ros.core.tube.departure_states`).
+- Corners are filleted into arcs offline; along them the reference heading is blended and
+  the law adds the feed-forward yaw rate: ``u_hat = [vD, w_D(tau)] + du``
+  (:meth:`skidsync_ros.core.trajectory.TimedTrajectory.heading_and_rate_at`). The stored
+  history holds ``u_hat - [vD, w_D]`` of each period.
+- Missed departure (not in the paper): if the first control step at or after the granted
+  start happens later than ``start + departure_tolerance``, the robot does not depart; the
+  windows only hold for the granted start, so the tracker must ask for a new one.
+- At the end of the timed reference (``tau >= duration``) the robot stops, even if it lags
+  behind the goal; the post-arrival dwell of the windows is at the goal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+from typing import Optional, Sequence
+
+import numpy as np
+
+from skidsync_ros.core.delays import DelaysData
+from skidsync_ros.core.errors import InputError
+from skidsync_ros.core.physics import motor_speeds
+from skidsync_ros.core.trajectory import TimedTrajectory, rotation, wrap_angle
+
+WAITING = 'waiting'
+TRACKING = 'tracking'
+ARRIVED = 'arrived'
+MISSED_DEPARTURE = 'missed_departure'
+STALE_ODOM = 'stale_odom'   # set by the tracker node, never by the controller
+STATES = (WAITING, TRACKING, ARRIVED, MISSED_DEPARTURE, STALE_ODOM)
+
+# Stamps have nanosecond resolution; comparisons of times allow for that rounding.
+_TIME_EPS = 1e-9
+# Relative tolerance on the planned speed of each segment against vD (nanosecond stamps
+# and float rounding stay far below it; a plan timed for another speed does not).
+_SPEED_RTOL = 1e-3
+
+
+def saturate(v: float, w: float, speed_min: float, speed_max: float,
+             yaw_rate_max: float) -> tuple[float, float]:
+    """Clip a command to the Table I box: ``speed_min <= v <= speed_max``, ``|w| <= w_max``."""
+    return (min(max(v, speed_min), speed_max), min(max(w, -yaw_rate_max), yaw_rate_max))
+
+
+def tracking_error(trajectory: TimedTrajectory, tau: float,
+                   pose: Sequence[float]) -> tuple[np.ndarray, int]:
+    """Error ``e = [ex, ey, eth]`` in the segment frame L at time tau after departure.
+
+    Eqs. 6-7: ``[ex, ey] = R_E^L(theta_seg) (p - p_ref)``, where ``R_E^L`` is the transpose of
+    :func:`~skidsync_ros.core.trajectory.rotation`, and ``eth = wrap(theta - theta_seg)``.
+    Before departure the reference is the start, after arrival the goal.
+
+    Returns:
+        The error (3,) and the index of the active segment.
+
+    """
+    reference, heading, segment = trajectory.reference_at(tau)
+    offset = rotation(heading).T @ (np.asarray(pose[:2], dtype=float) - reference)
+    return (np.array([offset[0], offset[1], wrap_angle(float(pose[2]) - heading)]),
+            segment)
+
+
+def trajectory_from_stamps(positions: Sequence[Sequence[float]],
+                           times: Sequence[float],
+                           nominal_speed: Optional[float] = None) -> TimedTrajectory:
+    """Build the timed reference of a plan from its pose positions and stamp times.
+
+    ``times`` are the pose stamps minus the granted start (seconds); the first must be 0
+    (to within a nanosecond) and they must increase strictly. Segments of zero length are
+    refused (their heading is undefined). With ``nominal_speed``, each segment must be
+    timed for travel at vD (relative tolerance 1e-3): the tube and the windows hold only
+    for that speed.
+
+    Raises:
+        InputError: a precise message naming the offending pose.
+
+    """
+    points = np.asarray(positions, dtype=float)
+    stamps = np.asarray(times, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 2 or len(points) < 2:
+        raise InputError(f'plan: expected at least two poses, got {len(points)}')
+    if stamps.shape != (len(points),):
+        raise InputError(f'plan: expected one time per pose, got {stamps.size} times for '
+                         f'{len(points)} poses')
+    if not (np.all(np.isfinite(points)) and np.all(np.isfinite(stamps))):
+        raise InputError('plan: expected finite positions and stamps')
+    if abs(stamps[0]) > _TIME_EPS:
+        raise InputError(f'plan: expected the first pose stamp to equal header.stamp, '
+                         f'it is {stamps[0]:+.9f} s off')
+    stamps = stamps.copy()
+    stamps[0] = 0.0
+    durations = np.diff(stamps)
+    lengths = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    for index, (duration, length) in enumerate(zip(durations, lengths)):
+        if duration <= 0:
+            raise InputError(f'plan: expected strictly increasing stamps, pose {index + 1} '
+                             f'is {duration:+.9f} s after pose {index}')
+        if length <= 0:
+            raise InputError(f'plan: pose {index + 1} repeats pose {index}; expected '
+                             'segments of positive length')
+        if nominal_speed is not None:
+            speed = length / duration
+            if abs(speed - nominal_speed) > _SPEED_RTOL * nominal_speed:
+                raise InputError(f'plan: segment {index} is timed for {speed:.6f} m/s, '
+                                 f'expected the nominal speed {nominal_speed} m/s')
+    deltas = np.diff(points, axis=0)
+    return TimedTrajectory(points.copy(), stamps, np.arctan2(deltas[:, 1], deltas[:, 0]))
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """The result of one control step.
+
+    Attributes:
+        v: forward speed command u_hat[0], m/s (saturated).
+        w: yaw-rate command u_hat[1], rad/s (saturated).
+        error: ``(ex, ey, eth)`` in the segment frame (m, m, rad); zeros without a plan.
+        segment: active segment index; -1 without a plan.
+        tube_level: ``xi' P xi / c(tau)``; NaN without a plan.
+        motor_speeds: ``(rho_r, rho_l)`` of eq. 3, rad/s.
+        state: one of waiting, tracking, arrived, missed_departure.
+        tau: time since the granted start, s; NaN without a plan.
+
+    """
+
+    v: float
+    w: float
+    error: tuple[float, float, float]
+    segment: int
+    tube_level: float
+    motor_speeds: tuple[float, float]
+    state: str
+    tau: float
+
+    @property
+    def progress_lag(self) -> float:
+        """How far behind the timed reference the robot is along the track: ``-ex``, m."""
+        return -self.error[0]
+
+    @property
+    def has_reference(self) -> bool:
+        """True when the step was computed against a plan."""
+        return self.segment >= 0
+
+
+class TrackingController:
+    """The per-robot tracking law of eqs. 3, 6-8 with the synthesised gain K.
+
+    Build it from the delays data, give it a timed reference with :meth:`set_reference`,
+    then call :meth:`step` once per control period with the measurement time and pose.
+    """
+
+    def __init__(self, data: DelaysData, robot: str, departure_tolerance: float = 1.0) -> None:
+        """Take K, P, vD, the limits, R and G from the delays data.
+
+        Raises:
+            InputError: unknown robot, or a departure tolerance that is not >= 0.
+
+        """
+        if robot not in data.robots:
+            raise InputError(f'unknown robot; the delays file lists {list(data.robots)}',
+                             robot=robot, key='robot_name')
+        self._data = data
+        self._robot = robot
+        self._gain = np.asarray(data.tube.gain, dtype=float)
+        self._shape = np.asarray(data.tube.shape_matrix, dtype=float)
+        self._steps = int(data.delay_steps)
+        if self._gain.shape != (2, 3 + 2 * self._steps):
+            raise InputError(f'expected K of shape (2, {3 + 2 * self._steps}), got '
+                             f'{self._gain.shape}', key='tube.K')
+        self._history = np.zeros((self._steps, 2))     # row 0 is u_{k-1}
+        self._departure_tolerance = 0.0
+        self.departure_tolerance = departure_tolerance
+        self._trajectory: Optional[TimedTrajectory] = None
+        self._start = math.nan
+        self._departed = False
+        self._missed = False
+
+    @property
+    def robot(self) -> str:
+        """The robot this controller drives."""
+        return self._robot
+
+    @property
+    def departure_tolerance(self) -> float:
+        """Largest admissible lateness of the first step after the start, s."""
+        return self._departure_tolerance
+
+    @departure_tolerance.setter
+    def departure_tolerance(self, value: float) -> None:
+        value = float(value)
+        if not (math.isfinite(value) and value >= 0):
+            raise InputError(f'expected departure_tolerance >= 0 s, got {value}',
+                             key='departure_tolerance')
+        self._departure_tolerance = value
+
+    @property
+    def trajectory(self) -> Optional[TimedTrajectory]:
+        """The current timed reference, None before a plan."""
+        return self._trajectory
+
+    @property
+    def start_time(self) -> float:
+        """The granted start (s, same clock as the step times); NaN before a plan."""
+        return self._start
+
+    @property
+    def history(self) -> np.ndarray:
+        """Copy of the stored applied deviations, row 0 = ``u_{k-1}``."""
+        return self._history.copy()
+
+    def set_reference(self, trajectory: TimedTrajectory, start_time: float) -> None:
+        """Follow ``trajectory`` departing at ``start_time``; resets history and state.
+
+        Raises:
+            InputError: a non-finite start time.
+
+        """
+        if not math.isfinite(start_time):
+            raise InputError(f'expected a finite start time, got {start_time}')
+        self._trajectory = trajectory
+        self._start = float(start_time)
+        self._reset_history()
+        self._departed = False
+        self._missed = False
+
+    def clear_reference(self) -> None:
+        """Forget the plan: the robot holds still until the next one."""
+        self._trajectory = None
+        self._start = math.nan
+        self._reset_history()
+        self._departed = False
+        self._missed = False
+
+    def _reset_history(self) -> None:
+        """The commands sent before departure: stand still, ``du = [-vD, 0]``."""
+        self._history[:] = 0.0
+        self._history[:, 0] = -self._data.nominal_speed
+
+    def augmented_state(self, error: Sequence[float]) -> np.ndarray:
+        """``xi = [e; u_{k-1}; ...; u_{k-Nbar}]`` with the stored history (paper-notes 1)."""
+        return np.concatenate([np.asarray(error, dtype=float), self._history.ravel()])
+
+    def _output(self, v: float, w: float, error: np.ndarray, segment: int, level: float,
+                state: str, tau: float) -> ControlOutput:
+        rho = motor_speeds((v, w), self._data.gear_radius, self._data.track_gauge)
+        return ControlOutput(float(v), float(w), (float(error[0]), float(error[1]),
+                                                  float(error[2])),
+                             int(segment), float(level), (float(rho[0]), float(rho[1])),
+                             state, float(tau))
+
+    def _level(self, xi: np.ndarray, tau: float) -> float:
+        return float(xi @ self._shape @ xi) / self._data.level_at(self._robot, tau)
+
+    def step(self, t: float, pose: Sequence[float]) -> ControlOutput:
+        """One control period at measurement time t (s) with pose ``(x, y, theta)``.
+
+        Raises:
+            InputError: a non-finite time or pose.
+
+        """
+        if not math.isfinite(t):
+            raise InputError(f'expected a finite measurement time, got {t}')
+        pose_array = np.asarray(pose, dtype=float)
+        if pose_array.shape != (3,) or not np.all(np.isfinite(pose_array)):
+            raise InputError(f'expected a finite pose (x, y, theta), got {list(pose)}')
+        if self._trajectory is None:
+            return self._output(0.0, 0.0, np.zeros(3), -1, math.nan, WAITING, math.nan)
+        tau = t - self._start
+        error, segment = tracking_error(self._trajectory, tau, pose_array)
+        if not self._departed and not self._missed and tau >= -_TIME_EPS:
+            if tau > self._departure_tolerance + _TIME_EPS:
+                self._missed = True
+            else:
+                self._departed = True
+                self._reset_history()
+        xi = self.augmented_state(error)
+        level = self._level(xi, tau)
+        if self._missed:
+            return self._output(0.0, 0.0, error, segment, level, MISSED_DEPARTURE, tau)
+        if not self._departed:
+            return self._output(0.0, 0.0, error, segment, level, WAITING, tau)
+        if tau >= self._trajectory.duration:
+            return self._output(0.0, 0.0, error, segment, level, ARRIVED, tau)
+        du = self._gain @ xi
+        _, feed_forward = self._trajectory.heading_and_rate_at(tau)
+        v, w = saturate(self._data.nominal_speed + float(du[0]), feed_forward + float(du[1]),
+                        self._data.speed_min, self._data.speed_max, self._data.yaw_rate_max)
+        if self._steps:
+            self._history[1:] = self._history[:-1]
+            self._history[0] = (v - self._data.nominal_speed, w - feed_forward)
+        return self._output(v, w, error, segment, level, TRACKING, tau)

@@ -1,0 +1,315 @@
+"""Skid-steer tracking-error model (paper eqs. 1-11, paper-notes section 1).
+
+Continuous error dynamics in the segment frame L, linearised at e = 0, u_hat = [vD, 0],
+mu_r = mu_l = 1 (eq. 8):
+
+    de/dt = A e + B du + B_a d,    d = [mu_l - 1, mu_r - 1]
+
+with ``A = [[0,0,0],[0,0,vD],[0,0,0]]``, ``B = [[1,0],[0,0],[0,1]]`` and
+``B_a = [[vD/2, vD/2],[0,0],[-vD/G, vD/G]]``. Because A^2 = 0, sampling is exact:
+``Phi = I + A Ts`` and ``F(h) = h B + h^2/2 A B`` for an input held during h.
+
+Departures from the printed paper, and why:
+
+- The product slip x feedback input (``D_slip(d) du``), which the printed linearisation
+  drops, is kept as norm-bounded uncertainty (eqs. 9-11): with a 25 % slip band it is not
+  small.
+- The control channel has a random delay tau in [0, tau_max]. With
+  ``Nbar = ceil(tau_max / Ts)`` the augmented state is
+  ``xi = [e_k; u_{k-1}; ...; u_{k-Nbar}]``. During one period the actuator applies the
+  newest command that has arrived, so the input is ``u_{k-Nbar}`` plus a step
+  ``u_{k-j} - u_{k-j-1}`` switched on for the last ``h_j`` seconds, with h_j in [0, Ts]
+  unknown. Each ``F(h_j)`` is written ``F(h_c) + D Delta E`` (paper-notes 1; Astrom &
+  Wittenmark; Cloosterman et al. 2009): one norm-bounded block per delayed-input term.
+- Odometry noise n reaches the plant only through the command, ``u = K (xi + N n)``.
+  Its effect ``K N n`` is a bounded additive input disturbance; the bound depends on K,
+  so the synthesis iterates until the bound it assumed covers the K it found. The tube
+  is then a set of the TRUE augmented state.
+- The sliding coefficients are taken constant over one control period (the simulator
+  holds them for a period, zero-order hold); they vary arbitrarily from one period to
+  the next. The slip x input product is written exactly as ``d_r M_r + d_l M_l``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+
+def slip_velocity_matrix(mu_right: float, mu_left: float, track_gauge: float) -> np.ndarray:
+    """``T diag(mu_r, mu_l) T^-1`` of eq. 5, multiplied out (the gear radius cancels)."""
+    s = 0.5 * (mu_right + mu_left)
+    a = mu_right - mu_left
+    return np.array([[s, track_gauge * a / 4.0], [a / track_gauge, s]])
+
+
+def continuous_error_model(speed: float,
+                           track_gauge: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A, B and B_a of the linearised error dynamics, eq. 8 (paper-notes 1)."""
+    a = np.zeros((3, 3))
+    a[1, 2] = speed
+    b = np.array([[1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])
+    b_a = np.array([[speed / 2.0, speed / 2.0], [0.0, 0.0],
+                    [-speed / track_gauge, speed / track_gauge]])
+    return a, b, b_a
+
+
+def held_input_matrix(a: np.ndarray, b: np.ndarray, hold: float) -> np.ndarray:
+    """``F(h) = h B + h^2/2 A B``: effect of an input held for the last h of a period."""
+    return hold * b + 0.5 * hold * hold * (a @ b)
+
+
+@dataclass(frozen=True)
+class UncertaintyBlock:
+    """One norm-bounded block ``p = Delta q``, ``||Delta|| <= 1`` (eqs. 9-11).
+
+    ``p`` enters the next measured state as ``B_p p``; ``q = C_xi xi + C_u u`` with
+    ``u = K xi`` the current command.
+    """
+
+    name: str
+    b_p: np.ndarray
+    c_xi: np.ndarray
+    c_u: np.ndarray
+
+
+@dataclass(frozen=True)
+class DisturbanceGroup:
+    """A bounded disturbance ``w`` with ``w' M w <= 1`` entering as ``H w`` (eq. 14).
+
+    ``input_channel >= 0`` marks a disturbance added to that component of the command,
+    which therefore also enters every uncertainty block's q through its ``c_u``.
+    """
+
+    name: str
+    h: np.ndarray
+    m: np.ndarray
+    input_channel: int = -1
+
+
+@dataclass(frozen=True)
+class AugmentedErrorModel:
+    """The uncertain discrete model of eqs. 9-11 for the measured augmented state.
+
+    ``xi_hat+ = Phi_xi xi_hat + B_xi u + sum_g H_g w_g + sum_b B_p,b p_b``, with
+    ``u = K xi_hat`` and the blocks and groups described in the module docstring.
+    """
+
+    sampling_time: float
+    speed: float
+    track_gauge: float
+    delay_steps: int
+    slip_band: float
+    input_noise: tuple[float, float]
+    turn_rate: float
+    phi_xi: np.ndarray
+    b_xi: np.ndarray
+    blocks: tuple[UncertaintyBlock, ...]
+    disturbances: tuple[DisturbanceGroup, ...]
+
+    @property
+    def state_dim(self) -> int:
+        """Dimension of xi: 3 error components plus 2 per stored input."""
+        return 3 + 2 * self.delay_steps
+
+    def history_index(self, lag: int) -> slice:
+        """Slice of xi holding ``u_{k-lag}``, lag in 1..Nbar."""
+        start = 3 + 2 * (lag - 1)
+        return slice(start, start + 2)
+
+
+def build_error_model(sampling_time: float, speed: float, track_gauge: float,
+                      max_delay: float, slip_band: float,
+                      input_noise: tuple[float, float] = (0.0, 0.0),
+                      turn_rate: float = 0.0,
+                      input_bound_v: float = 0.0) -> AugmentedErrorModel:
+    """Assemble the augmented uncertain model (eqs. 8-11, paper-notes 1).
+
+    ``input_noise`` bounds ``|K N n|`` per command component: the part of the command
+    caused by odometry noise (see :func:`skidsync_ros.core.tube.noise_input_bound`).
+    ``turn_rate`` (rad/s) bounds the reference's yaw rate w_D: corners are filleted into
+    arcs that the tracker follows with feed-forward ``u_D = [vD, w_D]``, in the
+    reference's rotating frame. ``input_bound_v`` is the |dv| bound of the input box.
+    """
+    a, b, b_a = continuous_error_model(speed, track_gauge)
+    ts = sampling_time
+    nbar = int(math.ceil(max_delay / ts - 1e-9))
+    n = 3 + 2 * nbar
+    phi = np.eye(3) + a * ts
+    ab = a @ b
+
+    def embed_e(matrix: np.ndarray) -> np.ndarray:
+        out = np.zeros((n, matrix.shape[1]))
+        out[:3] = matrix
+        return out
+
+    def select(lag: int) -> np.ndarray:
+        """Matrix picking u_{k-lag} out of xi (lag >= 1)."""
+        out = np.zeros((2, n))
+        out[:, 3 + 2 * (lag - 1):5 + 2 * (lag - 1)] = np.eye(2)
+        return out
+
+    phi_xi = np.zeros((n, n))
+    phi_xi[:3, :3] = phi
+    b_xi = np.zeros((n, 2))
+    blocks: list[UncertaintyBlock] = []
+    hold_c = 0.5 * ts if nbar else ts
+    radius = 0.5 * ts
+    f_c = held_input_matrix(a, b, hold_c)
+    f_ts = held_input_matrix(a, b, ts)
+    b_xi[:3] = f_c
+    if nbar:
+        # Nominal part, telescoped: F(h_c) u_k + (F(Ts) - F(h_c)) u_{k-Nbar}.
+        phi_xi[:3, 3 + 2 * (nbar - 1):] = f_ts - f_c
+        b_xi[3:5] = np.eye(2)
+        for lag in range(2, nbar + 1):
+            phi_xi[3 + 2 * (lag - 1):5 + 2 * (lag - 1),
+                   3 + 2 * (lag - 2):5 + 2 * (lag - 2)] = np.eye(2)
+
+    def step_input(j: int) -> tuple[np.ndarray, np.ndarray]:
+        """(C_xi, C_u) of the switched step u_{k-j} - u_{k-j-1}."""
+        c_xi = -select(j + 1)
+        if j > 0:
+            c_xi = c_xi + select(j)
+        return c_xi, (np.eye(2) if j == 0 else np.zeros((2, 2)))
+
+    # D_slip = d_r M_r + d_l M_l exactly (eq. 5 minus the identity), |d_r|, |d_l| <= beta.
+    track_maps = (('r', np.array([[0.5, track_gauge / 4.0], [1.0 / track_gauge, 0.5]])),
+                  ('l', np.array([[0.5, -track_gauge / 4.0], [-1.0 / track_gauge, 0.5]])))
+    beta = slip_band
+    for j in range(nbar):
+        # F(h_j) - F(h_c) = r delta (B + h_c A B) + r^2 delta^2 / 2 A B, |delta| <= 1.
+        c_xi, c_u = step_input(j)
+        blocks.append(UncertaintyBlock(f'delay_{j}', embed_e(radius * (b + hold_c * ab)),
+                                       c_xi, c_u))
+        blocks.append(UncertaintyBlock(f'delay_{j}_sq', embed_e(0.5 * radius ** 2 * ab[:, 1:2]),
+                                       c_xi[1:2], c_u[1:2]))
+        if beta > 0.0:
+            # Slip x delay cross terms: (F(h_j) - F(h_c)) D_slip step_j.
+            for label, slip_map in track_maps:
+                mapped_xi, mapped_u = slip_map @ c_xi, slip_map @ c_u
+                blocks.append(UncertaintyBlock(
+                    f'delay_{j}_slip_{label}', embed_e(beta * radius * (b + hold_c * ab)),
+                    mapped_xi, mapped_u))
+                blocks.append(UncertaintyBlock(
+                    f'delay_{j}_sq_slip_{label}', embed_e(0.5 * beta * radius ** 2 * ab[:, 1:2]),
+                    mapped_xi[1:2], mapped_u[1:2]))
+    if beta > 0.0:
+        # Slip x nominal input: D_slip [F(Ts) u_{k-Nbar} + F(h_c) (u_k - u_{k-Nbar})]
+        # with D_slip = beta (delta_r M_r + delta_l M_l): repeated scalars on
+        # q = [u_old; u_k - u_old].
+        if nbar:
+            old = select(nbar)
+            q_xi = np.vstack([old, -old])
+            q_u = np.vstack([np.zeros((2, 2)), np.eye(2)])
+        else:
+            q_xi = np.zeros((4, n))
+            q_u = np.vstack([np.zeros((2, 2)), np.eye(2)])
+        for label, slip_map in track_maps:
+            b_p = beta * np.hstack([f_ts @ slip_map, f_c @ slip_map])
+            blocks.append(UncertaintyBlock(f'slip_{label}', embed_e(b_p), q_xi, q_u))
+
+    disturbances: list[DisturbanceGroup] = []
+    if beta > 0.0:
+        # Slip x u_D (eq. 8's B_a d), slip held over the period: exact H_d.
+        h_d = (ts * np.eye(3) + 0.5 * ts * ts * a) @ b_a
+        slip_m = np.array([[1.0 / beta ** 2]])
+        for side, column in (('left', 0), ('right', 1)):
+            disturbances.append(DisturbanceGroup(f'slip_{side}', embed_e(h_d[:, [column]]),
+                                                 slip_m))
+    for channel, bound in enumerate(input_noise):
+        if bound > 0.0:
+            # Odometry noise reaches the plant through the command: u = K xi + K N n.
+            disturbances.append(DisturbanceGroup(
+                f'noise_input_{"vw"[channel]}', b_xi[:, [channel]],
+                np.array([[1.0 / bound ** 2]]), input_channel=channel))
+    if turn_rate > 0.0:
+        # Along an arc the error is expressed in the reference's rotating (Frenet) frame:
+        # A(w_D) = A + w_D A_1, A_1 = [[0, 1, 0], [-1, 0, 0], [0, 0, 0]], |w_D| <= w_max.
+        # exp(A(w_D) Ts) - Phi = w_D (Ts A_1 + Ts^2/2 A_1 A) + w_D^2 Ts^2/2 A_1^2 + O((w Ts)^3):
+        # two repeated-scalar blocks on the error (the cubic remainder, ~(w_max Ts)^3 |e|,
+        # is below 3e-6 |e| for the shipped values and is neglected).
+        q_first = np.zeros((3, n))
+        q_first[0, 0] = turn_rate * ts
+        q_first[1, 1] = turn_rate * ts
+        q_first[2, 2] = turn_rate * ts * ts * speed / 2.0
+        first = np.zeros((n, 3))
+        first[0, 1] = 1.0
+        first[1, 0] = -1.0
+        first[0, 2] = 1.0
+        blocks.append(UncertaintyBlock('curvature', first, q_first, np.zeros((3, 2))))
+        q_second = np.zeros((2, n))
+        q_second[0, 0] = q_second[1, 1] = 0.5 * (turn_rate * ts) ** 2
+        second = np.zeros((n, 2))
+        second[:2] = -np.eye(2)
+        blocks.append(UncertaintyBlock('curvature_sq', second, q_second, np.zeros((2, 2))))
+        if beta > 0.0:
+            # Slip acting on the feed-forward yaw rate: D_slip [0, w_D].
+            for label, slip_map in track_maps:
+                disturbances.append(DisturbanceGroup(
+                    f'curvature_slip_{label}', embed_e(f_ts @ slip_map[:, 1:2]),
+                    np.array([[1.0 / (beta * turn_rate) ** 2]])))
+        # Rotation of the input channel along the arc: w_D Ts^2/2 A_1 B du, bounded with
+        # the input box |dv| <= input_bound_v.
+        bend = np.zeros((n, 1))
+        bend[1, 0] = 1.0
+        disturbances.append(DisturbanceGroup(
+            'curvature_input', bend,
+            np.array([[1.0 / (0.5 * turn_rate * ts * ts * max(input_bound_v, 1e-9)) ** 2]])))
+        # The reference point moves along the polyline while its heading is blended
+        # between segments (at most half a turn of w_max Ts apart): per period the
+        # reference velocity differs from vD [cos, sin](heading) by <= vD Ts w_max Ts / 2.
+        slack = np.zeros((n, 2))
+        slack[:2] = np.eye(2)
+        inconsistency = speed * ts * 0.5 * turn_rate * ts
+        disturbances.append(DisturbanceGroup('reference_blend', slack,
+                                             np.eye(2) / inconsistency ** 2))
+    return AugmentedErrorModel(
+        sampling_time=ts, speed=speed, track_gauge=track_gauge, delay_steps=nbar,
+        slip_band=slip_band, input_noise=tuple(input_noise), turn_rate=turn_rate,
+        phi_xi=phi_xi,
+        b_xi=b_xi, blocks=tuple(blocks), disturbances=tuple(disturbances))
+
+
+def exact_linear_step(model: AugmentedErrorModel, xi: np.ndarray, command: np.ndarray,
+                      arrival: np.ndarray, mu_left: float, mu_right: float) -> np.ndarray:
+    """One period of the linear error dynamics, integrated exactly (no noise).
+
+    Args:
+        model: the augmented model (its Ts, vD, G and Nbar are used).
+        xi: true augmented state ``[e_k; u_{k-1}; ...; u_{k-Nbar}]``.
+        command: ``u_k``.
+        arrival: (Nbar + 1,) arrival time, relative to t_k, of ``u_k, u_{k-1}, ...,
+            u_{k-Nbar}``; ``u_{k-j}`` arrives at ``tau_{k-j} - j Ts``.
+        mu_left: left sliding coefficient during the period.
+        mu_right: right sliding coefficient during the period.
+
+    The actuator applies the newest command that has arrived (``u_{k-Nbar}`` at the
+    latest from the period's start). Slip multiplies the applied input (eq. 5). This is
+    the reference against which the norm-bounded model is verified.
+    """
+    a, b, _ = continuous_error_model(model.speed, model.track_gauge)
+    ts = model.sampling_time
+    nbar = model.delay_steps
+    inputs = [np.asarray(command, dtype=float)] + [xi[model.history_index(lag)]
+                                                   for lag in range(1, nbar + 1)]
+    slip = slip_velocity_matrix(mu_right, mu_left, model.track_gauge)
+    events = sorted({0.0, ts} | {float(t) for t in arrival if 0.0 < t < ts})
+    e = np.asarray(xi[:3], dtype=float).copy()
+    for start, stop in zip(events[:-1], events[1:]):
+        arrived = [j for j in range(nbar + 1) if arrival[j] <= start + 1e-15]
+        newest = min(arrived) if arrived else nbar
+        # Slip acts on the whole applied input: its effect on u_D is the B_a d term.
+        du_applied = slip @ (np.array([model.speed, 0.0]) + inputs[newest]) - \
+            np.array([model.speed, 0.0])
+        drift = b @ du_applied
+        h = stop - start
+        e = e + h * (a @ e + drift) + 0.5 * h * h * (a @ drift)
+    next_xi = np.zeros_like(xi)
+    next_xi[:3] = e
+    if nbar:
+        next_xi[3:5] = command
+        next_xi[5:] = xi[3:3 + 2 * (nbar - 1)]
+    return next_xi

@@ -1,0 +1,341 @@
+"""The offline phase (paper Sect. III.A): tube, timed references, tube pieces, windows.
+
+Pipeline for a scenario:
+
+1. synthesise the robust controller and tube (:mod:`skidsync_ros.core.tube`);
+2. fillet every corner that turns more than the reference may turn in one period into
+   an arc of chords (one control period each), followed with feed-forward yaw rate;
+   a corner that does not fit between its segments is rejected with the robot, the
+   waypoint, the angle and the admissible angle;
+3. time each reference at vD (eq. 34, paper-notes 3) and bound the tube level along it
+   (:func:`skidsync_ros.core.tube.level_profile`);
+4. cut the references into :class:`~skidsync_ros.core.trajectory.TubePiece` (constant
+   level, chords of arcs merged while the heading spread is small), plus the dwell at
+   the start before departure and at the goal after arrival;
+5. compute the forbidden windows of every robot pair (:mod:`skidsync_ros.core.windows`)
+   and their hulls, the matrices of eq. 36.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+from typing import Callable, Optional
+
+import numpy as np
+
+from skidsync_ros.core.delays import DelaysData, TubeData
+from skidsync_ros.core.errors import InputError
+from skidsync_ros.core.scenario import Scenario
+from skidsync_ros.core.trajectory import TimedTrajectory, TubePiece, wrap_angle, world_shape
+from skidsync_ros.core.tube import level_profile, synthesize_tube, Tube
+from skidsync_ros.core.windows import fleet_windows, windows_matrices
+
+# Largest heading spread (rad) of the chords merged into one tube piece.
+CHORD_GROUP_SPREAD = math.radians(6.0)
+# Largest turn (rad) that a fillet may take; beyond it the corner is rejected.
+MAX_CORNER_TURN = math.radians(170.0)
+
+Progress = Callable[[str], None]
+
+
+def corner_turn_step(scenario: Scenario) -> float:
+    """Largest heading change of the reference per control period (rad)."""
+    return 0.999 * scenario.tube.max_turn_rate * scenario.control.sampling_time
+
+
+def fillet_corner(corner: np.ndarray, heading_in: float, turn: float, chord: float,
+                  step: float) -> tuple[np.ndarray, float]:
+    """Chords of an arc replacing a corner; returns (points T1 .. T2, tangent distance).
+
+    The arc turns by ``turn`` in ``n = ceil(|turn| / step)`` equal steps, each chord of
+    length ``chord``: the inscribed polygon of a circle of radius
+    ``chord / (2 sin(|turn| / 2n))``. It starts on the incoming segment at the tangent
+    distance ``d`` before the corner and ends at ``d`` after it on the outgoing one.
+    """
+    count = max(1, int(math.ceil(abs(turn) / step - 1e-12)))
+    increment = turn / count
+    radius = chord / (2.0 * math.sin(abs(increment) / 2.0))
+    tangent = radius * math.tan(abs(turn) / 2.0)
+    direction_in = np.array([math.cos(heading_in), math.sin(heading_in)])
+    points = [corner - tangent * direction_in]
+    for index in range(count):
+        angle = heading_in + (index + 0.5) * increment
+        points.append(points[-1] + chord * np.array([math.cos(angle), math.sin(angle)]))
+    return np.asarray(points), tangent
+
+
+def filleted_waypoints(scenario: Scenario, robot: str, waypoints: np.ndarray) -> np.ndarray:
+    """The reference polyline with every sharp corner replaced by an arc of chords.
+
+    A corner whose turn is at most one period's admissible heading change is kept as it
+    is. Larger turns become arcs whose chords take one control period each, so the
+    blended heading turns at most at ``tube.max_turn_rate``.
+
+    Raises:
+        InputError: a corner whose arc does not fit on its segments, or a near U-turn.
+
+    """
+    step = corner_turn_step(scenario)
+    chord = scenario.nominal_speed * scenario.control.sampling_time * 1.001
+    deltas = np.diff(waypoints, axis=0)
+    lengths = np.linalg.norm(deltas, axis=1)
+    headings = np.arctan2(deltas[:, 1], deltas[:, 0])
+    tangents = np.zeros(len(waypoints))
+    arcs: dict[int, np.ndarray] = {}
+    key = f'robots[{scenario.robot_names.index(robot)}].waypoints_m'
+    for vertex in range(1, len(waypoints) - 1):
+        turn = wrap_angle(headings[vertex] - headings[vertex - 1])
+        if abs(turn) <= step:
+            continue
+        if abs(turn) > MAX_CORNER_TURN:
+            raise InputError(f'turn of {math.degrees(turn):.1f} deg cannot be absorbed: '
+                             f'expected at most {math.degrees(MAX_CORNER_TURN):.0f} deg',
+                             file=scenario.source, key=key, robot=robot, waypoint=vertex)
+        points, tangent = fillet_corner(waypoints[vertex], headings[vertex - 1], turn,
+                                        chord, step)
+        arcs[vertex] = points
+        tangents[vertex] = tangent
+    for vertex in range(1, len(waypoints) - 1):
+        if vertex not in arcs:
+            continue
+        for segment in (vertex - 1, vertex):
+            other = tangents[segment] if segment == vertex else tangents[segment + 1]
+            if tangents[vertex] + other > lengths[segment] + 1e-9:
+                turn = wrap_angle(headings[vertex] - headings[vertex - 1])
+                admissible = _admissible_turn(lengths[segment] - other, chord, step)
+                raise InputError(
+                    f'turn of {math.degrees(turn):.1f} deg cannot be absorbed: its arc at '
+                    f'tube.max_turn_rate_degps = {math.degrees(scenario.tube.max_turn_rate):g}'
+                    f' needs {tangents[vertex]:.2f} m of segment {segment}, which has '
+                    f'{lengths[segment] - other:.2f} m left; admissible turn here: '
+                    f'{math.degrees(admissible):.1f} deg',
+                    file=scenario.source, key=key, robot=robot, waypoint=vertex)
+    out = [waypoints[0]]
+    for vertex in range(1, len(waypoints)):
+        if vertex in arcs:
+            out.extend(arcs[vertex])
+        else:
+            out.append(waypoints[vertex])
+    dense = np.asarray(out)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(dense, axis=0), axis=1) > 1e-9])
+    return dense[keep]
+
+
+def _admissible_turn(room: float, chord: float, step: float) -> float:
+    """Largest turn whose fillet's tangent distance fits in ``room`` metres."""
+    low, high = 0.0, MAX_CORNER_TURN
+    for _ in range(60):
+        middle = 0.5 * (low + high)
+        if middle <= step:
+            low = middle
+            continue
+        count = int(math.ceil(middle / step - 1e-12))
+        radius = chord / (2.0 * math.sin(middle / count / 2.0))
+        if radius * math.tan(middle / 2.0) <= room:
+            low = middle
+        else:
+            high = middle
+    return low
+
+
+def intersample_margin(scenario: Scenario) -> float:
+    """Motion between a time and its nearest sampling instant (m).
+
+    The tube holds at sampling instants (paper-notes 2). Within half a period of the
+    nearest sample the robot moves at most ``v_max (1 + beta) Ts / 2`` and the reference
+    ``vD Ts / 2``.
+    """
+    control = scenario.control
+    return 0.5 * control.sampling_time * (scenario.limits.speed_max * (1.0 + control.slip_band)
+                                          + scenario.nominal_speed)
+
+
+def stop_margin(scenario: Scenario) -> float:
+    """Motion after arrival: stale commands for tau_max plus one period (m)."""
+    control = scenario.control
+    return (scenario.limits.speed_max * (1.0 + control.slip_band)
+            * (control.max_delay + control.sampling_time))
+
+
+def _contain_factor(base: np.ndarray, others: list[np.ndarray]) -> float:
+    """Smallest s >= 1 with ``W <= s base`` for every W in ``others`` (ellipse cover)."""
+    values, vectors = np.linalg.eigh(base)
+    root_inv = vectors @ np.diag(1.0 / np.sqrt(values)) @ vectors.T
+    return max([1.0] + [float(np.linalg.eigvalsh(root_inv @ w @ root_inv).max())
+                        for w in others])
+
+
+def robot_pieces(trajectory: TimedTrajectory, tube: Tube, levels: np.ndarray,
+                 margin: float, stop: float) -> list[TubePiece]:
+    """Cut a timed reference into tube pieces of constant level (eqs. 21, 24-25).
+
+    Segments are split at the level rows, then consecutive atoms with the same level and
+    a heading spread within :data:`CHORD_GROUP_SPREAD` become one piece along the chord
+    from the first to the last point. The piece's margin adds the largest distance
+    between the polyline and that chord at equal times; its shape covers the rotated
+    tube of every heading in the group and its neighbours (the blended heading lies
+    between adjacent segment headings).
+    """
+    breaks = sorted(set(float(t) for t in trajectory.times) | set(float(t) for t in levels[:, 0]
+                                                                  if t < trajectory.duration))
+    atoms = []
+    for t0, t1 in zip(breaks[:-1], breaks[1:]):
+        if t1 - t0 < 1e-12:
+            continue
+        segment = trajectory.segment_at(0.5 * (t0 + t1))
+        row = int(np.searchsorted(levels[:, 0], t0 + 1e-12, side='right')) - 1
+        atoms.append((t0, t1, segment, float(levels[max(row, 0), 1])))
+    headings = trajectory.headings
+    pieces: list[TubePiece] = []
+    group: list[tuple[float, float, int, float]] = []
+
+    def heading_set(items: list[tuple[float, float, int, float]]) -> list[float]:
+        segments = {item[2] for item in items}
+        neighbours = {s + d for s in segments for d in (-1, 1)
+                      if 0 <= s + d < trajectory.segment_count}
+        return [float(headings[s]) for s in sorted(segments | neighbours)]
+
+    def spread(values: list[float]) -> float:
+        base = values[0]
+        offsets = [wrap_angle(v - base) for v in values]
+        return max(offsets) - min(offsets)
+
+    def flush() -> None:
+        if not group:
+            return
+        t0, t1 = group[0][0], group[-1][1]
+        start = trajectory.reference_at(t0)[0]
+        end = trajectory.reference_at(t1)[0]
+        deviation = 0.0
+        for atom in group:
+            for t in (atom[0], atom[1]):
+                chord_point = start + (t - t0) / (t1 - t0) * (end - start)
+                deviation = max(deviation, float(np.linalg.norm(
+                    trajectory.reference_at(t)[0] - chord_point)))
+        angles = heading_set(group)
+        offsets = [wrap_angle(a - angles[0]) for a in angles]
+        middle = angles[0] + 0.5 * (max(offsets) + min(offsets))
+        level = group[0][3]
+        base = world_shape(level * tube.xy_shape, middle)
+        factor = _contain_factor(base, [world_shape(level * tube.xy_shape, a) for a in angles])
+        pieces.append(TubePiece(start=start, end=end, t_start=t0, t_end=t1,
+                                shape=factor * base, margin=margin + deviation,
+                                segment=group[0][2]))
+        group.clear()
+
+    for atom in atoms:
+        if group and (atom[3] != group[-1][3]
+                      or spread(heading_set(group + [atom])) > CHORD_GROUP_SPREAD):
+            flush()
+        group.append(atom)
+    flush()
+    first_shape = world_shape(tube.xy_shape, float(headings[0]))
+    last_level = float(levels[-1, 1])
+    last_shape = world_shape(last_level * tube.xy_shape, float(headings[-1]))
+    start_dwell = TubePiece(start=trajectory.waypoints[0].copy(),
+                            end=trajectory.waypoints[0].copy(), t_start=-math.inf, t_end=0.0,
+                            shape=first_shape, margin=0.0, segment=-1)
+    goal_dwell = TubePiece(start=trajectory.waypoints[-1].copy(),
+                           end=trajectory.waypoints[-1].copy(),
+                           t_start=trajectory.duration, t_end=math.inf, shape=last_shape,
+                           margin=margin + stop, segment=trajectory.segment_count - 1)
+    return [start_dwell] + pieces + [goal_dwell]
+
+
+@dataclass
+class OfflineResult:
+    """Everything the offline phase computes for a scenario."""
+
+    scenario: Scenario
+    tube: Tube
+    trajectories: dict[str, TimedTrajectory]
+    levels: dict[str, np.ndarray]
+    pieces: dict[str, list[TubePiece]]
+    windows: dict[tuple[str, str], list[tuple[float, float]]]
+    method: str
+
+    def delays_data(self) -> DelaysData:
+        """The delays-file content (eq. 36 matrices, windows, tube, references)."""
+        scenario = self.scenario
+        robots = scenario.robot_names
+        lower, upper = windows_matrices(robots, self.windows)
+        return DelaysData(
+            robots=robots, gamma=scenario.gamma, safety_distance=2.0 * scenario.gamma,
+            nominal_speed=scenario.nominal_speed,
+            sampling_time=scenario.control.sampling_time,
+            delay_steps=self.tube.model.delay_steps,
+            track_gauge=scenario.geometry.track_gauge,
+            gear_radius=scenario.geometry.gear_radius, delta_lower=lower, delta_upper=upper,
+            windows={pair: list(v) for pair, v in self.windows.items() if v},
+            trajectories=self.trajectories, tube_levels=self.levels,
+            tube=TubeData(gain=self.tube.gain, shape_matrix=self.tube.shape_matrix,
+                          xy_shape=self.tube.xy_shape, contraction=self.tube.contraction,
+                          margin=intersample_margin(scenario),
+                          corner_level_max=self.tube.level_max),
+            error_box=scenario.limits.error_box, speed_min=scenario.limits.speed_min,
+            speed_max=scenario.limits.speed_max, yaw_rate_max=scenario.limits.yaw_rate_max,
+            method=self.method, scenario_name=scenario.name,
+            scenario_digest=scenario.digest)
+
+
+def prepare_references(scenario: Scenario, tube: Tube
+                       ) -> tuple[dict[str, TimedTrajectory], dict[str, np.ndarray]]:
+    """Filleted, timed references and their level profiles, per robot."""
+    trajectories: dict[str, TimedTrajectory] = {}
+    levels: dict[str, np.ndarray] = {}
+    for plan in scenario.robots:
+        dense = filleted_waypoints(scenario, plan.name, plan.waypoints)
+        trajectory = TimedTrajectory.from_waypoints(dense, scenario.nominal_speed)
+        profile = level_profile(tube, trajectory, scenario.initial_error,
+                                scenario.tube.level_excess_ratio)
+        if profile[:, 1].max() > tube.level_max:
+            raise InputError(
+                f'the tube level reaches {profile[:, 1].max():.2f} along this trajectory '
+                f'(departure and corner transients), above tube.corner_level_max = '
+                f'{tube.level_max:g}: expected gentler corners or a larger level cap',
+                file=scenario.source, key='tube.corner_level_max', robot=plan.name)
+        trajectories[plan.name] = trajectory
+        levels[plan.name] = profile
+    return trajectories, levels
+
+
+def run_offline(scenario: Scenario, method: str = 'exact', jobs: int = 1,
+                progress: Optional[Progress] = None) -> OfflineResult:
+    """The whole offline phase for a scenario (see the module docstring)."""
+    say = progress or (lambda message: None)
+    tube = synthesize_tube(scenario, progress=say)
+    trajectories, levels = prepare_references(scenario, tube)
+    margin = intersample_margin(scenario)
+    stop = stop_margin(scenario)
+    pieces = {name: robot_pieces(trajectory, tube, levels[name], margin, stop)
+              for name, trajectory in trajectories.items()}
+    say('tube pieces: ' + ', '.join(f'{name} {len(p)}' for name, p in pieces.items()))
+
+    def report(done: int, total: int, label: str) -> None:
+        say(f'windows: {done}/{total} robot pairs ({label})')
+
+    windows = fleet_windows(pieces, 2.0 * scenario.gamma, method=method, jobs=jobs,
+                            progress=report, sampling_time=scenario.control.sampling_time,
+                            nominal_speed=scenario.nominal_speed)
+    for (first, second), intervals in windows.items():
+        if any(lo == -math.inf and hi == math.inf for lo, hi in intervals):
+            raise InputError(f'robots {first!r} and {second!r} conflict at every departure '
+                             'offset (their starts or goals are too close): expected them at '
+                             'least 2 gamma plus their tubes apart', file=scenario.source,
+                             key='robots', robot=second)
+    return OfflineResult(scenario=scenario, tube=tube, trajectories=trajectories,
+                         levels=levels, pieces=pieces, windows=windows, method=method)
+
+
+def scenario_tube_pieces(scenario: Scenario
+                         ) -> tuple[dict[str, list[TubePiece]], float, float, float]:
+    """Tube pieces of a scenario for benchmarks: (pieces, 2 gamma, Ts, vD)."""
+    tube = synthesize_tube(scenario)
+    trajectories, levels = prepare_references(scenario, tube)
+    margin = intersample_margin(scenario)
+    stop = stop_margin(scenario)
+    pieces = {name: robot_pieces(trajectory, tube, levels[name], margin, stop)
+              for name, trajectory in trajectories.items()}
+    return (pieces, 2.0 * scenario.gamma, scenario.control.sampling_time,
+            scenario.nominal_speed)

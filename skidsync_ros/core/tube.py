@@ -1,0 +1,409 @@
+"""Robust tube: LMI co-design of the gain K and the invariant ellipsoid (eqs. 9-15).
+
+We look for ``Q = P^-1 > 0`` and ``Y = K Q`` such that the ellipsoid
+``Gamma_0 = {xi : xi' P xi <= 1}`` (eq. 15) of the measured augmented state is robustly
+invariant for the model of :mod:`skidsync_ros.core.model`, for every admissible delay,
+slip and noise. With the S-procedure (one multiplier per disturbance group, ``mu_g``),
+a Schur complement and Petersen's lemma (one multiplier per norm-bounded block,
+``eps_b``) the condition ``xi+' P xi+ <= lam xi' P xi + sum_g mu_g w_g' M_g w_g`` reads
+(Kothare, Balakrishnan & Morari 1996; Boyd et al. 1994; paper-notes 2)::
+
+    [[lam Q,   0,        (Phi Q + B Y)',              (C Q + D Y)'],
+     [0,       diag(mu M), H',                         0          ],
+     [Phi Q + B Y, H,    Q - sum_b eps_b Bp_b Bp_b',   0          ],
+     [C Q + D Y,   0,    0,                            diag(eps_b I)]]  >= 0
+
+with ``lam + sum_g mu_g <= 1``. Then every level set ``{xi' P xi <= c}``, c >= 1, is
+invariant too, and ``V_k <= 1 + lam^k (V_0 - 1)``: a contracting tube. That is how the
+heading jump at a waypoint is absorbed (paper-notes 2, corners): the jump throws the
+state to a level ``c <= corner_level_max`` from which it contracts back. The state box
+(Table I) and the input box hold on the largest level ``corner_level_max``.
+
+lambda is scanned on a grid (the LMIs are linear for fixed lambda). The objective is the
+trace of the xy block of Q: the exact projection of the ellipsoid onto (ex, ey) is
+``E Q E'`` (ref. [21], paper-notes 2; never the slice of P), and that is what sets the
+width of the forbidden windows. ``[[1, xi0'], [xi0, Q]] >= 0`` for the corners of the
+initial-error box makes every admissible start lie in Gamma_0. The tube is a set of the
+true augmented state; odometry noise enters as the bounded command disturbance K N n,
+whose bound depends on K, so the synthesis iterates until the assumed bound covers it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+from typing import Callable, Optional, Sequence
+
+import cvxpy as cp
+import numpy as np
+
+from skidsync_ros.core.errors import SynthesisError
+from skidsync_ros.core.model import AugmentedErrorModel, build_error_model
+from skidsync_ros.core.scenario import Scenario
+from skidsync_ros.core.trajectory import TimedTrajectory
+
+
+@dataclass(frozen=True)
+class Tube:
+    """A synthesised controller and its robust invariant ellipsoid.
+
+    Attributes:
+        model: the uncertain model it was designed for.
+        gain: K, (2, n): ``du_k = K xi_hat_k``.
+        shape_matrix: P, (n, n): ``Gamma_0 = {xi' P xi <= 1}``.
+        contraction: lambda: ``V+ <= lam V + (1 - lam)`` under all admissible uncertainty.
+        level_max: the largest level on which the state and input boxes still hold.
+        objective: trace of the projected xy block (m^2), the synthesis objective.
+
+    """
+
+    model: AugmentedErrorModel
+    gain: np.ndarray
+    shape_matrix: np.ndarray
+    contraction: float
+    level_max: float
+    objective: float
+
+    @property
+    def q_matrix(self) -> np.ndarray:
+        """``Q = P^-1``: the shape of Gamma_0."""
+        return np.linalg.inv(self.shape_matrix)
+
+    def projection(self, indices: Sequence[int]) -> np.ndarray:
+        """Exact shape of the shadow of Gamma_0 on the given components: ``E Q E'``."""
+        index = np.asarray(indices)
+        return self.q_matrix[np.ix_(index, index)]
+
+    @property
+    def xy_shape(self) -> np.ndarray:
+        """Segment-frame shape of the (ex, ey) shadow at level 1, m^2."""
+        return self.projection([0, 1])
+
+    def level(self, xi: np.ndarray) -> float:
+        """``xi' P xi`` (eq. 15): at most 1 inside Gamma_0."""
+        return float(xi @ self.shape_matrix @ xi)
+
+
+def _sym(matrix: cp.Expression) -> cp.Expression:
+    return 0.5 * (matrix + matrix.T)
+
+
+class TubeSynthesizer:
+    """The LMI problem of the module docstring, built once with lambda as a Parameter."""
+
+    def __init__(self, model: AugmentedErrorModel, error_box: Sequence[float],
+                 input_box: Sequence[float], initial_states: Sequence[np.ndarray],
+                 level_max: float,
+                 departure_states: Sequence[np.ndarray] = ()) -> None:
+        """Build the cvxpy problem (DPP: lambda is the only Parameter)."""
+        self.model = model
+        self.level_max = float(level_max)
+        n = model.state_dim
+        self.lam = cp.Parameter(nonneg=True, value=0.9)
+        q = cp.Variable((n, n), symmetric=True)
+        y = cp.Variable((2, n))
+        mus = [cp.Variable(nonneg=True) for _ in model.disturbances]
+        # Every block is a repeated scalar (delta I), so its multiplier may be any PSD
+        # matrix that commutes with it: a full symmetric matrix (D-scaling).
+        scalings = [cp.Variable((blk.c_xi.shape[0], blk.c_xi.shape[0]), PSD=True)
+                    for blk in model.blocks]
+        self.q, self.y = q, y
+        a_cl = model.phi_xi @ q + model.b_xi @ y
+        # Block rows/columns: xi, each disturbance group, xi+, each uncertainty block.
+        sizes = ([n] + [g.h.shape[1] for g in model.disturbances] + [n]
+                 + [blk.c_xi.shape[0] for blk in model.blocks])
+        count = len(sizes)
+        grid: list[list[object]] = [[np.zeros((sizes[r], sizes[c])) for c in range(count)]
+                                    for r in range(count)]
+        nxt = 1 + len(model.disturbances)
+
+        def put(row: int, col: int, value: object) -> None:
+            grid[row][col] = value
+            if row != col:
+                grid[col][row] = value.T  # type: ignore[attr-defined]
+
+        put(0, 0, self.lam * q)
+        put(nxt, 0, a_cl)
+        bp_term = np.zeros((n, n))
+        for g_index, (mu, group) in enumerate(zip(mus, model.disturbances), start=1):
+            put(g_index, g_index, mu * group.m)
+            put(nxt, g_index, group.h)
+        for b_index, (scaling, blk) in enumerate(zip(scalings, model.blocks), start=nxt + 1):
+            put(b_index, 0, blk.c_xi @ q + blk.c_u @ y)
+            for g_index, group in enumerate(model.disturbances, start=1):
+                if group.input_channel >= 0:
+                    put(b_index, g_index, blk.c_u[:, [group.input_channel]])
+            put(b_index, b_index, scaling)
+            bp_term = bp_term + blk.b_p @ scaling @ blk.b_p.T
+        put(nxt, nxt, q - bp_term)
+        lmi = cp.bmat(grid)
+        constraints = [_sym(lmi) >> 0, q >> 1e-9 * np.eye(n),
+                       self.lam + sum(mus) <= 1.0]
+        for axis, bound in enumerate(error_box):
+            constraints.append(self.level_max * q[axis, axis] <= bound ** 2)
+        for row, bound in enumerate(input_box):
+            constraints.append(_sym(cp.bmat([[np.array([[bound ** 2 / self.level_max]]),
+                                              y[row:row + 1, :]],
+                                             [y[row:row + 1, :].T, q]])) >> 0)
+        for xi0 in initial_states:
+            column = np.asarray(xi0, dtype=float).reshape(-1, 1)
+            constraints.append(_sym(cp.bmat([[np.ones((1, 1)), column.T],
+                                             [column, q]])) >> 0)
+        for xi0 in departure_states:
+            # Departure: xi0' P xi0 <= level_max, from where V contracts back to 1.
+            column = np.asarray(xi0, dtype=float).reshape(-1, 1)
+            constraints.append(_sym(cp.bmat([[self.level_max * np.ones((1, 1)), column.T],
+                                             [column, q]])) >> 0)
+        self.objective = cp.trace(q[:2, :2])
+        self.problem = cp.Problem(cp.Minimize(self.objective), constraints)
+
+    def solve(self, lam: float) -> Optional[Tube]:
+        """Solve for one lambda; None when infeasible or the solver fails."""
+        self.lam.value = float(lam)
+        try:
+            self.problem.solve(solver=cp.CLARABEL)
+        except cp.error.SolverError:
+            return None
+        if self.problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or self.q.value is None:
+            return None
+        q = 0.5 * (self.q.value + self.q.value.T)
+        if np.linalg.eigvalsh(q).min() <= 0:
+            return None
+        gain = self.y.value @ np.linalg.inv(q)
+        p = np.linalg.inv(q)
+        return Tube(model=self.model, gain=gain, shape_matrix=0.5 * (p + p.T),
+                    contraction=float(lam), level_max=self.level_max,
+                    objective=float(np.trace(q[:2, :2])))
+
+
+def initial_corner_states(model: AugmentedErrorModel,
+                          initial_error: Sequence[float]) -> list[np.ndarray]:
+    """Corners of the admissible initial error box, with an empty command history."""
+    corners = []
+    for sy in (1.0, -1.0):
+        for st in (1.0, -1.0):
+            xi0 = np.zeros(model.state_dim)
+            xi0[:3] = [initial_error[0], sy * initial_error[1], st * initial_error[2]]
+            corners.append(xi0)
+    return corners
+
+
+def departure_states(model: AugmentedErrorModel,
+                     initial_error: Sequence[float]) -> list[np.ndarray]:
+    """Vertices of the set of augmented states at departure.
+
+    Before its start a robot is commanded to stand still, ``u_hat = 0``, i.e.
+    ``du = [-vD, 0]``; those commands may still be in the channel for tau_max after the
+    start, so they are the history of the first xi (the tracker starts from it too).
+    """
+    states = []
+    for sx in (1.0, -1.0):
+        for sy in (1.0, -1.0):
+            for st in (1.0, -1.0):
+                xi0 = np.zeros(model.state_dim)
+                xi0[:3] = [sx * initial_error[0], sy * initial_error[1], st * initial_error[2]]
+                for lag in range(1, model.delay_steps + 1):
+                    xi0[model.history_index(lag)] = [-model.speed, 0.0]
+                states.append(xi0)
+    return states
+
+
+def departure_level(tube: Tube, initial_error: Sequence[float]) -> float:
+    """Largest ``xi' P xi`` at departure (a vertex of the departure set maximises it)."""
+    return max([1.0] + [tube.level(xi) for xi in departure_states(tube.model, initial_error)])
+
+
+def noise_input_bound(gain: np.ndarray, noise_xy: float,
+                      noise_theta: float) -> tuple[float, float]:
+    """Bound of ``|K N n|`` per command component for the odometry noise box.
+
+    The world-axis box ``|n_x|, |n_y| <= noise_xy`` lies in the disc of radius
+    ``sqrt(2) noise_xy`` in any segment frame.
+    """
+    radius = math.sqrt(2.0) * noise_xy
+    return tuple(float(np.linalg.norm(gain[row, :2]) * radius
+                       + abs(gain[row, 2]) * noise_theta) for row in range(2))
+
+
+def _input_box(scenario: Scenario) -> list[float]:
+    """Admissible |dv| and |dw| around ``[vD, w_D]`` (Table I input box, eq. 13).
+
+    The feed-forward yaw rate of filleted corners uses up to ``tube.max_turn_rate`` of
+    the yaw-rate limit; the feedback keeps the rest.
+    """
+    limits = scenario.limits
+    feedback_yaw = limits.yaw_rate_max - scenario.tube.max_turn_rate
+    if feedback_yaw <= 0.0:
+        raise SynthesisError('expected tube.max_turn_rate_degps below '
+                             'limits.yaw_rate_max_degps (feedback needs a margin)',
+                             file=scenario.source, key='tube.max_turn_rate_degps')
+    return [min(scenario.nominal_speed - limits.speed_min,
+                limits.speed_max - scenario.nominal_speed), feedback_yaw]
+
+
+def scenario_model(scenario: Scenario,
+                   input_noise: tuple[float, float] = (0.0, 0.0),
+                   **overrides: float) -> AugmentedErrorModel:
+    """The uncertain error model of a scenario (overrides: max_delay, slip_band)."""
+    control = scenario.control
+    return build_error_model(control.sampling_time, scenario.nominal_speed,
+                             scenario.geometry.track_gauge,
+                             overrides.get('max_delay', control.max_delay),
+                             overrides.get('slip_band', control.slip_band), input_noise,
+                             turn_rate=scenario.tube.max_turn_rate,
+                             input_bound_v=_input_box(scenario)[0])
+
+
+def synthesize_tube(scenario: Scenario,
+                    accept: Optional[Callable[[Tube], bool]] = None,
+                    progress: Optional[Callable[[str], None]] = None,
+                    max_noise_rounds: int = 6) -> Tube:
+    """Co-design K and P for a scenario (eqs. 9-15), scanning lambda.
+
+    Every lambda of ``scenario.tube.lambda_grid`` is tried; feasible tubes are ranked by
+    their objective and the best one that ``accept`` approves (for example: every corner
+    of every trajectory can be absorbed) is kept. The odometry-noise command bound is
+    then recomputed from its K; while it exceeds the bound assumed, the synthesis is
+    repeated with the larger bound.
+
+    Raises:
+        SynthesisError: no lambda is feasible (naming the bound most likely too tight), or
+            none is accepted.
+
+    """
+    control = scenario.control
+    box = list(scenario.limits.error_box)
+    inputs = _input_box(scenario)
+    assumed = (0.0, 0.0)
+    say = progress or (lambda message: None)
+    for round_index in range(max_noise_rounds):
+        model = scenario_model(scenario, assumed)
+        synthesizer = TubeSynthesizer(model, box, inputs,
+                                      initial_corner_states(model, scenario.initial_error),
+                                      scenario.tube.corner_level_max,
+                                      departure_states(model, scenario.initial_error))
+        feasible: list[Tube] = []
+        for lam in scenario.tube.lambda_grid:
+            tube = synthesizer.solve(lam)
+            status = ('infeasible' if tube is None
+                      else f'trace(Q_xy) = {tube.objective:.4f} m^2')
+            say(f'tube synthesis round {round_index + 1}: lambda = {lam:.3f}: {status}')
+            if tube is not None:
+                feasible.append(tube)
+        if not feasible:
+            if round_index == 0:
+                raise SynthesisError(_diagnose_infeasible(scenario), file=scenario.source)
+            raise SynthesisError(
+                'the tube LMIs become infeasible once the odometry noise is accounted for '
+                f'(command disturbance {assumed[0]:.4f} m/s, {assumed[1]:.4f} rad/s)',
+                file=scenario.source, key='control.odometry_noise_xy_m')
+        feasible.sort(key=lambda candidate: candidate.objective)
+        chosen = next((tube for tube in feasible if accept is None or accept(tube)), None)
+        if chosen is None:
+            raise SynthesisError('no feasible tube absorbs every corner', file=scenario.source)
+        needed = noise_input_bound(chosen.gain, control.noise_xy, control.noise_theta)
+        if all(n <= a + 1e-12 for n, a in zip(needed, assumed)):
+            say(f'tube synthesis: lambda = {chosen.contraction:.3f} accepted; noise command '
+                f'bound {needed[0]:.4f} m/s, {needed[1]:.4f} rad/s is covered')
+            return chosen
+        assumed = tuple(max(n, a) * 1.15 for n, a in zip(needed, assumed))
+    raise SynthesisError('the odometry-noise command bound did not settle; reduce the '
+                         'odometry noise bound',
+                         file=scenario.source, key='control.odometry_noise_xy_m')
+
+
+def _diagnose_infeasible(scenario: Scenario) -> str:
+    """Find which bound, relaxed alone, restores feasibility (most likely too tight)."""
+    box = list(scenario.limits.error_box)
+    inputs = _input_box(scenario)
+    candidates: list[tuple[str, dict[str, object]]] = [
+        ('limits.yaw_rate_max_degps', {'inputs': [inputs[0], 2.0 * inputs[1]]}),
+        ('control.slip_band', {'slip_band': scenario.control.slip_band * 0.5}),
+        ('control.max_delay_s', {'max_delay': 0.0}),
+        ('limits.speed_max_mps', {'inputs': [2.0 * inputs[0], inputs[1]]}),
+        ('limits (error box)', {'box': [2.0 * value for value in box]}),
+        ('tube.corner_level_max', {'level': 2.0 * scenario.tube.corner_level_max}),
+        ('initial_error', {'initial': (0.0, 0.0, 0.0)}),
+    ]
+    for key, change in candidates:
+        overrides = {name: float(change[name]) for name in ('max_delay', 'slip_band')
+                     if name in change}
+        model = scenario_model(scenario, (0.0, 0.0), **overrides)
+        synthesizer = TubeSynthesizer(
+            model, change.get('box', box), change.get('inputs', inputs),  # type: ignore
+            initial_corner_states(model, change.get('initial',  # type: ignore
+                                                    scenario.initial_error)),
+            float(change.get('level', scenario.tube.corner_level_max)),  # type: ignore
+            departure_states(model, change.get('initial',  # type: ignore
+                                               scenario.initial_error)))
+        if any(synthesizer.solve(lam) is not None for lam in scenario.tube.lambda_grid):
+            return (f'the tube LMIs are infeasible for the given bounds; relaxing {key} '
+                    'alone makes them feasible, so that bound is most likely too tight')
+    return ('the tube LMIs are infeasible for the given bounds, and relaxing any single '
+            'bound does not help: check the delay, slip band, limits and noise together')
+
+
+def curvature_injection(tube: Tube, rate_change: float) -> float:
+    """Bound of ``sqrt(V)`` injected when the reference yaw rate w_D jumps by ``rate_change``.
+
+    The commands already in the channel carry the old feed-forward for up to tau_max:
+    the applied yaw rate differs by at most ``(1 + beta) |dw_D|`` (and the speed by
+    ``beta G / 4 |dw_D|``, eq. 5) for tau_max, after which the history is consistent.
+    """
+    model = tube.model
+    p = tube.shape_matrix
+    tau = model.delay_steps * model.sampling_time
+    beta = model.slip_band
+    change = abs(rate_change) * tau
+    return change * ((1.0 + beta) * math.sqrt(p[2, 2])
+                     + beta * model.track_gauge / 4.0 * math.sqrt(p[0, 0])
+                     + model.speed * (1.0 + beta) * tau / 2.0 * math.sqrt(p[1, 1]))
+
+
+def level_profile(tube: Tube, trajectory: TimedTrajectory, initial_error: Sequence[float],
+                  excess_ratio: float, tolerance: float = 1e-3) -> np.ndarray:
+    """Guaranteed bound ``c(t)`` of ``xi' P xi`` after departure, rows ``(t, c)``.
+
+    At departure ``V_0 <= c_0`` (:func:`departure_level`, at most ``level_max`` by the
+    synthesis), and ``V_k <= 1 + lam^k (c_0 - 1)``. By linearity, for any realisation of
+    the norm-bounded uncertainty, the state is that trajectory plus the responses to the
+    injections of :func:`curvature_injection` (where w_D changes), which contract without
+    disturbance as ``V+ <= lam V``. Hence
+    ``sqrt(c_k) <= sqrt(1 + lam^k (c_0 - 1)) + sum_e iota_e lam^((k - k_e - Nbar)/2)``,
+    with the full iota_e during the Nbar periods in which an injection is spread. A row
+    holds from its time to the next; each row is the maximum of the per-period bound over
+    its interval and one period either side (the sampling phase is unknown).
+    """
+    model = tube.model
+    ts = model.sampling_time
+    lam = tube.contraction
+    steps = int(math.ceil(trajectory.duration / ts)) + 2
+    events: list[tuple[float, float]] = []
+    previous_rate = 0.0
+    change_times = sorted({0.0, trajectory.duration}
+                          | {float(trajectory.times[k] + sign * trajectory.blend_half_width(k))
+                             for k in range(1, trajectory.segment_count) for sign in (-1, 1)})
+    for t in change_times:
+        _, rate = trajectory.heading_and_rate_at(t + 1e-9)
+        if abs(rate - previous_rate) > 1e-9:
+            events.append((t, curvature_injection(tube, rate - previous_rate)))
+        previous_rate = rate
+    start_level = departure_level(tube, initial_error)
+    roots = np.sqrt(1.0 + np.power(lam, np.arange(steps + 1)) * (start_level - 1.0))
+    for time, iota in events:
+        first = int(math.floor(time / ts))
+        k = np.arange(first, steps + 1)
+        decay = np.power(lam, 0.5 * np.maximum(0, k - first - model.delay_steps - 1))
+        roots[first:] += iota * decay
+    levels = roots ** 2
+    padded = np.maximum(levels, np.maximum(np.roll(levels, 1), np.roll(levels, -1)))
+    padded[0] = max(levels[0], levels[1])
+    padded[-1] = levels[-1]
+    rows: list[list[float]] = []
+    for k, value in enumerate(padded):
+        if not rows or value > rows[-1][1] or \
+                value - 1.0 < excess_ratio * (rows[-1][1] - 1.0) and rows[-1][1] - 1.0 > tolerance:
+            rows.append([k * ts, float(value)])
+        else:
+            rows[-1][1] = max(rows[-1][1], float(value))
+    return np.asarray(rows, dtype=float)

@@ -1,0 +1,308 @@
+"""Monitor node: pairwise distances, safety-distance violations and RViz markers.
+
+Node ``monitor``. It loads the delays file as a parameter file (``--ros-args --params-file
+DELAYS.yaml``) for the robot names, gamma, the safety distance 2 gamma (eq. 33), the tube's
+xy shape and the tube-level schedules.
+
+Parameters (besides the delays file's; all range-checked at start-up and at run time):
+
+- ``marker_period`` (s, > 0, default 0.5): period of ``/markers`` on the node clock.
+- ``path_spacing`` (m, > 0, default 0.05): a driven-path point is kept once the robot is
+  that far from the last kept point.
+- ``path_max_points`` (integer >= 2, default 5000): longest driven path per robot; older
+  points are thinned beyond it.
+
+Topics (absolute names):
+
+- subscribes ``/<robot>/pose`` (geometry_msgs/PoseStamped, the true pose, frame ``map``) and
+  ``/<robot>/plan`` (nav_msgs/Path, TRANSIENT_LOCAL) for every robot of the delays file;
+- publishes ``/distances`` (std_msgs/Float64MultiArray) and ``/min_distance``
+  (std_msgs/Float64) once per pose round. A round is complete when every robot has
+  published a pose since the previous round; in the simulation all robots publish one
+  pose per control period with the same stamp, so there is one round per period and the
+  distances are between poses of the same instant. ``/distances`` has one entry per
+  unordered pair, in the order of the delays file's ``robots`` list (robot1-robot2,
+  robot1-robot3, robot2-robot3, ...). ``layout.dim[0].label`` lists the pair labels
+  ``robotA-robotB`` joined by ``,``; ``layout.dim[0].size`` and ``stride`` are the number
+  of pairs. ``/min_distance`` is their minimum (+inf for a single robot);
+- logs one warning when a pair's distance drops below the safety distance and one info
+  line when it recovers;
+- publishes ``/markers`` (visualization_msgs/MarkerArray, frame ``map``): a DELETEALL,
+  then per robot the footprint (cylinder of radius gamma, namespace ``footprint``), the
+  tube ellipse around its current reference point (``tube``: the shape
+  ``world_shape(c(tau) * Q_xy, theta_seg)``, tau taken from the plan and the node clock),
+  the planned path (``planned``) and the decimated driven path (``driven``).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from typing import Any, Optional
+
+from geometry_msgs.msg import Point, PoseStamped
+from nav_msgs.msg import Path
+from rcl_interfaces.msg import SetParametersResult
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import ColorRGBA, Float64, Float64MultiArray, MultiArrayDimension
+from visualization_msgs.msg import Marker, MarkerArray
+
+from skidsync_ros.core.control import trajectory_from_stamps
+from skidsync_ros.core.delays import DelaysData, parse_delays
+from skidsync_ros.core.errors import InputError
+from skidsync_ros.core.monitoring import (
+    PathDecimator, ViolationTracker, footprint_radius, minimum_distance, pairwise_distances,
+    tube_ellipse)
+from skidsync_ros.core.trajectory import TimedTrajectory
+
+NODE_NAME = 'monitor'
+DEFAULTS: dict[str, Any] = {
+    'marker_period': 0.5,
+    'path_spacing': 0.05,
+    'path_max_points': 5000,
+}
+PALETTE = [(0.12, 0.47, 0.71), (0.84, 0.15, 0.16), (0.17, 0.63, 0.17), (1.0, 0.5, 0.05),
+           (0.58, 0.40, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5)]
+
+
+def check_parameter(name: str, value: Any) -> Any:
+    """Validate one of the monitor's own parameters and return it with its proper type.
+
+    Raises:
+        InputError: naming the parameter and the expected range.
+
+    """
+    if name in ('marker_period', 'path_spacing'):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f'expected a number, got {value!r}', key=name)
+        if not (math.isfinite(float(value)) and float(value) > 0):
+            raise InputError(f'expected a finite number > 0, got {value}', key=name)
+        return float(value)
+    if name == 'path_max_points':
+        if isinstance(value, bool) or not isinstance(value, int) or value < 2:
+            raise InputError(f'expected an integer >= 2, got {value!r}', key=name)
+        return int(value)
+    return value
+
+
+def stamp_nanoseconds(stamp: Any) -> int:
+    """Nanoseconds of a builtin_interfaces/Time, exactly."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+class _Plan:
+    def __init__(self, trajectory: TimedTrajectory, start: float) -> None:
+        self.trajectory = trajectory
+        self.start = start
+
+
+class MonitorNode(Node):
+    """Distances between the robots' true positions, violations, and markers."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        """Declare and validate the parameters, wire the subscriptions and timers.
+
+        Raises:
+            InputError: a bad delays file or parameter (the message names it).
+
+        """
+        kwargs.setdefault('automatically_declare_parameters_from_overrides', True)
+        super().__init__(NODE_NAME, **kwargs)
+        for name, default in DEFAULTS.items():
+            if not self.has_parameter(name):
+                self.declare_parameter(name, default)
+        values = {name: param.value
+                  for name, param in self.get_parameters_by_prefix('').items()}
+        if 'format_version' not in values:
+            raise InputError('no delays-file parameters: run with --ros-args --params-file '
+                             'DELAYS.yaml (the output of the offline phase)')
+        self._data: DelaysData = parse_delays(values, file='delays parameters')
+        self._read_only = set(values) - set(DEFAULTS) - {'use_sim_time'}
+        settings = {name: check_parameter(name, values[name]) for name in DEFAULTS}
+        self._radius = footprint_radius(self._data.gamma)
+        self._violations = ViolationTracker(self._data.safety_distance)
+        robots = self._data.robots
+        self._poses: dict[str, tuple[float, float, float]] = {}
+        self._fresh: set[str] = set()
+        self._plans: dict[str, Optional[_Plan]] = {robot: None for robot in robots}
+        self._paths = {robot: PathDecimator(settings['path_spacing'],
+                                            settings['path_max_points']) for robot in robots}
+        self.rounds = 0
+
+        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                             reliability=ReliabilityPolicy.RELIABLE)
+        self._distances_pub = self.create_publisher(Float64MultiArray, '/distances', 10)
+        self._min_pub = self.create_publisher(Float64, '/min_distance', 10)
+        self._markers_pub = self.create_publisher(MarkerArray, '/markers', 10)
+        for robot in robots:
+            self.create_subscription(PoseStamped, f'/{robot}/pose',
+                                     lambda msg, r=robot: self._on_pose(r, msg), 10)
+            self.create_subscription(Path, f'/{robot}/plan',
+                                     lambda msg, r=robot: self._on_plan(r, msg), latched)
+        self._marker_timer = self.create_timer(settings['marker_period'], self._on_markers)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
+        self.get_logger().info(f'monitoring {len(robots)} robots, safety distance '
+                               f'{self._data.safety_distance:.4f} m')
+
+    # ------------------------------------------------------------------ parameters
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        for parameter in parameters:
+            try:
+                if parameter.name in DEFAULTS:
+                    check_parameter(parameter.name, parameter.value)
+                elif parameter.name in self._read_only:
+                    raise InputError('read-only after start-up', key=parameter.name)
+            except InputError as error:
+                return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _after_set_parameters(self, parameters: list[Parameter]) -> None:
+        for parameter in parameters:
+            if parameter.name == 'marker_period':
+                self._marker_timer.cancel()
+                self.destroy_timer(self._marker_timer)
+                self._marker_timer = self.create_timer(float(parameter.value),
+                                                       self._on_markers)
+            elif parameter.name == 'path_spacing':
+                for path in self._paths.values():
+                    path.spacing = float(parameter.value)
+            elif parameter.name == 'path_max_points':
+                for path in self._paths.values():
+                    path.max_points = int(parameter.value)
+
+    # ------------------------------------------------------------------ inputs
+
+    def _on_plan(self, robot: str, msg: Path) -> None:
+        if not msg.poses:
+            self._plans[robot] = None
+            return
+        start_ns = stamp_nanoseconds(msg.header.stamp)
+        try:
+            trajectory = trajectory_from_stamps(
+                [(p.pose.position.x, p.pose.position.y) for p in msg.poses],
+                [(stamp_nanoseconds(p.header.stamp) - start_ns) * 1e-9 for p in msg.poses])
+        except InputError as error:
+            self.get_logger().error(f'plan of {robot} ignored: {error}')
+            return
+        self._plans[robot] = _Plan(trajectory, start_ns * 1e-9)
+
+    def _on_pose(self, robot: str, msg: PoseStamped) -> None:
+        q = msg.pose.orientation
+        yaw = math.atan2(2.0 * (q.w * q.z + q.x * q.y), q.w * q.w + q.x * q.x - q.y * q.y
+                         - q.z * q.z)
+        x, y = msg.pose.position.x, msg.pose.position.y
+        if not (math.isfinite(x) and math.isfinite(y)):
+            self.get_logger().error(f'non-finite pose of {robot} ignored',
+                                    throttle_duration_sec=5.0)
+            return
+        self._poses[robot] = (x, y, yaw)
+        self._paths[robot].add((x, y))
+        self._fresh.add(robot)
+        if len(self._fresh) == len(self._data.robots):
+            self._fresh.clear()
+            self._evaluate(stamp_nanoseconds(msg.header.stamp) * 1e-9)
+
+    # ------------------------------------------------------------------ distances
+
+    def _evaluate(self, t: float) -> None:
+        labels, distances = pairwise_distances(self._poses, self._data.robots)
+        message = Float64MultiArray(data=[float(d) for d in distances])
+        message.layout.dim = [MultiArrayDimension(label=','.join(labels), size=len(labels),
+                                                  stride=len(labels))]
+        self._distances_pub.publish(message)
+        self._min_pub.publish(Float64(data=minimum_distance(distances)))
+        self.rounds += 1
+        for event in self._violations.update(labels, distances, t):
+            if event.began:
+                self.get_logger().warning(
+                    f'safety distance violated: {event.pair} at {event.distance:.4f} m < '
+                    f'{self._data.safety_distance:.4f} m (t = {t:.3f} s)')
+            else:
+                self.get_logger().info(
+                    f'safety distance restored: {event.pair} at {event.distance:.4f} m '
+                    f'(t = {t:.3f} s)')
+
+    # ------------------------------------------------------------------ markers
+
+    def _marker(self, kind: int, namespace: str, index: int, colour: tuple[float, ...],
+                alpha: float, stamp: Any) -> Marker:
+        marker = Marker()
+        marker.header.frame_id = 'map'
+        marker.header.stamp = stamp
+        marker.ns = namespace
+        marker.id = index
+        marker.type = kind
+        marker.action = Marker.ADD
+        marker.pose.orientation.w = 1.0
+        marker.color = ColorRGBA(r=colour[0], g=colour[1], b=colour[2], a=alpha)
+        return marker
+
+    def _on_markers(self) -> None:
+        now = self.get_clock().now()
+        stamp = now.to_msg()
+        t = now.nanoseconds * 1e-9
+        clear = Marker()
+        clear.header.frame_id = 'map'
+        clear.header.stamp = stamp
+        clear.action = Marker.DELETEALL
+        markers = [clear]
+        for index, robot in enumerate(self._data.robots):
+            colour = PALETTE[index % len(PALETTE)]
+            pose = self._poses.get(robot)
+            if pose is not None:
+                foot = self._marker(Marker.CYLINDER, 'footprint', index, colour, 0.3, stamp)
+                foot.pose.position.x, foot.pose.position.y = pose[0], pose[1]
+                foot.scale.x = foot.scale.y = 2.0 * self._radius
+                foot.scale.z = 0.02
+                markers.append(foot)
+            plan = self._plans[robot]
+            if plan is not None:
+                tau = t - plan.start
+                centre, heading, _ = plan.trajectory.reference_at(tau)
+                level = self._data.level_at(robot, tau)
+                tube = self._marker(Marker.LINE_STRIP, 'tube', index, colour, 0.9, stamp)
+                tube.scale.x = 0.02
+                tube.points = [Point(x=float(px), y=float(py)) for px, py in tube_ellipse(
+                    self._data.tube.xy_shape, level, heading, centre)]
+                markers.append(tube)
+                planned = self._marker(Marker.LINE_STRIP, 'planned', index, colour, 0.5,
+                                       stamp)
+                planned.scale.x = 0.015
+                planned.points = [Point(x=float(px), y=float(py))
+                                  for px, py in plan.trajectory.waypoints]
+                markers.append(planned)
+            points = self._paths[robot].points
+            if len(points) >= 2:
+                driven = self._marker(Marker.LINE_STRIP, 'driven', index, colour, 1.0, stamp)
+                driven.scale.x = 0.03
+                driven.points = [Point(x=px, y=py) for px, py in points]
+                markers.append(driven)
+        self._markers_pub.publish(MarkerArray(markers=markers))
+
+
+def main(args: list[str] | None = None) -> None:
+    """Run the monitor; bad parameters log one error line and exit with status 2."""
+    rclpy.init(args=args)
+    try:
+        node = MonitorNode()
+    except InputError as error:
+        rclpy.logging.get_logger(NODE_NAME).error(f'bad parameters: {error}')
+        rclpy.try_shutdown()
+        sys.exit(2)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,534 @@
+"""The fleet simulator node: publishes /clock, noisy odometry and true poses of every robot.
+
+Node name ``simulation``. It runs on wall time (``use_sim_time`` is forced to false) and is
+the source of ``/clock`` for every other node. The physics (skid-steer kinematics with
+sliding coefficients, eqs. 1-5, slip areas, control-chain delay, odometry noise) is
+:class:`skidsync_ros.core.physics.FleetSimulator`; this module only reads parameters,
+converts messages and paces the simulation.
+
+Every control period Ts (the delays file's ``sampling_time``) it publishes, all stamped with
+the same sim time: ``/clock``, then per robot ``/<robot>/odom`` (nav_msgs/Odometry, noisy,
+frame ``<robot>/odom``, child ``<robot>/base_link``, twist = applied velocity) and
+``/<robot>/pose`` (geometry_msgs/PoseStamped, true pose, frame ``map``). It subscribes to
+``/<robot>/cmd_vel`` (Twist, or TwistStamped with ``cmd_vel_stamped:=true``) and
+``/lockstep_ack`` (std_msgs/Header).
+
+Pacing (``docs/design.md``, Lockstep):
+
+* ``lockstep``: the step from t_k to t_k+1 happens only when every tracker that is waited
+  for has answered the odom of t_k with one cmd_vel, and every name of
+  ``lockstep_participants`` has published a ``/lockstep_ack`` with stamp t_k. A command
+  answering step k is received at sim time t_k and takes effect at t_k + tau_k (seeded), so
+  the run does not depend on DDS timing: same seed, same poses.
+  A tracker is waited for once it has published a cmd_vel ("running"), and also as soon as
+  it is discovered (a subscriber on its odom and a publisher on its cmd_vel when the odom
+  is published), so that the very first answer is not lost to a race. A tracker (or a
+  participant) that stays silent for ``lockstep_timeout`` wall seconds, or whose cmd_vel
+  publisher disappears, is marked not running with one warning; it is waited for again as
+  soon as it speaks. With nobody to wait for, the simulation runs as fast as it can; then a
+  subscriber that falls more than its history depth behind loses messages (all topics are
+  reliable, KEEP_LAST 10): a node that must see every step is a lockstep participant.
+* ``realtime``: one step every Ts / ``real_time_factor`` wall seconds; commands are received
+  at the current sim time. Not reproducible (DDS timing matters).
+
+Before the first step the node waits up to ``startup_wait`` wall seconds until every
+simulated robot has a tracker (odom subscriber and cmd_vel publisher) and, with
+participants, until ``/lockstep_ack`` has a publisher. With ``end_time > 0`` it stops after
+publishing the first step at or after ``end_time`` and ``main`` exits with status 0.
+
+Parameters: ``scenario_file`` (required), the delays file (``--params-file``; parsed with
+``parse_delays``), ``seed``, ``pacing``, ``real_time_factor``, ``physics_step``,
+``slip_mode``, ``delay_mode``, ``cmd_vel_stamped``, ``lockstep_participants``,
+``lockstep_timeout``, ``startup_wait``, ``end_time``, ``robot_subset`` and ``executor``
+(``auto``: rclpy's EventsExecutor where this rclpy has it, else the SingleThreadedExecutor;
+``events``; ``single``).
+``robot_subset`` is the optional list of robots to simulate; it cannot be called
+``robots``, because the delays file (applied to ``/**``) already sets ``robots``.
+Bad parameters log one error line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+import sys
+import time
+from typing import Any, Optional
+
+from builtin_interfaces.msg import Time as TimeMsg
+from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
+from nav_msgs.msg import Odometry
+import rclpy
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Header
+
+from skidsync_ros.core.delays import DelaysData, parse_delays
+from skidsync_ros.core.errors import InputError
+from skidsync_ros.core.physics import DELAY_MODES, FleetSimulator, SLIP_MODES
+from skidsync_ros.core.scenario import load_scenario, Scenario
+
+PACINGS = ('lockstep', 'realtime')
+
+#: Parameters of ROS itself that are not part of the delays file.
+_ROS_PARAMETERS = ('use_sim_time', 'start_type_description_service')
+
+#: Wall period of the housekeeping timer (startup checks, lockstep timeouts), seconds.
+_HOUSEKEEPING_PERIOD = 0.05
+#: Wall period between steps when the lockstep has nobody to wait for, seconds.
+_FREE_RUN_PERIOD = 1e-4
+#: Executors that ``main`` can spin the node with.
+EXECUTORS = ('auto', 'events', 'single')
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """The validated parameters of the simulation node."""
+
+    scenario: Scenario
+    delays: DelaysData
+    robots: tuple[str, ...]
+    seed: int
+    pacing: str
+    real_time_factor: float
+    physics_step: float
+    slip_mode: str
+    delay_mode: str
+    cmd_vel_stamped: bool
+    lockstep_participants: tuple[str, ...]
+    lockstep_timeout: float
+    startup_wait: float
+    end_time: float
+    executor: str
+
+
+_DEFAULTS: dict[str, Any] = {
+    'scenario_file': '',
+    'seed': 0,
+    'pacing': 'lockstep',
+    'real_time_factor': 1.0,
+    'physics_step': 0.01,
+    'slip_mode': 'random',
+    'delay_mode': 'random',
+    'cmd_vel_stamped': False,
+    'lockstep_participants': None,
+    'lockstep_timeout': 2.0,
+    'startup_wait': 10.0,
+    'end_time': 0.0,
+    'robot_subset': None,
+    'executor': 'auto',
+}
+
+
+def _number(value: Any, key: str, *, positive: bool = False,
+            nonnegative: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f'expected a number, got {value!r}', key=key)
+    number = float(value)
+    if not math.isfinite(number):
+        raise InputError(f'expected a finite number, got {number}', key=key)
+    if positive and number <= 0.0:
+        raise InputError(f'expected a number > 0, got {number:g}', key=key)
+    if nonnegative and number < 0.0:
+        raise InputError(f'expected a number >= 0, got {number:g}', key=key)
+    return number
+
+
+def _choice(value: Any, key: str, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise InputError(f'expected one of {", ".join(choices)}, got {value!r}', key=key)
+    return str(value)
+
+
+def _names(value: Any, key: str) -> tuple[str, ...]:
+    if value is None:
+        return ()
+    if isinstance(value, str) or not all(isinstance(v, str) and v for v in value):
+        raise InputError(f'expected a list of non-empty names, got {value!r}', key=key)
+    names = tuple(str(v) for v in value)
+    if len(set(names)) != len(names):
+        raise InputError(f'expected unique names, got {list(names)}', key=key)
+    return names
+
+
+def parse_simulation_parameters(values: dict[str, Any]) -> SimulationConfig:
+    """Validate the node's parameters (plain values) and load the scenario.
+
+    ``values`` holds this node's own parameters (missing ones take their defaults) and the
+    delays file's parameters (rclpy's dotted names).
+
+    Raises:
+        InputError: naming the parameter and what was expected.
+
+    """
+    own = {key: values.get(key, default) for key, default in _DEFAULTS.items()}
+    scenario_file = own['scenario_file']
+    if not isinstance(scenario_file, str) or not scenario_file:
+        raise InputError('expected the path of the scenario YAML file', key='scenario_file')
+    seed = own['seed']
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError(f'expected an integer >= 0, got {seed!r}', key='seed')
+    stamped = own['cmd_vel_stamped']
+    if not isinstance(stamped, bool):
+        raise InputError(f'expected true or false, got {stamped!r}', key='cmd_vel_stamped')
+    delay_values = {key: value for key, value in values.items()
+                    if key not in _DEFAULTS and key not in _ROS_PARAMETERS
+                    and not key.startswith('qos_overrides.')}
+    delays = parse_delays(delay_values, file='<parameters>')
+    subset = _names(own['robot_subset'], 'robot_subset')
+    for name in subset:
+        if name not in delays.robots:
+            raise InputError(f'robot {name!r} is not in the delays file (robots: '
+                             f'{", ".join(delays.robots)})', key='robot_subset', robot=name)
+    physics_step = _number(own['physics_step'], 'physics_step', positive=True)
+    if physics_step > delays.sampling_time:
+        raise InputError(f'expected a physics step <= the sampling time '
+                         f'{delays.sampling_time:g} s, got {physics_step:g}',
+                         key='physics_step')
+    config = SimulationConfig(
+        scenario=load_scenario(scenario_file),
+        delays=delays,
+        robots=subset or tuple(delays.robots),
+        seed=seed,
+        pacing=_choice(own['pacing'], 'pacing', PACINGS),
+        real_time_factor=_number(own['real_time_factor'], 'real_time_factor', positive=True),
+        physics_step=physics_step,
+        slip_mode=_choice(own['slip_mode'], 'slip_mode', SLIP_MODES),
+        delay_mode=_choice(own['delay_mode'], 'delay_mode', DELAY_MODES),
+        cmd_vel_stamped=stamped,
+        lockstep_participants=_names(own['lockstep_participants'], 'lockstep_participants'),
+        lockstep_timeout=_number(own['lockstep_timeout'], 'lockstep_timeout', positive=True),
+        startup_wait=_number(own['startup_wait'], 'startup_wait', nonnegative=True),
+        end_time=_number(own['end_time'], 'end_time', nonnegative=True),
+        executor=_choice(own['executor'], 'executor', EXECUTORS),
+    )
+    if config.executor == 'events' and events_executor_class() is None:
+        raise InputError('this rclpy has no rclpy.experimental.EventsExecutor; use auto or '
+                         'single', key='executor')
+    return config
+
+
+def events_executor_class() -> Optional[Any]:
+    """Return rclpy's EventsExecutor class, or None where this rclpy lacks it."""
+    try:
+        from rclpy.experimental import EventsExecutor
+    except ImportError:
+        return None
+    return EventsExecutor
+
+
+def make_executor(choice: str) -> Any:
+    """Build the executor for ``main``: 'auto' takes the EventsExecutor where available.
+
+    The EventsExecutor (rclpy.experimental) skips the wait-set rebuild of the
+    SingleThreadedExecutor at every wake-up, which roughly halves the node's CPU time per
+    lockstep step; the node works with either.
+    """
+    events = events_executor_class() if choice in ('auto', 'events') else None
+    return events() if events is not None else SingleThreadedExecutor()
+
+
+def _stamp(nanoseconds: int) -> TimeMsg:
+    return TimeMsg(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+def _nanoseconds(stamp: TimeMsg) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+class Simulation(Node):
+    """The ``simulation`` node (see the module docstring).
+
+    Attributes read by tests and tools: ``simulator`` (the physics), ``step`` (index k of
+    the last published step), ``sim_time_ns``, ``started``, ``finished`` and
+    ``not_running`` (names marked not running: robots and ``participant:<name>``).
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        """Read and validate the parameters, build the physics and the interfaces.
+
+        Raises:
+            InputError: a bad parameter or scenario file.
+
+        """
+        kwargs.setdefault('automatically_declare_parameters_from_overrides', True)
+        super().__init__('simulation', **kwargs)
+        if self.get_parameter('use_sim_time').value:
+            self.get_logger().warning('use_sim_time is ignored: the simulation publishes '
+                                      '/clock and runs on wall time')
+            self.set_parameters([Parameter('use_sim_time', value=False)])
+        for key, default in _DEFAULTS.items():
+            if not self.has_parameter(key):
+                if default is None:
+                    self.declare_parameter(key, Parameter.Type.STRING_ARRAY)
+                else:
+                    self.declare_parameter(key, default)
+        values = {key: parameter.value
+                  for key, parameter in self.get_parameters_by_prefix('').items()}
+        self.config = parse_simulation_parameters(values)
+        config = self.config
+        if config.scenario.digest and config.delays.scenario_digest not in (
+                config.scenario.digest, ''):
+            self.get_logger().warning(
+                f'the delays file was computed for scenario digest '
+                f'{config.delays.scenario_digest[:12]}, not for {config.scenario.source} '
+                f'({config.scenario.digest[:12]}); the guarantees may not hold')
+        if abs(config.scenario.control.sampling_time - config.delays.sampling_time) > 1e-12:
+            self.get_logger().warning(
+                f'the scenario sampling time {config.scenario.control.sampling_time:g} s '
+                f'differs from the delays file\'s {config.delays.sampling_time:g} s; '
+                'publishing at the delays file\'s')
+        self.simulator = FleetSimulator(
+            config.scenario, config.delays.trajectories, config.seed,
+            slip_mode=config.slip_mode, delay_mode=config.delay_mode,
+            physics_step=config.physics_step, robots=config.robots)
+        self.period_ns = int(round(config.delays.sampling_time * 1e9))
+        self.step = -1
+        self.sim_time_ns = 0
+        self.started = False
+        self.finished = False
+        self.not_running: set[str] = set()
+        self._running: set[str] = set()
+        self._expected: set[str] = set()
+        self._answered: set[str] = set()
+        self._acked: set[str] = set()
+        self._published_at = 0.0
+        self._created_at = time.monotonic()
+
+        # No default QoS event handlers (two per topic): the executor rebuilds its wait set at
+        # every wake-up, which dominates the lockstep cost; the peers' own default handlers
+        # still report incompatible QoS.
+        quiet = PublisherEventCallbacks(use_default_callbacks=False)
+        quiet_sub = SubscriptionEventCallbacks(use_default_callbacks=False)
+        self._clock_pub = self.create_publisher(Clock, '/clock', 10, event_callbacks=quiet)
+        self._odom_pub: dict[str, Any] = {}
+        self._pose_pub: dict[str, Any] = {}
+        self._cmd_sub: dict[str, Any] = {}
+        self._odom_msg: dict[str, Odometry] = {}
+        self._pose_msg: dict[str, PoseStamped] = {}
+        noise = config.scenario.control
+        covariance = [0.0] * 36
+        covariance[0] = covariance[7] = noise.noise_xy ** 2 / 3.0    # uniform noise variance
+        covariance[35] = noise.noise_theta ** 2 / 3.0
+        cmd_type = TwistStamped if config.cmd_vel_stamped else Twist
+        for robot in config.robots:
+            self._odom_pub[robot] = self.create_publisher(
+                Odometry, f'/{robot}/odom', 10, event_callbacks=quiet)
+            self._pose_pub[robot] = self.create_publisher(
+                PoseStamped, f'/{robot}/pose', 10, event_callbacks=quiet)
+            odom = Odometry()
+            odom.header.frame_id = f'{robot}/odom'
+            odom.child_frame_id = f'{robot}/base_link'
+            odom.pose.covariance = covariance
+            self._odom_msg[robot] = odom
+            pose = PoseStamped()
+            pose.header.frame_id = 'map'
+            self._pose_msg[robot] = pose
+            self._cmd_sub[robot] = self.create_subscription(
+                cmd_type, f'/{robot}/cmd_vel',
+                lambda msg, name=robot: self._on_cmd_vel(name, msg), 10,
+                event_callbacks=quiet_sub)
+        self._ack_sub = self.create_subscription(Header, '/lockstep_ack', self._on_ack, 10,
+                                                 event_callbacks=quiet_sub)
+        # Free running (nobody to wait for): one step per tick of this timer, so that the
+        # executor still delivers the other callbacks between steps. A timer, not a guard
+        # condition, because rclpy's EventsExecutor does not support guard conditions.
+        self._free_run = self.create_timer(_FREE_RUN_PERIOD, self._advance_if_ready)
+        self._free_run.cancel()
+        self._housekeeping = self.create_timer(_HOUSEKEEPING_PERIOD, self._on_housekeeping)
+        self._pacer: Optional[Any] = None
+        self.get_logger().info(
+            f'simulating {", ".join(config.robots)}: pacing {config.pacing}, seed '
+            f'{config.seed}, slip {config.slip_mode}, delay {config.delay_mode}, Ts '
+            f'{config.delays.sampling_time:g} s, waiting up to {config.startup_wait:g} s '
+            'for trackers')
+
+    # ---------------------------------------------------------------- inputs
+
+    def _on_cmd_vel(self, robot: str, msg: Twist | TwistStamped) -> None:
+        if self.finished:
+            return
+        twist = msg.twist if isinstance(msg, TwistStamped) else msg
+        v, w = float(twist.linear.x), float(twist.angular.z)
+        if math.isfinite(v) and math.isfinite(w):
+            self.simulator.command(robot, v, w)
+        else:   # still an answer (the tracker runs), but not a command the robot can take
+            self.get_logger().error(f'{robot}: ignoring a non-finite cmd_vel ({v}, {w})',
+                                    throttle_duration_sec=5.0)
+        self._running.add(robot)
+        if robot in self.not_running:
+            self.not_running.discard(robot)
+            self.get_logger().info(f'{robot}: its tracker answers again')
+        stale = (isinstance(msg, TwistStamped)
+                 and _nanoseconds(msg.header.stamp) < self.sim_time_ns)
+        if self.started and not stale:
+            self._answered.add(robot)
+            self._kick()
+
+    def _on_ack(self, msg: Header) -> None:
+        name = msg.frame_id
+        if self.finished or name not in self.config.lockstep_participants:
+            return
+        if _nanoseconds(msg.stamp) != self.sim_time_ns or not self.started:
+            return
+        self._acked.add(name)
+        key = 'participant:' + name
+        if key in self.not_running:
+            self.not_running.discard(key)
+            self.get_logger().info(f'lockstep participant {name!r} acknowledges again')
+        self._kick()
+
+    # ---------------------------------------------------------------- pacing
+
+    def _discovered(self, robot: str) -> bool:
+        return (self._odom_pub[robot].get_subscription_count() > 0
+                and self._cmd_sub[robot].get_publisher_count() > 0)
+
+    def waiting_for(self) -> list[str]:
+        """Return what the current lockstep step still waits for (robots, participants)."""
+        robots = sorted(self._expected - self._answered - self.not_running)
+        participants = ['participant:' + name for name in self.config.lockstep_participants
+                        if name not in self._acked
+                        and 'participant:' + name not in self.not_running]
+        return robots + participants
+
+    def _ready(self) -> bool:
+        return self.started and not self.finished and not self.waiting_for()
+
+    def _kick(self) -> None:
+        """Advance at once when the step is complete (called from input callbacks)."""
+        if self.config.pacing == 'lockstep' and self._ready():
+            self._advance()
+
+    def _advance_if_ready(self) -> None:
+        self._free_run.cancel()
+        if self._ready() and self.config.pacing == 'lockstep':
+            self._advance()
+
+    def _advance(self) -> None:
+        """Integrate to the next control instant and publish it."""
+        self.simulator.step_to((self.sim_time_ns + self.period_ns) * 1e-9)
+        self._publish(self.sim_time_ns + self.period_ns)
+
+    def _start(self) -> None:
+        missing = [robot for robot in self.config.robots if not self._discovered(robot)]
+        if missing:
+            self.get_logger().warning(f'starting without a tracker for {", ".join(missing)}')
+        self.started = True
+        self.get_logger().info('simulation started')
+        if self.config.pacing == 'realtime':
+            period = self.config.delays.sampling_time / self.config.real_time_factor
+            self._pacer = self.create_timer(period, self._advance)
+        self._publish(0)
+
+    def _on_housekeeping(self) -> None:
+        if self.finished:
+            return
+        now = time.monotonic()
+        if not self.started:
+            ready = all(self._discovered(robot) for robot in self.config.robots) and (
+                not self.config.lockstep_participants
+                or self._ack_sub.get_publisher_count() > 0)
+            if ready or now - self._created_at >= self.config.startup_wait:
+                self._start()
+            return
+        if self.config.pacing != 'lockstep':
+            return
+        silent = now - self._published_at >= self.config.lockstep_timeout
+        for robot in sorted(self._expected - self._answered - self.not_running):
+            gone = self._cmd_sub[robot].get_publisher_count() == 0
+            if silent or gone:
+                self.not_running.add(robot)
+                self._running.discard(robot)
+                reason = ('its cmd_vel publisher is gone' if gone else
+                          f'silent for {self.config.lockstep_timeout:g} s')
+                self.get_logger().warning(f'{robot}: tracker not running ({reason}); the '
+                                          'simulation no longer waits for it')
+        if silent:
+            for name in self.config.lockstep_participants:
+                key = 'participant:' + name
+                if name not in self._acked and key not in self.not_running:
+                    self.not_running.add(key)
+                    self.get_logger().warning(
+                        f'lockstep participant {name!r} silent for '
+                        f'{self.config.lockstep_timeout:g} s; no longer waiting for it')
+        self._kick()
+
+    def _finish(self) -> None:
+        self.finished = True
+        if self._pacer is not None:
+            self._pacer.cancel()
+        self._free_run.cancel()
+        self._housekeeping.cancel()
+        self.get_logger().info(f'end_time {self.config.end_time:g} s reached: done')
+
+    # ---------------------------------------------------------------- outputs
+
+    def _publish(self, stamp_ns: int) -> None:
+        """Publish /clock, then every robot's odom and pose at ``stamp_ns``."""
+        self.sim_time_ns = stamp_ns
+        self.step += 1
+        self._answered = set()
+        self._acked = set()
+        self._expected = {robot for robot in self.config.robots
+                          if robot not in self.not_running
+                          and (robot in self._running or self._discovered(robot))}
+        stamp = _stamp(stamp_ns)
+        self._clock_pub.publish(Clock(clock=stamp))
+        for robot in self.config.robots:
+            # the message objects are reused: publish() serialises them at once
+            odom = self._odom_msg[robot]
+            odom.header.stamp = stamp
+            _fill_pose(odom.pose.pose, self.simulator.measured_pose(robot))
+            v, w = self.simulator.applied_velocity(robot)
+            odom.twist.twist.linear.x = v
+            odom.twist.twist.angular.z = w
+            self._odom_pub[robot].publish(odom)
+            pose = self._pose_msg[robot]
+            pose.header.stamp = stamp
+            _fill_pose(pose.pose, self.simulator.true_pose(robot))
+            self._pose_pub[robot].publish(pose)
+        self._published_at = time.monotonic()
+        end_ns = int(round(self.config.end_time * 1e9))
+        if self.config.end_time > 0.0 and stamp_ns >= end_ns:
+            self._finish()
+            return
+        if self.config.pacing == 'lockstep' and self._ready():
+            self._free_run.reset()   # nobody to wait for: step again after other callbacks
+
+
+def _fill_pose(pose: Any, q: Any) -> None:
+    """Write [x, y, theta] into a geometry_msgs/Pose (yaw as a quaternion about z)."""
+    pose.position.x = float(q[0])
+    pose.position.y = float(q[1])
+    pose.orientation.z = math.sin(0.5 * float(q[2]))
+    pose.orientation.w = math.cos(0.5 * float(q[2]))
+
+
+def main(args: Optional[list[str]] = None) -> None:
+    """Run the simulation node until end_time or Ctrl-C; exit 2 on bad parameters."""
+    rclpy.init(args=args)
+    try:
+        node = Simulation()
+    except InputError as error:
+        rclpy.logging.get_logger('simulation').error(f'bad parameter: {error}')
+        rclpy.try_shutdown()
+        sys.exit(2)
+    executor = make_executor(node.config.executor)
+    executor.add_node(node)
+    try:
+        while rclpy.ok() and not node.finished:
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,105 @@
+"""``offline``: the offline phase as a command (paper Sect. III.A).
+
+Usage::
+
+    offline SCENARIO.yaml -o DELAYS.yaml [--method exact|paper] [--jobs N] [--quiet]
+
+Reads a fleet scenario, synthesises the robust controller and tube (LMIs, cvxpy +
+Clarabel), computes every robot pair's forbidden departure offsets and writes the delays
+file, a ROS 2 parameter file for the coordinator, trackers, simulation and monitor.
+Progress goes to stderr. Exit status 2 on bad input, with a one-line message and no
+traceback; the output file is written atomically, so it is never left partial.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Optional, Sequence
+
+import numpy as np
+
+from skidsync_ros.core.delays import write_delays
+from skidsync_ros.core.errors import InputError
+from skidsync_ros.core.offline import run_offline
+from skidsync_ros.core.scenario import load_scenario
+
+EXIT_BAD_INPUT = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface of ``offline``."""
+    parser = argparse.ArgumentParser(
+        prog='offline', description='Offline phase: tube synthesis and forbidden departure '
+        'windows of a fleet scenario, written as a ROS 2 parameter file.')
+    parser.add_argument('scenario', help='scenario YAML file (docs/scenario.md)')
+    parser.add_argument('-o', '--output', required=True,
+                        help='delays file to write (docs/delays-file.md)')
+    parser.add_argument('--method', choices=('exact', 'paper'), default='exact',
+                        help='exact: two SOCPs per piece pair (default); paper: the '
+                        "paper's alpha grid (eqs. 20-31), for cross-checks")
+    parser.add_argument('--jobs', type=int, default=1,
+                        help='robot pairs computed in parallel (default 1)')
+    parser.add_argument('--quiet', action='store_true', help='no progress output')
+    return parser
+
+
+def format_matrix(matrix: np.ndarray) -> str:
+    """Rows of a delay matrix, two decimals, for the summary."""
+    return '\n'.join('  [' + ', '.join(f'{value:9.2f}' for value in row) + ']'
+                     for row in matrix)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the offline phase; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    started = time.monotonic()
+
+    def progress(message: str) -> None:
+        if not args.quiet:
+            print(f'[{time.monotonic() - started:7.1f} s] {message}', file=sys.stderr,
+                  flush=True)
+
+    if args.jobs < 1:
+        print(f'offline: error: --jobs: expected an integer >= 1, got {args.jobs}',
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        scenario = load_scenario(args.scenario)
+        progress(f'scenario {scenario.name!r}: {len(scenario.robots)} robots, '
+                 f'2 gamma = {2 * scenario.gamma:.4f} m')
+        result = run_offline(scenario, method=args.method, jobs=args.jobs,
+                             progress=progress)
+        data = result.delays_data()
+        header = (f'Delays file written by: offline {args.scenario} -o {args.output} '
+                  f'--method {args.method}\nScenario sha256: {scenario.digest}\n'
+                  'Layout: docs/delays-file.md. Do not edit by hand: regenerate.')
+        write_delays(args.output, data, header=header)
+    except InputError as error:
+        print(f'offline: error: {error}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print('offline: interrupted; no output written', file=sys.stderr)
+        return 130
+    print(f'robots (row order): {", ".join(data.robots)}')
+    print(f'gamma = {data.gamma:.4f} m, 2 gamma = {data.safety_distance:.4f} m')
+    print('delta_lower [i][j] (hull of forbidden start_j - start_i), s:')
+    print(format_matrix(data.delta_lower))
+    print('delta_upper, s:')
+    print(format_matrix(data.delta_upper))
+    print('exact forbidden windows of start_j - start_i, s:')
+    for (first, second), intervals in sorted(data.windows.items()):
+        text = ', '.join(f'({lo:.2f}, {hi:.2f})' for lo, hi in intervals)
+        print(f'  {first} -> {second}: {text}')
+    print(f'written {args.output} in {time.monotonic() - started:.1f} s')
+    return 0
+
+
+def console_main() -> None:
+    """Console-script entry point."""
+    sys.exit(main())
+
+
+if __name__ == '__main__':
+    console_main()

@@ -1,0 +1,340 @@
+"""Tests of the tracker node (nodes/tracker.py), in-process with fake odometry and plans.
+
+The tester plays the simulation's part of the lockstep protocol: it publishes ``/clock`` and
+then one odometry message stamped with the same time, and waits for the tracker's answer.
+The tracker runs on sim time, so the stale-odometry watchdog is driven by the test clock.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path as FilePath
+import subprocess
+import sys
+import time
+from typing import Any, Callable, Optional
+
+from builtin_interfaces.msg import Time as TimeMsg
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PoseStamped, Twist, TwistStamped, Vector3Stamped
+from nav_msgs.msg import Odometry, Path
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64, Float64MultiArray
+from std_srvs.srv import Trigger
+
+from fixtures import make_delays
+from skidsync_ros.core.control import TrackingController
+from skidsync_ros.core.delays import DelaysData, write_delays
+from skidsync_ros.core.errors import InputError
+from skidsync_ros.nodes.tracker import TrackerNode, yaw_from_quaternion
+
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                     reliability=ReliabilityPolicy.RELIABLE)
+WAYPOINTS = {'robot1': [[0.0, 0.0], [0.4, 0.0], [0.4, 0.4]],      # 2 s + 2 s at 0.2 m/s
+             'robot2': [[5.0, 5.0], [7.0, 5.0]]}
+WINDOWS = {('robot1', 'robot2'): [(-3.0, 3.0)]}
+
+
+def stamp(t: float) -> TimeMsg:
+    nanoseconds = int(round(t * 1e9))
+    return TimeMsg(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+def status_value(status: DiagnosticStatus, key: str) -> str:
+    return next(kv.value for kv in status.values if kv.key == key)
+
+
+class Harness:
+    """A tracker for robot1 and a tester node in their own context and domain."""
+
+    def __init__(self, domain_id: int, tmp_path: FilePath, overrides: Optional[dict] = None,
+                 stamped: bool = False) -> None:
+        self.data: DelaysData = make_delays(WAYPOINTS, windows=WINDOWS)
+        self.params_file = tmp_path / 'delays.yaml'
+        write_delays(self.params_file, self.data)
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        parameters = {'use_sim_time': True, 'cmd_vel_stamped': stamped, **(overrides or {})}
+        self.tracker = TrackerNode(
+            context=self.context, namespace='robot1',
+            cli_args=['--ros-args', '--params-file', str(self.params_file)],
+            parameter_overrides=[Parameter(k, value=v) for k, v in parameters.items()])
+        self.tester = Node('tester', context=self.context)
+        self.clock_pub = self.tester.create_publisher(Clock, '/clock', 10)
+        self.odom_pub = self.tester.create_publisher(Odometry, '/robot1/odom', 10)
+        self.plan_pub = self.tester.create_publisher(Path, '/robot1/plan', LATCHED)
+        self.commands: list[Any] = []
+        self.statuses: list[DiagnosticStatus] = []
+        self.levels: list[float] = []
+        self.errors: list[Vector3Stamped] = []
+        self.wheels: list[list[float]] = []
+        self.requests = 0
+        sub = self.tester.create_subscription
+        self.cmd_sub = sub(TwistStamped if stamped else Twist, '/robot1/cmd_vel',
+                           self.commands.append, 10)
+        self.status_sub = sub(DiagnosticStatus, '/robot1/tracker_status',
+                              self.statuses.append, 10)
+        self.other_subs = [
+            sub(Float64, '/robot1/tube_level', lambda m: self.levels.append(m.data), 10),
+            sub(Vector3Stamped, '/robot1/tracking_error', self.errors.append, 10),
+            sub(Float64MultiArray, '/robot1/wheel_speeds',
+                lambda m: self.wheels.append(list(m.data)), 10)]
+        self.tester.create_service(Trigger, '/robot1/request_start', self._on_request)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.tracker)
+        self.executor.add_node(self.tester)
+        self.spin_until(lambda: (self.odom_pub.get_subscription_count() > 0
+                                 and self.clock_pub.get_subscription_count() > 0
+                                 and self.plan_pub.get_subscription_count() > 0
+                                 and self.cmd_sub.get_publisher_count() > 0
+                                 and self.status_sub.get_publisher_count() > 0
+                                 and all(s.get_publisher_count() > 0
+                                         for s in self.other_subs)))
+
+    def _on_request(self, request: Trigger.Request,
+                    response: Trigger.Response) -> Trigger.Response:
+        self.requests += 1
+        response.success = True
+        response.message = 'start_time=20.0'
+        return response
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.tracker.destroy_node()
+        self.tester.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+    def spin_until(self, predicate: Callable[[], bool], guard: float = 20.0) -> None:
+        """Spin until predicate holds; the wall-clock guard only turns a hang into a failure."""
+        deadline = time.monotonic() + guard
+        while not predicate():
+            assert time.monotonic() < deadline, 'condition not reached'
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def drain(self, rounds: int = 30) -> None:
+        for _ in range(rounds):
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def set_clock(self, t: float) -> None:
+        self.clock_pub.publish(Clock(clock=stamp(t)))
+        target = int(round(t * 1e9))
+        self.spin_until(lambda: self.tracker.get_clock().now().nanoseconds == target)
+
+    def publish_plan(self, start: float, points: Optional[list[list[float]]] = None) -> None:
+        trajectory = self.data.trajectories['robot1']
+        points = trajectory.waypoints.tolist() if points is None else points
+        msg = Path()
+        msg.header.stamp = stamp(start)
+        msg.header.frame_id = 'map'
+        for point, t in zip(points, trajectory.times):
+            pose = PoseStamped()
+            pose.header.stamp = stamp(start + float(t))
+            pose.header.frame_id = 'map'
+            pose.pose.position.x, pose.pose.position.y = float(point[0]), float(point[1])
+            msg.poses.append(pose)
+        self.plan_pub.publish(msg)
+        self.spin_until(lambda: self.tracker._controller.start_time == pytest.approx(start))
+
+    def odom(self, t: float, pose: tuple[float, float, float]) -> Any:
+        """Lockstep round: /clock, then odometry; return the one command it answers."""
+        self.set_clock(t)
+        before, statuses, wheels = len(self.commands), len(self.statuses), len(self.wheels)
+        msg = Odometry()
+        msg.header.stamp = stamp(t)
+        msg.header.frame_id = 'robot1/odom'
+        msg.child_frame_id = 'robot1/base_link'
+        msg.pose.pose.position.x, msg.pose.pose.position.y = pose[0], pose[1]
+        msg.pose.pose.orientation.z = math.sin(pose[2] / 2.0)
+        msg.pose.pose.orientation.w = math.cos(pose[2] / 2.0)
+        self.odom_pub.publish(msg)
+        self.spin_until(lambda: len(self.commands) > before and len(self.statuses) > statuses
+                        and len(self.wheels) > wheels)
+        return self.commands[-1]
+
+
+@pytest.fixture
+def harness_factory(tmp_path: FilePath):
+    made: list[Harness] = []
+
+    def make(domain_id: int, **kwargs: Any) -> Harness:
+        made.append(Harness(domain_id, tmp_path, **kwargs))
+        return made[-1]
+
+    yield make
+    for harness in made:
+        harness.close()
+
+
+def test_one_command_per_odometry_zero_before_start_stop_at_end(harness_factory) -> None:
+    h = harness_factory(60)
+    h.set_clock(4.0)
+    h.publish_plan(start=5.0)
+    planned = h.tracker._controller.trajectory          # as the node rebuilt it from /plan
+    assert planned.waypoints == pytest.approx(h.data.trajectories['robot1'].waypoints)
+    assert planned.times == pytest.approx(h.data.trajectories['robot1'].times, abs=1e-9)
+    reference = TrackingController(h.data, 'robot1')
+    reference.set_reference(planned, 5.0)
+    rng = np.random.default_rng(7)
+    states = []
+    sent = 0
+    for k in range(50):                               # 4.5 s .. 9.4 s; arrival at 9.0 s
+        t = round(4.5 + 0.1 * k, 9)
+        tau = min(max(t - 5.0, 0.0), 4.0)
+        ref, heading, _ = h.data.trajectories['robot1'].reference_at(tau)
+        pose = (ref[0] + rng.uniform(-0.05, 0.05), ref[1] + rng.uniform(-0.05, 0.05),
+                heading + rng.uniform(-0.1, 0.1))
+        command = h.odom(t, pose)
+        sent += 1
+        # The pure law on the same inputs, as the node reads them: stamp in nanoseconds,
+        # heading from the quaternion.
+        yaw = yaw_from_quaternion(0.0, 0.0, math.sin(pose[2] / 2.0), math.cos(pose[2] / 2.0))
+        expected = reference.step(int(round(t * 1e9)) * 1e-9, (pose[0], pose[1], yaw))
+        assert (command.linear.x, command.angular.z) == (expected.v, expected.w)
+        assert h.wheels[-1] == list(expected.motor_speeds)
+        status = h.statuses[-1]
+        assert status.name == 'robot1'
+        assert status_value(status, 'state') == expected.state
+        assert float(status_value(status, 'progress_lag')) == pytest.approx(
+            expected.progress_lag, abs=1e-5)
+        states.append(expected.state)
+    h.drain()
+    assert len(h.commands) == sent and len(h.statuses) == sent
+    assert states[:5] == ['waiting'] * 5 and all(
+        (c.linear.x, c.angular.z) == (0.0, 0.0) for c in h.commands[:5])
+    assert states[5:45] == ['tracking'] * 40
+    assert any(c.linear.x > 0.1 for c in h.commands[5:45])
+    assert states[45:] == ['arrived'] * 5 and all(
+        (c.linear.x, c.angular.z) == (0.0, 0.0) for c in h.commands[45:])
+    assert h.errors[-1].header.frame_id == 'robot1/segment'
+    assert len(h.levels) == sent and all(math.isfinite(v) for v in h.levels)
+
+
+def test_no_plan_means_zero_command_and_waiting(harness_factory) -> None:
+    h = harness_factory(61)
+    command = h.odom(1.0, (0.0, 0.0, 0.0))
+    assert (command.linear.x, command.angular.z) == (0.0, 0.0)
+    assert status_value(h.statuses[-1], 'state') == 'waiting'
+    assert h.statuses[-1].level == DiagnosticStatus.OK
+    assert not h.levels and not h.errors              # no reference, no error to publish
+
+
+def test_stamped_commands_carry_the_odometry_stamp(harness_factory) -> None:
+    h = harness_factory(62, stamped=True)
+    h.publish_plan(start=1.0)
+    command = h.odom(1.0, (0.0, 0.0, 0.0))
+    assert isinstance(command, TwistStamped)
+    assert (command.header.stamp.sec, command.header.stamp.nanosec) == (1, 0)
+    assert command.header.frame_id == 'robot1/base_link'
+    assert command.twist.linear.x == pytest.approx(0.2)
+
+
+def test_stale_odometry_zero_command_and_warning(harness_factory) -> None:
+    h = harness_factory(63, overrides={'odom_timeout': 1.0})
+    h.publish_plan(start=1.0)
+    for k in range(6):
+        h.odom(1.0 + 0.1 * k, (0.02 * k, 0.0, 0.0))
+    assert h.commands[-1].linear.x > 0.0
+    last_odom, answered = 1.5, len(h.commands)
+    t = last_odom
+    while not any(status_value(s, 'state') == 'stale_odom' for s in h.statuses):
+        t = round(t + 0.1, 9)
+        assert t < 10.0, 'never reported stale odometry'
+        h.set_clock(t)
+        h.drain(3)
+        stale_now = any(status_value(s, 'state') == 'stale_odom' for s in h.statuses)
+        assert not stale_now or t - last_odom > 1.0    # never before the timeout
+    stale = next(s for s in h.statuses if status_value(s, 'state') == 'stale_odom')
+    assert stale.level == DiagnosticStatus.WARN
+    assert len(h.commands) > answered
+    assert all((c.linear.x, c.angular.z) == (0.0, 0.0) for c in h.commands[answered:])
+    # Odometry returns: the tracker answers it and leaves the stale state.
+    h.odom(round(t + 0.1, 9), (0.1, 0.0, 0.0))
+    assert status_value(h.statuses[-1], 'state') == 'tracking'
+    assert h.statuses[-1].level != DiagnosticStatus.WARN or float(
+        status_value(h.statuses[-1], 'tube_level')) > 1.0
+    assert not h.tracker._stale
+
+
+def test_missed_departure_requests_a_new_start_once(harness_factory) -> None:
+    h = harness_factory(64, overrides={'departure_tolerance': 0.5})
+    h.publish_plan(start=2.0)
+    for k in range(10):                                # first step 3 s after the start
+        command = h.odom(5.0 + 0.1 * k, (0.0, 0.0, 0.0))
+        assert (command.linear.x, command.angular.z) == (0.0, 0.0)
+        assert status_value(h.statuses[-1], 'state') == 'missed_departure'
+        assert h.statuses[-1].level == DiagnosticStatus.WARN
+    h.spin_until(lambda: h.requests >= 1)
+    h.drain()
+    assert h.requests == 1
+    # The coordinator grants a new start: the tracker waits for it, then departs.
+    h.publish_plan(start=7.0)
+    h.odom(6.9, (0.0, 0.0, 0.0))
+    assert status_value(h.statuses[-1], 'state') == 'waiting'
+    command = h.odom(7.0, (0.0, 0.0, 0.0))
+    assert status_value(h.statuses[-1], 'state') == 'tracking'
+    assert command.linear.x == pytest.approx(0.2)
+    h.drain()
+    assert h.requests == 1
+
+
+def test_parameter_callback_range_checks(harness_factory) -> None:
+    h = harness_factory(65)
+    node = h.tracker
+
+    def accepted(name: str, value: Any) -> bool:
+        return node.set_parameters([Parameter(name, value=value)])[0].successful
+
+    assert not accepted('odom_timeout', 0.0)
+    assert not accepted('odom_timeout', -1.0)
+    assert not accepted('odom_timeout', math.inf)
+    assert node.get_parameter('odom_timeout').value == 1.0
+    assert accepted('odom_timeout', 0.5) and node._odom_timeout == 0.5
+    assert not accepted('departure_tolerance', -0.1)
+    assert accepted('departure_tolerance', 0.0)
+    assert node._controller.departure_tolerance == 0.0
+    assert not accepted('robot_name', 'robot2')
+    assert not accepted('cmd_vel_stamped', True)
+    assert not accepted('tube.margin', 0.5)
+    result = node.set_parameters([Parameter('odom_timeout', value=-2.0)])[0]
+    assert 'odom_timeout' in result.reason and '> 0' in result.reason
+
+
+def test_bad_parameters_refused_at_start_up(tmp_path: FilePath) -> None:
+    data = make_delays(WAYPOINTS, windows=WINDOWS)
+    params = tmp_path / 'delays.yaml'
+    write_delays(params, data)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=66)
+    try:
+        for overrides, message in [({'odom_timeout': -1.0}, 'odom_timeout'),
+                                   ({'departure_tolerance': -0.5}, 'departure_tolerance'),
+                                   ({'robot_name': 'robot7'}, "robot 'robot7'")]:
+            with pytest.raises(InputError, match=message):
+                TrackerNode(context=context, namespace='robot1',
+                            cli_args=['--ros-args', '--params-file', str(params)],
+                            parameter_overrides=[Parameter(k, value=v)
+                                                 for k, v in overrides.items()])
+    finally:
+        rclpy.shutdown(context=context)
+
+
+def test_main_exits_with_status_2_on_bad_parameters(tmp_path: FilePath) -> None:
+    data = make_delays(WAYPOINTS, windows=WINDOWS)
+    params = tmp_path / 'delays.yaml'
+    write_delays(params, data)
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID='67')
+    result = subprocess.run(
+        [sys.executable, '-m', 'skidsync_ros.nodes.tracker', '--ros-args', '-r',
+         '__ns:=/robot1', '--params-file', str(params), '-p', 'odom_timeout:=-1.0'],
+        env=env, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    lines = [line for line in (result.stdout + result.stderr).splitlines() if line.strip()]
+    assert len(lines) == 1 and 'odom_timeout' in lines[0] and 'ERROR' in lines[0]
