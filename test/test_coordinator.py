@@ -335,6 +335,26 @@ def test_bad_parameters_raise_input_error_in_process(delays_file, tmp_path: File
         harness.close()
 
 
+def test_infeasible_request_is_refused_with_reason(tmp_path: FilePath) -> None:
+    """An unbounded window (robot1 parked in robot3's way) makes a late start impossible."""
+    data = make_delays({'robot1': [[0, 0], [20, 0]], 'robot3': [[10, -10], [10, 10]]},
+                       windows={('robot1', 'robot3'): [(-5.0, math.inf)]})
+    path = tmp_path / 'delays.yaml'
+    write_delays(path, data)
+    harness = Harness(29)
+    try:
+        node = coordinator(harness, path)
+        client_node = harness.node('test_client')
+        assert call(client_node.create_client(Trigger, '/robot1/request_start')).success
+        response = call(client_node.create_client(Trigger, '/robot3/request_start'))
+        assert not response.success
+        assert response.message.startswith('error=no_feasible_start; no feasible departure '
+                                           'for robot3')
+        assert node.book.grant_of('robot3') is None
+    finally:
+        harness.close()
+
+
 def coordinator_process(delays: FilePath, domain: int, *extra: str) -> subprocess.Popen:
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
                ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')

@@ -237,9 +237,9 @@ def test_kill_at_random_moments_during_bursts(tmp_path: FilePath) -> None:
                 break
             for robot in pending:
                 assert run.client(robot).wait_for_service(timeout_sec=TIMEOUT)
-            # Kill when the k-th answer arrives (k seeded random, leaving at least two
-            # requests queued), after a seeded random extra of up to 2 ms.
-            kill_after = int(rng.integers(1, len(pending) - 1)) if len(pending) > 2 else 0
+            # Kill when the k-th answer arrives (k seeded random, leaving at least one
+            # request queued), after a seeded random extra of up to 2 ms.
+            kill_after = int(rng.integers(1, len(pending))) if len(pending) > 1 else 0
             extra = float(rng.uniform(0.0, 0.002))
             answers: list[int] = []
             killed = threading.Event()

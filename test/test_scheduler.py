@@ -193,6 +193,16 @@ def test_near_coincident_ends_are_decided_exactly() -> None:
     assert not forbidden(decision.start_time, {'a': 0.0, 'b': 0.0}, 'c', windows)
 
 
+def test_wall_clock_magnitudes_keep_the_offset_outside() -> None:
+    """At t ~ 1.8e9 s one ulp is 2.4e-7 s: the granted offset must still be >= hi."""
+    s = 1797164507.322615862
+    lo, hi = -1.8020617943549917, 8.039863704311994
+    decision = earliest_start(s + 1.0, {'a': s}, 'c', table({('a', 'c'): [(lo, hi)]}))
+    assert decision.start_time - s >= hi
+    assert decision.binding is not None and decision.binding.offset >= hi
+    assert not forbidden(decision.start_time, {'a': s}, 'c', {('a', 'c'): [(lo, hi)]})
+
+
 # --- property tests ------------------------------------------------------------------------
 
 GRID = 64.0          # times on a 1/64 s grid are exact binary fractions: no rounding at all
@@ -288,6 +298,24 @@ def test_lp_agrees_with_rule_on_arbitrary_floats(case) -> None:
     assert abs(decision.start_time - rule.start_time) <= AGREEMENT_TOLERANCE
     assert not forbidden(decision.start_time, granted, 'new', windows)
     assert decision.start_time >= request
+
+
+@PROPERTY
+@given(scenarios(time_strategy=st.floats(-500.0, 500.0, allow_nan=False,
+                                         allow_infinity=False)),
+       st.floats(1.0e9, 2.0e9))
+def test_offsets_outside_windows_at_wall_clock_times(case, base: float) -> None:
+    """Shifted to ROS wall time: every granted offset t - s_g is <= lo or >= hi."""
+    request, granted, windows = case
+    granted = {g: base + s for g, s in granted.items()}
+    try:
+        decision = earliest_start(base + request, granted, 'new', table(windows))
+    except NoFeasibleStartError:
+        return
+    for (other, _), intervals in windows.items():
+        for lo, hi in intervals:
+            offset = decision.start_time - granted[other]
+            assert offset <= lo or offset >= hi
 
 
 @st.composite

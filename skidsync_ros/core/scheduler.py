@@ -26,7 +26,9 @@ Departures from the printed paper (paper-notes 4):
 
 Floating point: membership of ``t`` in a window is always decided on absolute times,
 ``s_g + lo < t < s_g + hi``, computed the same way everywhere, so a start placed exactly on
-a window's right end ``s_g + hi`` is outside that window bit for bit.
+a window's right end ``s_g + hi`` is outside that window bit for bit. The absolute ends are
+rounded outwards (by ulps) so that ``t - s_g`` is outside ``(lo, hi)`` too, which matters
+with wall-clock times of about 1.8e9 s.
 """
 
 from __future__ import annotations
@@ -119,20 +121,15 @@ class StartDecision:
         return self.start_time - self.request_time
 
 
-@dataclass(frozen=True)
 class _Window:
-    other: str
-    start: float          # s_g
-    lo: float             # offset bounds of start_robot - s_g
-    hi: float
+    """One forbidden window of one active robot, with its absolute (rounded-out) ends."""
 
-    @property
-    def abs_lo(self) -> float:
-        return self.start + self.lo
+    __slots__ = ('other', 'start', 'lo', 'hi', 'abs_lo', 'abs_hi')
 
-    @property
-    def abs_hi(self) -> float:
-        return self.start + self.hi
+    def __init__(self, other: str, start: float, lo: float, hi: float) -> None:
+        self.other, self.start, self.lo, self.hi = other, start, lo, hi
+        self.abs_lo = _rounded_out(start, lo, -math.inf)
+        self.abs_hi = _rounded_out(start, hi, math.inf)
 
     def contains(self, t: float) -> bool:
         """Open-interval membership on absolute times (end points are allowed)."""
@@ -140,6 +137,25 @@ class _Window:
 
     def binding(self, t: float) -> Binding:
         return Binding(self.other, (self.lo, self.hi), t - self.start)
+
+
+def _rounded_out(start: float, offset: float, direction: float) -> float:
+    """Return ``start + offset`` in floating point, moved outwards until exact as an offset.
+
+    With large clock values (ROS wall time is about 1.8e9 s, one ulp is 2.4e-7 s) the
+    rounded sum can leave ``end - start`` a hair inside the window. The end is moved by
+    ulps in ``direction`` until ``end - start`` is at or beyond ``offset``, so a start at
+    the end point is admissible both as an absolute time and as an offset.
+    """
+    end = start + offset
+    if math.isfinite(end):
+        if direction > 0:
+            while end - start < offset:
+                end = math.nextafter(end, direction)
+        else:
+            while end - start > offset:
+                end = math.nextafter(end, direction)
+    return end
 
 
 def windows_for_mode(data: DelaysData, mode: str) -> WindowsOf:
