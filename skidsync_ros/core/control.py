@@ -4,14 +4,17 @@ One :class:`TrackingController` runs on each robot. Given the timed reference gr
 the coordinator (a :class:`~skidsync_ros.core.trajectory.TimedTrajectory` and a start
 time) and the measured pose, each control step
 
-1. takes the reference position, heading theta_seg and segment at ``tau = t - start``
-   (eqs. 16, 19-21);
-2. expresses the error in the current segment frame L (eqs. 6-7):
-   ``[ex, ey] = R(theta_seg)' (p - p_ref)``, ``eth = wrap(theta - theta_seg)``. Since
-   ``p_ref = q0 + vD t [cos, sin]``, this is exactly ``q_L - q_D`` of the paper;
+1. takes the reference position, the reference heading theta_D and the segment at
+   ``tau = t - start`` (eqs. 16, 19-21); theta_D is the segment heading on straight
+   stretches and the blended heading around waypoints
+   (:meth:`~skidsync_ros.core.trajectory.TimedTrajectory.heading_and_rate_at`);
+2. expresses the error in the frame L of that heading (eqs. 6-7):
+   ``[ex, ey] = R(theta_D)' (p - p_ref)``, ``eth = wrap(theta - theta_D)``. On a straight
+   stretch ``p_ref = q0 + vD t [cos, sin]``, so this is exactly ``q_L - q_D`` of the paper;
 3. builds the augmented state ``xi = [e_k; u_{k-1}; ...; u_{k-Nbar}]`` (paper-notes 1),
-   where ``u = du = u_hat - [vD, 0]`` are the deviations of the commands sent before.
-   They are frame independent, so nothing is rotated at a segment switch;
+   where ``u = du = u_hat - [vD, w_D]`` are the deviations of the commands sent before
+   from the nominal command of their period. They are frame independent, so nothing is
+   rotated when the reference heading turns;
 4. applies the synthesised gain, ``du = K xi`` (eqs. 9-11: the synthesis absorbs the slip
    of eq. 5 and the channel delay, so the law itself has no slip estimate), and
    ``u_hat = [vD, w_D] + du`` with the feed-forward yaw rate w_D of filleted corners;
@@ -73,13 +76,33 @@ def saturate(v: float, w: float, speed_min: float, speed_max: float,
     return (min(max(v, speed_min), speed_max), min(max(w, -yaw_rate_max), yaw_rate_max))
 
 
+def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
+    """Yaw (rad, CCW about z, REP 103) of a quaternion; scale-invariant.
+
+    The tracker node reads the odometry heading with it; the pure closed loop
+    (:mod:`skidsync_ros.core.closed_loop`) passes its poses through the same conversion.
+
+    Raises:
+        InputError: a zero or non-finite quaternion.
+
+    """
+    norm = x * x + y * y + z * z + w * w
+    if not math.isfinite(norm) or norm <= 0.0:
+        raise InputError(f'expected a non-zero finite orientation quaternion, got '
+                         f'({x}, {y}, {z}, {w})')
+    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
+
+
 def tracking_error(trajectory: TimedTrajectory, tau: float,
                    pose: Sequence[float]) -> tuple[np.ndarray, int]:
-    """Error ``e = [ex, ey, eth]`` in the segment frame L at time tau after departure.
+    """Error ``e = [ex, ey, eth]`` in the reference frame L at time tau after departure.
 
-    Eqs. 6-7: ``[ex, ey] = R_E^L(theta_seg) (p - p_ref)``, where ``R_E^L`` is the transpose of
-    :func:`~skidsync_ros.core.trajectory.rotation`, and ``eth = wrap(theta - theta_seg)``.
-    Before departure the reference is the start, after arrival the goal.
+    Eqs. 6-7: ``[ex, ey] = R_E^L(theta_D) (p - p_ref)``, where ``R_E^L`` is the transpose of
+    :func:`~skidsync_ros.core.trajectory.rotation`, and ``eth = wrap(theta - theta_D)``,
+    with theta_D the (blended) reference heading of
+    :meth:`~skidsync_ros.core.trajectory.TimedTrajectory.reference_at`: the segment
+    heading on straight stretches. Before departure the reference is the start, after
+    arrival the goal.
 
     Returns:
         The error (3,) and the index of the active segment.
@@ -145,7 +168,7 @@ class ControlOutput:
     Attributes:
         v: forward speed command u_hat[0], m/s (saturated).
         w: yaw-rate command u_hat[1], rad/s (saturated).
-        error: ``(ex, ey, eth)`` in the segment frame (m, m, rad); zeros without a plan.
+        error: ``(ex, ey, eth)`` in the reference frame (m, m, rad); zeros without a plan.
         segment: active segment index; -1 without a plan.
         tube_level: ``xi' P xi / c(tau)``; NaN without a plan.
         motor_speeds: ``(rho_r, rho_l)`` of eq. 3, rad/s.

@@ -88,6 +88,7 @@ class DelaysData:
     speed_max: float
     yaw_rate_max: float
     method: str = 'exact'
+    departure_tolerance: float = 0.0
     scenario_name: str = ''
     scenario_digest: str = ''
     extra: dict[str, Any] = field(default_factory=dict)
@@ -146,6 +147,7 @@ def delays_to_parameters(data: DelaysData) -> dict[str, Any]:
         'scenario_name': data.scenario_name,
         'scenario_digest': data.scenario_digest,
         'method': data.method,
+        'departure_tolerance': float(data.departure_tolerance),
         'robots': list(data.robots),
         'gamma': float(data.gamma),
         'safety_distance': float(data.safety_distance),
@@ -239,7 +241,7 @@ def write_delays(path: str | Path, data: DelaysData, header: str = '') -> None:
 _KNOWN = ('format_version', 'scenario_name', 'scenario_digest', 'method', 'robots', 'gamma',
           'safety_distance', 'nominal_speed', 'sampling_time', 'delay_steps', 'track_gauge',
           'gear_radius', 'delta_lower', 'delta_upper', 'windows', 'tube', 'trajectories',
-          'tube_levels', 'limits')
+          'tube_levels', 'limits', 'departure_tolerance')
 _TUBE_KEYS = ('xy', 'K', 'K_shape', 'P', 'P_shape', 'lambda', 'margin', 'corner_level_max')
 _LIMIT_KEYS = ('error_box', 'speed_min', 'speed_max', 'yaw_rate_max')
 
@@ -632,10 +634,21 @@ def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> Delay
         speed_max=speed_max,
         yaw_rate_max=check.number(limits, 'yaw_rate_max', 'limits.', positive=True),
         method=check.string(params, 'method', 'exact', nonempty=True),
+        departure_tolerance=_departure_tolerance(check, params),
         scenario_name=check.string(params, 'scenario_name', ''),
         scenario_digest=check.string(params, 'scenario_digest', ''),
         extra={k: v for k, v in params.items() if k not in _KNOWN},
     )
+
+
+def _departure_tolerance(check: Any, params: Mapping[str, Any]) -> float:
+    """Optional ``departure_tolerance`` (s, >= 0): the windows are widened by it."""
+    if 'departure_tolerance' not in params:
+        return 0.0
+    value = check.number(params, 'departure_tolerance')
+    if value < 0.0:
+        raise check.fail('departure_tolerance', f'expected a number >= 0, got {value:g}')
+    return value
 
 
 def load_delays(path: str | Path) -> DelaysData:

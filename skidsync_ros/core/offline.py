@@ -29,7 +29,7 @@ from skidsync_ros.core.errors import InputError
 from skidsync_ros.core.scenario import Scenario
 from skidsync_ros.core.trajectory import TimedTrajectory, TubePiece, wrap_angle, world_shape
 from skidsync_ros.core.tube import level_profile, synthesize_tube, Tube
-from skidsync_ros.core.windows import fleet_windows, windows_matrices
+from skidsync_ros.core.windows import fleet_windows, merge_intervals, windows_matrices
 
 # Largest heading spread (rad) of the chords merged into one tube piece.
 CHORD_GROUP_SPREAD = math.radians(6.0)
@@ -243,6 +243,36 @@ def robot_pieces(trajectory: TimedTrajectory, tube: Tube, levels: np.ndarray,
     return [start_dwell] + pieces + [goal_dwell]
 
 
+def default_departure_tolerance(windows: dict[tuple[str, str], list[tuple[float, float]]],
+                                sampling_time: float) -> float:
+    """The departure tolerance derived from the slack the windows leave (s).
+
+    A tracker departs at its first control step at or after its granted start, so up to
+    one period late: the tolerance is at least Ts. Beyond that it is a quarter of the
+    narrowest safe gap between two forbidden intervals of any pair (widening by it keeps
+    three quarters of every gap), capped at 10 Ts.
+    """
+    gaps = [b[0] - a[1] for intervals in windows.values()
+            for a, b in zip(intervals[:-1], intervals[1:])]
+    narrowest = min(gaps, default=math.inf)
+    return float(min(max(sampling_time, 0.25 * narrowest), 10.0 * sampling_time))
+
+
+def widen_windows(windows: dict[tuple[str, str], list[tuple[float, float]]],
+                  tolerance: float) -> dict[tuple[str, str], list[tuple[float, float]]]:
+    """Widen every forbidden interval by the departure tolerance on both sides.
+
+    If each robot departs within ``[s, s + tolerance]`` of its grant, every pair's actual
+    offset is within ``tolerance`` of the granted one; a granted offset outside the
+    widened windows therefore keeps the actual one outside the exact windows.
+    """
+    widened = {}
+    for pair, intervals in windows.items():
+        widened[pair] = merge_intervals([(lo - tolerance, hi + tolerance)
+                                         for lo, hi in intervals])
+    return widened
+
+
 @dataclass
 class OfflineResult:
     """Everything the offline phase computes for a scenario."""
@@ -254,6 +284,8 @@ class OfflineResult:
     pieces: dict[str, list[TubePiece]]
     windows: dict[tuple[str, str], list[tuple[float, float]]]
     method: str
+    departure_tolerance: float
+    exact_windows: dict[tuple[str, str], list[tuple[float, float]]]
 
     def delays_data(self) -> DelaysData:
         """The delays-file content (eq. 36 matrices, windows, tube, references)."""
@@ -275,7 +307,8 @@ class OfflineResult:
                           corner_level_max=self.tube.level_max),
             error_box=scenario.limits.error_box, speed_min=scenario.limits.speed_min,
             speed_max=scenario.limits.speed_max, yaw_rate_max=scenario.limits.yaw_rate_max,
-            method=self.method, scenario_name=scenario.name,
+            method=self.method, departure_tolerance=self.departure_tolerance,
+            scenario_name=scenario.name,
             scenario_digest=scenario.digest)
 
 
@@ -301,8 +334,13 @@ def prepare_references(scenario: Scenario, tube: Tube
 
 
 def run_offline(scenario: Scenario, method: str = 'exact', jobs: int = 1,
-                progress: Optional[Progress] = None) -> OfflineResult:
-    """The whole offline phase for a scenario (see the module docstring)."""
+                progress: Optional[Progress] = None,
+                departure_tolerance: Optional[float] = None) -> OfflineResult:
+    """The whole offline phase for a scenario (see the module docstring).
+
+    The windows written to the delays file are the exact ones widened by the departure
+    tolerance (:func:`default_departure_tolerance` unless given).
+    """
     say = progress or (lambda message: None)
     tube = synthesize_tube(scenario, progress=say)
     trajectories, levels = prepare_references(scenario, tube)
@@ -324,8 +362,14 @@ def run_offline(scenario: Scenario, method: str = 'exact', jobs: int = 1,
                              'offset (their starts or goals are too close): expected them at '
                              'least 2 gamma plus their tubes apart', file=scenario.source,
                              key='robots', robot=second)
+    tolerance = (default_departure_tolerance(windows, scenario.control.sampling_time)
+                 if departure_tolerance is None else float(departure_tolerance))
+    if tolerance < 0.0 or not math.isfinite(tolerance):
+        raise InputError(f'expected a finite departure tolerance >= 0 s, got {tolerance}')
+    say(f'departure tolerance: {tolerance:.2f} s (windows widened by it)')
     return OfflineResult(scenario=scenario, tube=tube, trajectories=trajectories,
-                         levels=levels, pieces=pieces, windows=windows, method=method)
+                         levels=levels, pieces=pieces, windows=widen_windows(windows, tolerance),
+                         method=method, departure_tolerance=tolerance, exact_windows=windows)
 
 
 def scenario_tube_pieces(scenario: Scenario

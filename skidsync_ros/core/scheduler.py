@@ -279,16 +279,17 @@ def earliest_start_lp(request_time: float, granted: Mapping[str, float], robot: 
     Windows entirely below L or above U are satisfied by every t in [L, U] and are left
     out. In hull mode each robot has one window, which is exactly (39) "or" (41).
 
-    Given the binaries, (37)-(41) reduce to an LP whose optimum is the largest chosen right
-    end (or ``t_req``): that active constraint is the binding one, and its value is taken
-    bit-exact. HiGHS decides feasibility with tolerances (about 1e-6), so the start is
+    Given the binaries, (37)-(41) reduce to an LP whose optimum is a vertex: ``t_req`` or a
+    right end ``s_g + hi``. The start is the first vertex at or above the MILP's optimum
+    minus :data:`AGREEMENT_TOLERANCE`, taken bit-exact, and its window is the binding
+    constraint. HiGHS decides feasibility with tolerances (about 1e-6), so the start is
     verified against the open windows in exact arithmetic; if it lies inside a window
-    ``(s_g + lo, s_g + hi)`` by less than the tolerance, the valid cut ``t >= s_g + hi`` is
-    added and the MILP is solved again.
+    ``(s_g + lo, s_g + hi)``, no point of ``[start, s_g + hi)`` is admissible, the valid
+    cut ``t >= s_g + hi`` is added and the MILP is solved again.
 
     Raises:
         NoFeasibleStartError: the MILP is infeasible.
-        SchedulerError: HiGHS failed, or its optimum lies above its active constraint.
+        SchedulerError: HiGHS failed, or its optimum is no vertex.
 
     """
     request_time = float(request_time)
@@ -313,13 +314,19 @@ def earliest_start_lp(request_time: float, granted: Mapping[str, float], robot: 
             raise NoFeasibleStartError(robot, request_time,
                                        'the windows of the active robots leave no common gap')
         after, t_milp = solution
+        # The LP optimum for the chosen binaries is a vertex: t_req (or the cut) or a right
+        # end. Take the first vertex at or above t_milp - tolerance, bit-exact; a binary that
+        # HiGHS set only within its tolerance cannot push the start up this way.
+        floor = t_milp - AGREEMENT_TOLERANCE
         start, source = lower, lower_source
-        for window in after:
-            if window.abs_hi > start:
-                start, source = window.abs_hi, window
-        if t_milp > start + AGREEMENT_TOLERANCE:
-            raise SchedulerError(f'MILP optimum {t_milp:.9f} s for {robot} lies above its '
-                                 f'active constraint {start:.9f} s')
+        if lower < floor:
+            ends = [w for group in groups for w in group if floor <= w.abs_hi <= upper]
+            if not ends:
+                raise SchedulerError(f'MILP optimum {t_milp:.9f} s for {robot} is no vertex')
+            first = min(w.abs_hi for w in ends)
+            tied = [w for w in ends if w.abs_hi == first]
+            start = first
+            source = next((w for w in tied if w in after), tied[0])
         conflict = next((w for group in groups for w in group if w.contains(start)), None)
         if conflict is None:
             binding = source.binding(start) if source is not None else None

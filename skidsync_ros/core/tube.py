@@ -319,6 +319,7 @@ def _diagnose_infeasible(scenario: Scenario) -> str:
     candidates: list[tuple[str, dict[str, object]]] = [
         ('limits.yaw_rate_max_degps', {'inputs': [inputs[0], 2.0 * inputs[1]]}),
         ('control.slip_band', {'slip_band': scenario.control.slip_band * 0.5}),
+        ('control.slip_band', {'slip_band': scenario.control.slip_band * 0.4}),
         ('control.max_delay_s', {'max_delay': 0.0}),
         ('limits.speed_max_mps', {'inputs': [2.0 * inputs[0], inputs[1]]}),
         ('limits (error box)', {'box': [2.0 * value for value in box]}),

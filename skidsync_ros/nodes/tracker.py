@@ -59,9 +59,11 @@ from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import Trigger
 
 from skidsync_ros.core.control import (
-    ControlOutput, MISSED_DEPARTURE, STALE_ODOM, TrackingController, trajectory_from_stamps)
+    ControlOutput, MISSED_DEPARTURE, STALE_ODOM, TrackingController, trajectory_from_stamps,
+    yaw_from_quaternion)
 from skidsync_ros.core.delays import DelaysData, parse_delays
 from skidsync_ros.core.errors import InputError
+from skidsync_ros.nodes.simulation import make_executor
 
 NODE_NAME = 'tracker'
 DEFAULTS: dict[str, Any] = {
@@ -76,20 +78,6 @@ RUNTIME_PARAMETERS = ('odom_timeout', 'departure_tolerance')
 def stamp_nanoseconds(stamp: Any) -> int:
     """Nanoseconds of a builtin_interfaces/Time, exactly (integer arithmetic)."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
-def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
-    """Yaw (rad, CCW about z, REP 103) of a quaternion; scale-invariant.
-
-    Raises:
-        InputError: a zero or non-finite quaternion.
-
-    """
-    norm = x * x + y * y + z * z + w * w
-    if not math.isfinite(norm) or norm <= 0.0:
-        raise InputError(f'expected a non-zero finite orientation quaternion, got '
-                         f'({x}, {y}, {z}, {w})')
-    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
 
 def positive_seconds(name: str, value: Any, allow_zero: bool) -> float:
@@ -375,7 +363,12 @@ class TrackerNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    """Run the tracker; bad parameters log one error line and exit with status 2."""
+    """Run the tracker; bad parameters log one error line and exit with status 2.
+
+    The node spins on rclpy's EventsExecutor where this rclpy has it (about half the CPU
+    time per lockstep step), else on the SingleThreadedExecutor
+    (:func:`skidsync_ros.nodes.simulation.make_executor`).
+    """
     rclpy.init(args=args)
     try:
         node = TrackerNode()
@@ -383,11 +376,14 @@ def main(args: list[str] | None = None) -> None:
         rclpy.logging.get_logger(NODE_NAME).error(f'bad parameters: {error}')
         rclpy.try_shutdown()
         sys.exit(2)
+    executor = make_executor('auto')
+    executor.add_node(node)
     try:
-        rclpy.spin(node)
+        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
 

@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "paper's alpha grid (eqs. 20-31), for cross-checks")
     parser.add_argument('--jobs', type=int, default=1,
                         help='robot pairs computed in parallel (default 1)')
+    parser.add_argument('--departure-tolerance', type=float, default=None, metavar='S',
+                        help='seconds a robot may depart after its grant; the windows are '
+                        'widened by it (default: derived from the windows, >= Ts)')
     parser.add_argument('--quiet', action='store_true', help='no progress output')
     return parser
 
@@ -70,7 +73,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         progress(f'scenario {scenario.name!r}: {len(scenario.robots)} robots, '
                  f'2 gamma = {2 * scenario.gamma:.4f} m')
         result = run_offline(scenario, method=args.method, jobs=args.jobs,
-                             progress=progress)
+                             progress=progress,
+                             departure_tolerance=args.departure_tolerance)
         data = result.delays_data()
         header = (f'Delays file written by: offline {args.scenario} -o {args.output} '
                   f'--method {args.method}\nScenario sha256: {scenario.digest}\n'
@@ -88,7 +92,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print(format_matrix(data.delta_lower))
     print('delta_upper, s:')
     print(format_matrix(data.delta_upper))
-    print('exact forbidden windows of start_j - start_i, s:')
+    print(f'departure tolerance: {data.departure_tolerance:.2f} s')
+    print('forbidden windows of start_j - start_i (exact, widened by the tolerance), s:')
     for (first, second), intervals in sorted(data.windows.items()):
         text = ', '.join(f'({lo:.2f}, {hi:.2f})' for lo, hi in intervals)
         print(f'  {first} -> {second}: {text}')
