@@ -21,7 +21,8 @@ venv: $(STAMP)
 
 ## The main job: the paper's experiment end to end (offline phase, runs, report).
 demo: $(STAMP)
-	$(VENV)/bin/offline config/paper_scenario.yaml -o results/paper_delays.yaml
+	$(VENV)/bin/experiment --scenario config/paper_scenario.yaml --runs 10 --seed 1 \
+		--output results
 
 ## Regenerate the shipped delays file from the shipped scenario.
 offline: $(STAMP)
@@ -41,6 +42,8 @@ colcon-check: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_windows.py
+	$(PY) benchmarks/bench_coordinator.py
+	$(PY) benchmarks/bench_lockstep.py
 
 clean:
 	rm -rf build install log results .pytest_cache

@@ -275,9 +275,26 @@ def bench_cross_process(count: int, rounds: int, state_file: bool) -> list[float
             log.close()
 
 
+def bench_state_write(samples: int) -> None:
+    """Time the durable write of a 20-robot state file (temp, fsync, rename, dir fsync)."""
+    data = synthetic_fleet(20, 220)
+    with tempfile.TemporaryDirectory() as directory:
+        book = GrantBook.from_delays(data, 'exact', Path(directory) / 's.json')
+        for robot in data.robots:
+            book.request(robot, 0.0)
+        grants = book.grants()
+        times = []
+        for k in range(samples):
+            begin = time.perf_counter()
+            book.state.save(grants, 21 + k)
+            times.append(time.perf_counter() - begin)
+    print(f'  state file write (20 grants, atomic_write_text) {percentiles(times)}')
+
+
 def bench_latency(rounds_small: int, rounds_large: int) -> None:
     """Print the latency table for 3 and 20 robots."""
     print('\n== 2. request_start round-trip latency (sim time; every call a new grant)')
+    bench_state_write(100)
     for count, rounds in ((3, rounds_small), (20, rounds_large)):
         for state in (False, True):
             label = 'state file' if state else 'no state  '

@@ -46,7 +46,7 @@ os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
 import yaml  # noqa: E402
 
-from skidsync_ros.core.delays import DelaysData, delays_to_parameters  # noqa: E402
+from skidsync_ros.core.delays import DelaysData, delays_to_parameters, write_delays  # noqa: E402
 from skidsync_ros.core.physics import FleetSimulator  # noqa: E402
 from skidsync_ros.core.scenario import load_scenario, Scenario  # noqa: E402
 
@@ -94,14 +94,8 @@ def make_case(robots: int, directory: Path) -> tuple[Path, Path, Scenario, Delay
     scenario_path.write_text(yaml.safe_dump(document), encoding='utf-8')
     delays = make_delays({r['name']: r['waypoints_m'] for r in document['robots']},
                          speed=SPEED, sampling_time=SAMPLING_TIME)
-    parameters = delays_to_parameters(delays)
-    if not parameters['windows']:
-        # rcl's parameter-file parser rejects 'windows: {}'; parse_delays allows it missing.
-        del parameters['windows']
     delays_path = directory / f'delays_{robots}.yaml'
-    delays_path.write_text(yaml.safe_dump({'/**': {'ros__parameters': parameters}},
-                                          default_flow_style=None, width=99),
-                           encoding='utf-8')
+    write_delays(delays_path, delays)
     return scenario_path, delays_path, load_scenario(scenario_path), delays
 
 

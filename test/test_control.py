@@ -55,13 +55,35 @@ def test_error_on_non_axis_aligned_segment() -> None:
 
 
 def test_error_after_a_corner_uses_the_new_segment_frame() -> None:
-    # (0,0) -> (2,0) -> (2,2): waypoint 1 at t = 10 s; at tau = 12 s the reference is
-    # (2, 0.4) heading +90 deg. World offset (0.1, 0.1) gives ex = 0.1, ey = -0.1.
-    controller = started([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]], start=-11.5)
-    controller.step(-11.5, (0.0, 0.0, 0.0))
-    out = controller.step(0.5, (2.1, 0.5, math.pi / 2.0 - 0.1))
+    # (0,0) -> (2,0) -> (2,2): waypoint 1 at t = 10 s, heading blend over [5, 15] s. At
+    # tau = 16 s the reference is (2, 1.2) heading +90 deg. World offset (0.1, 0.1) gives
+    # ex = 0.1, ey = -0.1.
+    controller = started([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]], start=-15.5)
+    controller.step(-15.5, (0.0, 0.0, 0.0))
+    out = controller.step(0.5, (2.1, 1.3, math.pi / 2.0 - 0.1))
     assert out.segment == 1
     assert out.error == pytest.approx((0.1, -0.1, -0.1), abs=1e-12)
+
+
+def test_error_at_a_corner_uses_the_blended_heading() -> None:
+    # Same corner: the heading turns at pi/20 rad/s over [5, 15] s, so it is pi/4 at the
+    # waypoint (tau = 10 s, reference (2, 0), segment 1) and pi/8 at tau = 7.5 s
+    # (reference (1.5, 0), segment 0). World offset (0.1, -0.1) at pi/4:
+    # ex = (0.1 - 0.1) / sqrt 2 = 0, ey = (-0.1 - 0.1) / sqrt 2.
+    controller = started([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]], start=0.0)
+    controller.step(0.0, (0.0, 0.0, 0.0))
+    out = controller.step(10.0, (2.1, -0.1, math.pi / 4.0 + 0.05))
+    assert out.segment == 1
+    assert out.error == pytest.approx((0.0, -0.2 / math.sqrt(2.0), 0.05), abs=1e-12)
+    # World offset (0, 0.2) at pi/8: ex = 0.2 sin(pi/8), ey = 0.2 cos(pi/8).
+    out = controller.step(7.5, (1.5, 0.2, 0.0))
+    assert out.segment == 0
+    assert out.error == pytest.approx((0.2 * math.sin(math.pi / 8.0),
+                                       0.2 * math.cos(math.pi / 8.0), -math.pi / 8.0),
+                                      abs=1e-12)
+    # Outside the blend the heading is the segment's: at tau = 4.9 s it is 0.
+    out = controller.step(4.9, (0.98, 0.1, 0.0))
+    assert out.error == pytest.approx((0.0, 0.1, 0.0), abs=1e-12)
 
 
 @settings(derandomize=True, max_examples=100, deadline=None)
@@ -96,23 +118,103 @@ def history_gain(delay_steps: int) -> np.ndarray:
 def test_gain_acts_on_error_and_stored_commands() -> None:
     controller = started([[0.0, 0.0], [10.0, 0.0]], start=0.0, delay_steps=2)
     controller._gain = history_gain(2)
-    expected = [(0.3, -0.05), (0.35, -0.05), (0.375, -0.0375), (0.3875, -0.0375)]
+    # ex = -0.1, ey = 0.05; the history starts at the zero commands [-vD, 0]:
+    # k=0: dv = 0.1 + 0.5 (-0.2) = 0,     dw = -0.05 - 0.25 * 0     = -0.05
+    # k=1: dv = 0.1 + 0.5 * 0 = 0.1,      dw = -0.05 - 0.25 * 0     = -0.05
+    # k=2: dv = 0.1 + 0.5 * 0.1 = 0.15,   dw = -0.05 - 0.25 (-0.05) = -0.0375
+    # k=3: dv = 0.1 + 0.5 * 0.15 = 0.175, dw = -0.05 - 0.25 (-0.05) = -0.0375
+    expected = [(0.2, -0.05), (0.3, -0.05), (0.35, -0.0375), (0.375, -0.0375)]
     for k, (v, w) in enumerate(expected):
         t = 0.1 * k
         out = controller.step(t, (0.2 * t - 0.1, 0.05, 0.0))   # ex = -0.1, ey = 0.05
         assert (out.v, out.w) == pytest.approx((v, w), abs=1e-12)
-    # History holds the deviations from [vD, 0], newest first.
-    assert controller.history == pytest.approx(np.array([[0.1875, -0.0375],
-                                                         [0.175, -0.0375]]), abs=1e-12)
+    # History holds the deviations from [vD, w_D] (w_D = 0 here), newest first.
+    assert controller.history == pytest.approx(np.array([[0.175, -0.0375],
+                                                         [0.15, -0.0375]]), abs=1e-12)
 
 
-def test_history_is_not_rotated_at_a_segment_switch() -> None:
+def test_history_at_departure_is_the_zero_commands() -> None:
+    # Before departure the robot was sent u_hat = 0, i.e. du = [-vD, 0] in every slot.
+    controller = started([[0.0, 0.0], [10.0, 0.0]], start=1.0, delay_steps=3)
+    expected = np.array([[-0.2, 0.0]] * 3)
+    assert controller.history == pytest.approx(expected, abs=0.0)
+    assert controller.step(0.5, (0.0, 0.0, 0.0)).state == WAITING
+    assert controller.history == pytest.approx(expected, abs=0.0)
+    # A gain on the oldest stored command only: du = [0.5 dv_{k-3}, 0.25 dv_{k-3}].
+    gain = np.zeros((2, 9))
+    gain[0, 7] = 0.5
+    gain[1, 7] = 0.25
+    controller._gain = gain
+    out = controller.step(1.0, (0.0, 0.0, 0.0))
+    assert out.state == TRACKING
+    assert (out.v, out.w) == pytest.approx((0.2 - 0.1, -0.05), abs=1e-12)
+    assert controller.history == pytest.approx(np.array([[-0.1, -0.05], [-0.2, 0.0],
+                                                         [-0.2, 0.0]]), abs=1e-12)
+    # A new plan (and clearing it) restores the departure history.
+    controller.set_reference(controller.trajectory, 5.0)
+    assert controller.history == pytest.approx(expected, abs=0.0)
+    controller.step(1.1, (0.0, 0.0, 0.0))
+    controller.clear_reference()
+    assert controller.history == pytest.approx(expected, abs=0.0)
+
+
+# An arc: 5 s straight east, three 1 s chords turning 10 deg each, then 5 s straight at
+# 30 deg. Each vertex blends over +-0.5 s, so the reference turns at 10 deg/s on
+# [4.5, 7.5) s and not at all elsewhere.
+ARC_RATE = math.radians(10.0)
+
+
+def arc_points() -> list[list[float]]:
+    points = [np.array([0.0, 0.0]), np.array([1.0, 0.0])]
+    for heading_deg, length in ((10.0, 0.2), (20.0, 0.2), (30.0, 0.2), (30.0, 1.0)):
+        heading = math.radians(heading_deg)
+        points.append(points[-1] + length * np.array([math.cos(heading), math.sin(heading)]))
+    return [p.tolist() for p in points]
+
+
+def on_reference(controller: TrackingController, tau: float) -> tuple[float, float, float]:
+    reference, heading, _ = controller.trajectory.reference_at(tau)
+    return float(reference[0]), float(reference[1]), heading
+
+
+def test_feed_forward_yaw_rate_on_an_arc() -> None:
+    controller = started(arc_points(), start=0.0)
+    controller._gain = np.zeros_like(controller._gain)     # u_hat = [vD, w_D] exactly
+    controller.step(0.0, (0.0, 0.0, 0.0))
+    for tau, rate in ((4.4, 0.0), (4.5, ARC_RATE), (5.0, ARC_RATE), (6.2, ARC_RATE),
+                      (7.4, ARC_RATE), (7.5, 0.0), (9.0, 0.0)):
+        out = controller.step(tau, on_reference(controller, tau))
+        assert out.state == TRACKING
+        assert (out.v, out.w) == pytest.approx((0.2, rate), abs=1e-12)
+        assert out.error == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
+    # Blended heading: 15 deg in the middle of the second chord's blend (tau = 6 s).
+    _, heading, segment = controller.trajectory.reference_at(6.0)
+    assert heading == pytest.approx(math.radians(15.0), abs=1e-12) and segment == 2
+
+
+def test_history_stores_the_deviation_from_the_feed_forward() -> None:
+    # dv = -ex + 0.5 dv_{k-1}, dw = -ey - 0.25 dw_{k-2}, on the reference (e = 0). If the
+    # history stored w instead of w - w_D, dw would become -0.25 w_D on the arc.
+    controller = started(arc_points(), start=0.0, delay_steps=2)
+    controller._gain = history_gain(2)
+    controller.step(0.0, (0.0, 0.0, 0.0))                  # departure: dv = -0.1
+    dv = -0.1
+    for k in range(8):
+        tau = 4.6 + 0.1 * k
+        dv *= 0.5
+        out = controller.step(tau, on_reference(controller, tau))
+        assert (out.v, out.w) == pytest.approx((0.2 + dv, ARC_RATE), abs=1e-12)
+    assert controller.history == pytest.approx(np.array([[dv, 0.0], [2.0 * dv, 0.0]]),
+                                               abs=1e-12)
+
+
+def test_history_is_not_rotated_when_the_heading_turns() -> None:
     controller = started([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]], start=9.8, delay_steps=2)
     assert controller.step(9.8, (0.0, 0.0, 0.0)).state == TRACKING
-    assert controller.step(19.7, (1.95, 0.05, 0.1)).segment == 0
+    assert controller.step(19.7, (1.85, -0.1, 0.9)).segment == 0
     before = controller.history[0].copy()
     assert np.all(np.abs(before) > 0.01)
-    out = controller.step(19.8, (2.0, 0.0, 0.1))
+    out = controller.step(19.8, (1.9, -0.1, 0.9))
     assert out.state == TRACKING and out.segment == 1
     assert controller.history[1] == pytest.approx(before, abs=0.0)
 
@@ -204,10 +306,11 @@ def test_clear_reference_returns_to_waiting() -> None:
 def test_tube_level_normalised_by_the_level_schedule() -> None:
     controller = started([[0.0, 0.0], [10.0, 0.0]], start=0.0, delay_steps=1)
     controller._data.tube_levels['robot1'] = np.array([[0.0, 1.0], [5.0, 4.0]])
-    # P = diag(25, 11.1, 4, 25, 25): e = (-0.1, 0.15, 0.25) gives 0.25 + 0.25 + 0.25.
+    # P = diag(25, 11.1, 4, 25, 25): e = (-0.1, 0.15, 0.25) gives 0.25 + 0.25 + 0.25, and
+    # the departure history [-vD, 0] adds 25 * 0.2^2 = 1.
     out = controller.step(1.0, (0.2 - 0.1, 0.15, 0.25))
-    assert out.tube_level == pytest.approx(0.75)
-    # The stored command (dv, dw) = K xi adds 25 dv^2 + 25 dw^2 to the next xi' P xi.
+    assert out.tube_level == pytest.approx(1.75)
+    # The stored command (dv, dw) = K xi replaces it: 25 dv^2 + 25 dw^2.
     dv, dw = out.v - 0.2, out.w
     out = controller.step(6.0, (1.2 - 0.1, 0.15, 0.25))
     assert out.tube_level == pytest.approx((0.75 + 25 * dv ** 2 + 25 * dw ** 2) / 4.0)

@@ -216,7 +216,7 @@ def harness_factory(tmp_path: FilePath):
 
 
 def test_distances_min_distance_and_labels(harness_factory) -> None:
-    h = harness_factory(70)
+    h = harness_factory(100)
     h.pose('robot1', 1.0, 0.0, 0.0)
     h.pose('robot2', 1.0, 3.0, 4.0)
     h.drain()
@@ -243,7 +243,7 @@ def test_distances_min_distance_and_labels(harness_factory) -> None:
 
 
 def test_one_warning_per_violation(harness_factory) -> None:
-    h = harness_factory(71)
+    h = harness_factory(101)
     gaps = [2.0, 0.8, 0.5, 0.7, 1.0, 0.3, 0.3]       # violations begin at 0.8 and at 0.3
     for k, gap in enumerate(gaps):
         h.round(float(k), {'robot1': (0.0, 0.0), 'robot2': (gap, 0.0), 'robot3': (9.0, 9.0)})
@@ -258,7 +258,7 @@ def test_one_warning_per_violation(harness_factory) -> None:
 
 
 def test_markers_footprints_tube_and_paths(harness_factory) -> None:
-    h = harness_factory(72)
+    h = harness_factory(102)
     h.set_clock(10.0)
     trajectory = h.data.trajectories['robot1']
     plan = Path()
@@ -304,7 +304,7 @@ def test_markers_footprints_tube_and_paths(harness_factory) -> None:
 
 def test_parameters_checked_at_start_up_and_run_time(harness_factory,
                                                      tmp_path: FilePath) -> None:
-    h = harness_factory(73)
+    h = harness_factory(103)
 
     def accepted(name: str, value: Any) -> bool:
         return h.monitor.set_parameters([Parameter(name, value=value)])[0].successful
@@ -324,7 +324,7 @@ def test_parameters_checked_at_start_up_and_run_time(harness_factory,
 def test_main_exits_with_status_2_on_bad_parameters(tmp_path: FilePath) -> None:
     params = tmp_path / 'delays.yaml'
     write_delays(params, make_delays(WAYPOINTS, windows=WINDOWS))
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID='74')
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID='104')
     result = subprocess.run(
         [sys.executable, '-m', 'skidsync_ros.nodes.monitor', '--ros-args', '--params-file',
          str(params), '-p', 'path_max_points:=1'],

@@ -65,10 +65,8 @@ def files(tmp_path: Path) -> tuple[Path, Path, DelaysData]:
     """A scenario file, a matching delays file and its data."""
     scenario = tmp_path / 'scenario.yaml'
     scenario.write_text(yaml.safe_dump(SCENARIO), encoding='utf-8')
-    # A window keeps 'windows' non-empty: rcl cannot parse the 'windows: {}' that
-    # write_delays emits for a fleet without conflicts (reported to its owner).
-    delays = make_delays({robot['name']: robot['waypoints_m'] for robot in SCENARIO['robots']},
-                         windows={('robot1', 'robot2'): [(-4.0, 4.0)]})
+    # No pair conflicts: write_delays leaves 'windows' out, which rcl can parse.
+    delays = make_delays({robot['name']: robot['waypoints_m'] for robot in SCENARIO['robots']})
     path = tmp_path / 'delays.yaml'
     write_delays(path, delays)
     return scenario, path, delays

@@ -56,8 +56,9 @@ class Harness:
     """A tracker for robot1 and a tester node in their own context and domain."""
 
     def __init__(self, domain_id: int, tmp_path: FilePath, overrides: Optional[dict] = None,
-                 stamped: bool = False) -> None:
-        self.data: DelaysData = make_delays(WAYPOINTS, windows=WINDOWS)
+                 stamped: bool = False,
+                 waypoints: Optional[dict[str, list[list[float]]]] = None) -> None:
+        self.data: DelaysData = make_delays(waypoints or WAYPOINTS, windows=WINDOWS)
         self.params_file = tmp_path / 'delays.yaml'
         write_delays(self.params_file, self.data)
         self.context = rclpy.Context()
@@ -140,8 +141,21 @@ class Harness:
             pose.header.frame_id = 'map'
             pose.pose.position.x, pose.pose.position.y = float(point[0]), float(point[1])
             msg.poses.append(pose)
+        before = len(self.statuses)
         self.plan_pub.publish(msg)
-        self.spin_until(lambda: self.tracker._controller.start_time == pytest.approx(start))
+        # The tracker reports the plan it now holds at once, without waiting for odometry.
+        self.spin_until(lambda: len(self.statuses) > before)
+        status = self.statuses[-1]
+        assert status_value(status, 'state') == 'waiting'
+        assert status_value(status, 'plan_start') == f'{start:.9f}'
+        assert self.tracker._controller.start_time == pytest.approx(start)
+
+    def cancel_plan(self) -> DiagnosticStatus:
+        """Publish an empty plan; return the status the tracker answers it with."""
+        before = len(self.statuses)
+        self.plan_pub.publish(Path())
+        self.spin_until(lambda: len(self.statuses) > before)
+        return self.statuses[-1]
 
     def odom(self, t: float, pose: tuple[float, float, float]) -> Any:
         """Lockstep round: /clock, then odometry; return the one command it answers."""
@@ -206,7 +220,8 @@ def test_one_command_per_odometry_zero_before_start_stop_at_end(harness_factory)
             expected.progress_lag, abs=1e-5)
         states.append(expected.state)
     h.drain()
-    assert len(h.commands) == sent and len(h.statuses) == sent
+    assert len(h.commands) == sent and len(h.statuses) == sent + 1     # + the plan's
+    assert {status_value(status, 'plan_start') for status in h.statuses} == {'5.000000000'}
     assert states[:5] == ['waiting'] * 5 and all(
         (c.linear.x, c.angular.z) == (0.0, 0.0) for c in h.commands[:5])
     assert states[5:45] == ['tracking'] * 40
@@ -215,6 +230,60 @@ def test_one_command_per_odometry_zero_before_start_stop_at_end(harness_factory)
         (c.linear.x, c.angular.z) == (0.0, 0.0) for c in h.commands[45:])
     assert h.errors[-1].header.frame_id == 'robot1/segment'
     assert len(h.levels) == sent and all(math.isfinite(v) for v in h.levels)
+
+
+def test_blended_heading_feed_forward_and_departure_history(harness_factory) -> None:
+    # (0,0) -> (2,0) -> (2,2): the heading blends from 0 to pi/2 over tau in [5, 15] s at
+    # w_D = pi/20 rad/s. The fixture gain acts on the error only (dv = -0.5 ex,
+    # dw = -0.4 ey - eth), so on the reference the command is exactly [vD, w_D].
+    corner = {'robot1': [[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]],
+              'robot2': [[5.0, 5.0], [7.0, 5.0]]}
+    h = harness_factory(68, waypoints=corner)
+    h.publish_plan(start=1.0)
+    # Before and at departure the history holds the zero commands [-vD, 0] in its 4 slots:
+    # xi' P xi = 4 * 25 * 0.2^2 = 4 with P = diag(25, 11.1, 4, 25, ...), c = 1.
+    h.odom(0.9, (0.0, 0.0, 0.0))
+    assert status_value(h.statuses[-1], 'state') == 'waiting'
+    assert h.levels[-1] == pytest.approx(4.0, abs=1e-12)
+    command = h.odom(1.0, (0.0, 0.0, 0.0))
+    assert (command.linear.x, command.angular.z) == pytest.approx((0.2, 0.0), abs=1e-12)
+    assert h.levels[-1] == pytest.approx(4.0, abs=1e-12)
+    for tau in (9.6, 9.7, 9.8, 9.9, 10.0):          # on the blended reference
+        heading = math.pi / 20.0 * (tau - 5.0)
+        command = h.odom(round(1.0 + tau, 9), (2.0 - 0.2 * (10.0 - tau), 0.0, heading))
+        assert status_value(h.statuses[-1], 'state') == 'tracking'
+        assert (command.linear.x, command.angular.z) == pytest.approx(
+            (0.2, math.pi / 20.0), abs=1e-9)
+        error = h.errors[-1].vector
+        assert (error.x, error.y, error.z) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+    # The stored deviations from [vD, w_D] are zero, so the level at tau = 10 s is 0.
+    assert h.levels[-1] == pytest.approx(0.0, abs=1e-12)
+    r, g = h.data.gear_radius, h.data.track_gauge
+    assert h.wheels[-1] == pytest.approx([(0.2 + g * math.pi / 40.0) / r,
+                                          (0.2 - g * math.pi / 40.0) / r], abs=1e-9)
+    # Off the reference at the corner (tau = 10 s, heading pi/4): world offset (0.1, -0.1)
+    # is ex = 0, ey = -0.2 / sqrt 2 in the blended frame.
+    h.odom(11.0 + 1e-9, (2.1, -0.1, math.pi / 4.0))
+    error = h.errors[-1].vector
+    assert (error.x, error.y, error.z) == pytest.approx((0.0, -0.2 / math.sqrt(2.0), 0.0),
+                                                        abs=1e-9)
+
+
+def test_plan_changes_are_reported_at_once(harness_factory) -> None:
+    h = harness_factory(69)
+    h.odom(1.0, (0.0, 0.0, 0.0))
+    assert status_value(h.statuses[-1], 'plan_start') == ''
+    h.publish_plan(start=3.25)                       # checks the status it answers with
+    assert len(h.commands) == 1                       # a plan is not an odometry answer
+    h.odom(1.1, (0.0, 0.0, 0.0))
+    assert status_value(h.statuses[-1], 'plan_start') == '3.250000000'
+    status = h.cancel_plan()
+    assert status_value(status, 'state') == 'waiting'
+    assert status_value(status, 'plan_start') == ''
+    assert h.tracker._controller.trajectory is None
+    command = h.odom(3.5, (0.0, 0.0, 0.0))            # no plan any more: no departure
+    assert (command.linear.x, command.angular.z) == (0.0, 0.0)
+    assert status_value(h.statuses[-1], 'state') == 'waiting'
 
 
 def test_no_plan_means_zero_command_and_waiting(harness_factory) -> None:

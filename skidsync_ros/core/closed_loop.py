@@ -62,7 +62,7 @@ def seconds_to_nanoseconds(seconds: float) -> int:
 def granted_trajectory(trajectory: TimedTrajectory, start_time: float,
                        nominal_speed: Optional[float] = None
                        ) -> tuple[TimedTrajectory, float]:
-    """The timed reference and start as the tracker rebuilds them from a granted plan.
+    """Rebuild the timed reference and start of a granted plan, as the tracker does.
 
     The coordinator stamps the plan with ``start`` and waypoint k with ``start + t_k``,
     each rounded to the nanosecond; the tracker takes ``start_ns * 1e-9`` as the start and
@@ -84,7 +84,7 @@ def granted_trajectory(trajectory: TimedTrajectory, start_time: float,
 
 
 def odometry_yaw(theta: float) -> float:
-    """The heading as the tracker reads it from the simulator's quaternion."""
+    """Return the heading as the tracker reads it from the simulator's quaternion."""
     return yaw_from_quaternion(0.0, 0.0, math.sin(0.5 * theta), math.cos(0.5 * theta))
 
 
@@ -214,8 +214,10 @@ def _check_times(name: str, values: Mapping[str, float], delays: DelaysData) -> 
 def simulate_fleet(delays: DelaysData, scenario: Scenario, starts: Mapping[str, float],
                    seed: int, slip_mode: str = 'random', delay_mode: str = 'random',
                    duration: Optional[float] = None, *, physics_step: float = 0.01,
-                   departure_tolerance: float = 1.0,
-                   plan_times: Optional[Mapping[str, float]] = None) -> FleetTrace:
+                   departure_tolerance: Optional[float] = None,
+                   plan_times: Optional[Mapping[str, float]] = None,
+                   references: Optional[Mapping[str, tuple[TimedTrajectory, float]]] = None
+                   ) -> FleetTrace:
     """Run the robots of ``starts`` in closed loop from sim time 0 (see module docstring).
 
     Args:
@@ -228,10 +230,14 @@ def simulate_fleet(delays: DelaysData, scenario: Scenario, starts: Mapping[str, 
         duration: sim time of the last period, s; default: the last arrival plus
             :data:`DEFAULT_TAIL`.
         physics_step: the simulator's slip sampling step, s.
-        departure_tolerance: the trackers' departure tolerance, s.
+        departure_tolerance: the trackers' departure tolerance, s; default: the delays
+            file's (the tracker node's parameter of that name comes from the file too).
         plan_times: robot -> sim time from which its tracker holds the plan (a grant
             during the run); default: from the beginning. Before it the tracker has no
             plan and answers zero commands.
+        references: robot -> (timed reference, start) exactly as its tracker rebuilt them
+            from the plan message (replaying a ROS run); default:
+            :func:`granted_trajectory` of the delays file's reference and ``starts``.
 
     Raises:
         InputError: an unknown robot, a bad time, mode or seed.
@@ -246,12 +252,17 @@ def simulate_fleet(delays: DelaysData, scenario: Scenario, starts: Mapping[str, 
     simulator = FleetSimulator(scenario, delays.trajectories, seed, slip_mode=slip_mode,
                                delay_mode=delay_mode, physics_step=physics_step,
                                robots=list(robots))
+    if departure_tolerance is None:
+        departure_tolerance = delays.departure_tolerance
     controllers: dict[str, TrackingController] = {}
     plans: dict[str, tuple[TimedTrajectory, float]] = {}
     for robot in robots:
         controllers[robot] = TrackingController(delays, robot, departure_tolerance)
-        plans[robot] = granted_trajectory(delays.trajectories[robot], starts[robot],
-                                          delays.nominal_speed)
+        if references is not None and robot in references:
+            plans[robot] = references[robot]
+        else:
+            plans[robot] = granted_trajectory(delays.trajectories[robot], starts[robot],
+                                              delays.nominal_speed)
     plan_ns = {robot: seconds_to_nanoseconds(plan_times.get(robot, 0.0)) for robot in robots}
     if duration is None:
         duration = max(plans[robot][1] + plans[robot][0].duration for robot in robots) \

@@ -287,7 +287,7 @@ class TrackingController:
         self._missed = False
 
     def _reset_history(self) -> None:
-        """The commands sent before departure: stand still, ``du = [-vD, 0]``."""
+        """Fill the history with the commands sent before departure: ``du = [-vD, 0]``."""
         self._history[:] = 0.0
         self._history[:, 0] = -self._data.nominal_speed
 
@@ -326,8 +326,15 @@ class TrackingController:
             if tau > self._departure_tolerance + _TIME_EPS:
                 self._missed = True
             else:
+                # The reference starts at the actual departure step, at most the departure
+                # tolerance after the grant: the first sample is then exactly at tau = 0
+                # (the departure states of the tube), and the offsets to the other robots
+                # are off by at most the tolerance, by which the windows were widened.
                 self._departed = True
                 self._reset_history()
+                self._start = float(t)
+                tau = 0.0
+                error, segment = tracking_error(self._trajectory, tau, pose_array)
         xi = self.augmented_state(error)
         level = self._level(xi, tau)
         if self._missed:

@@ -35,6 +35,8 @@ from skidsync_ros.core.windows import fleet_windows, merge_intervals, windows_ma
 CHORD_GROUP_SPREAD = math.radians(6.0)
 # Largest turn (rad) that a fillet may take; beyond it the corner is rejected.
 MAX_CORNER_TURN = math.radians(170.0)
+# Shortest straight rest of a segment next to a fillet, in chords (unless it is none).
+MIN_REST = 0.5
 
 Progress = Callable[[str], None]
 
@@ -100,30 +102,82 @@ def filleted_waypoints(scenario: Scenario, robot: str, waypoints: np.ndarray) ->
         if vertex not in arcs:
             continue
         for segment in (vertex - 1, vertex):
-            other = tangents[segment] if segment == vertex else tangents[segment + 1]
-            if tangents[vertex] + other > lengths[segment] + 1e-9:
+            # The other end of the segment: vertex - 1 for the incoming one, vertex + 1
+            # for the outgoing one (0 at the start and the goal, which are not filleted).
+            other = tangents[segment] if segment == vertex - 1 else tangents[segment + 1]
+            room = lengths[segment] - other
+            rest = room - tangents[vertex]
+            # The straight rest of the segment must be none (the arcs meet) or at least
+            # half a chord: the heading blends over half the shorter neighbour, and a
+            # shorter rest would turn it faster than tube.max_turn_rate.
+            if rest < -1e-9 or 1e-9 < rest < MIN_REST * chord:
                 turn = wrap_angle(headings[vertex] - headings[vertex - 1])
-                admissible = _admissible_turn(lengths[segment] - other, chord, step)
+                admissible = _admissible_turn(room - MIN_REST * chord, chord, step)
+                # Rounded down: every turn below the admissible one fits (the tangent
+                # distance grows with the turn).
+                shown = math.floor(math.degrees(admissible) * 10.0) / 10.0
                 raise InputError(
                     f'turn of {math.degrees(turn):.1f} deg cannot be absorbed: its arc at '
                     f'tube.max_turn_rate_degps = {math.degrees(scenario.tube.max_turn_rate):g}'
                     f' needs {tangents[vertex]:.2f} m of segment {segment}, which has '
-                    f'{lengths[segment] - other:.2f} m left; admissible turn here: '
-                    f'{math.degrees(admissible):.1f} deg',
+                    f'{room:.2f} m left (a straight rest must be none or at least '
+                    f'{MIN_REST * chord:.3f} m); admissible turn here: {shown:.1f} deg',
                     file=scenario.source, key=key, robot=robot, waypoint=vertex)
     out = [waypoints[0]]
+    origin = [0]
     for vertex in range(1, len(waypoints)):
         if vertex in arcs:
             out.extend(arcs[vertex])
+            origin.extend([vertex] * len(arcs[vertex]))
         else:
             out.append(waypoints[vertex])
+            origin.append(vertex)
     dense = np.asarray(out)
     keep = np.concatenate([[True], np.linalg.norm(np.diff(dense, axis=0), axis=1) > 1e-9])
-    return dense[keep]
+    dense = dense[keep]
+    _check_blend_rates(scenario, robot, key, dense, [o for o, k in zip(origin, keep) if k])
+    return dense
+
+
+def _check_blend_rates(scenario: Scenario, robot: str, key: str, dense: np.ndarray,
+                       origin: list[int]) -> None:
+    """Reject a reference whose blended heading turns faster than the tube admits.
+
+    The tube (model.py, curvature blocks) holds for ``|w_D| <= tube.max_turn_rate``. The
+    heading blends over half the shorter adjacent segment
+    (:meth:`~skidsync_ros.core.trajectory.TimedTrajectory.heading_and_rate_at`), so a
+    straight piece much shorter than one period of travel, left between two arcs or next
+    to a small unfilleted corner, would make w_D exceed it.
+
+    Raises:
+        InputError: naming the robot and the (original) waypoint.
+
+    """
+    trajectory = TimedTrajectory.from_waypoints(dense, scenario.nominal_speed)
+    bound = scenario.tube.max_turn_rate
+    turns = trajectory.turn_angles()
+    for vertex in range(1, trajectory.segment_count):
+        turn = abs(float(turns[vertex - 1]))
+        rate = turn / (2.0 * trajectory.blend_half_width(vertex))
+        if rate <= bound * (1.0 + 1e-9):
+            continue
+        lengths = np.linalg.norm(dense[vertex] - dense[[vertex - 1, vertex + 1]], axis=1)
+        needed = scenario.nominal_speed * turn / bound
+        raise InputError(
+            f'the reference heading would turn at {math.degrees(rate):.1f} deg/s here, above '
+            f'tube.max_turn_rate_degps = {math.degrees(bound):g}: a straight piece of '
+            f'{lengths.min():.4f} m next to a turn of {math.degrees(turn):.2f} deg is too '
+            f'short; expected at least {needed:.4f} m (or none, arcs meeting directly)',
+            file=scenario.source, key=key, robot=robot, waypoint=origin[vertex])
 
 
 def _admissible_turn(room: float, chord: float, step: float) -> float:
-    """Largest turn whose fillet's tangent distance fits in ``room`` metres."""
+    """Largest turn whose fillet's tangent distance fits in ``room`` metres.
+
+    The tangent distance grows with the turn (within a chord count the radius shrinks
+    more slowly than ``tan(turn / 2)`` grows, and one more chord enlarges the radius), so
+    bisection finds the threshold.
+    """
     low, high = 0.0, MAX_CORNER_TURN
     for _ in range(60):
         middle = 0.5 * (low + high)
@@ -139,23 +193,37 @@ def _admissible_turn(room: float, chord: float, step: float) -> float:
     return low
 
 
+def max_ground_speed(scenario: Scenario) -> float:
+    """Largest speed of the robot for commands inside the Table I box (m/s).
+
+    By eq. 5 the applied speed is ``(mu_r + mu_l)/2 v_hat + G (mu_r - mu_l)/4 w_hat``; with
+    ``|mu - 1| <= beta``, ``|v_hat| <= v_max`` and ``|w_hat| <= w_max`` it is at most
+    ``(1 + beta) v_max + beta G w_max / 2`` (the second term is the speed that a yaw-rate
+    command produces under unequal slip). This closed form is an upper bound in every
+    case; the former ``(1 + beta) v_max`` is the maximum only while
+    ``v_max >= G w_max / 2`` (for the shipped robot the inter-sample margin grows 0.7 mm).
+    """
+    beta = scenario.control.slip_band
+    limits = scenario.limits
+    return ((1.0 + beta) * limits.speed_max
+            + 0.5 * beta * scenario.geometry.track_gauge * limits.yaw_rate_max)
+
+
 def intersample_margin(scenario: Scenario) -> float:
     """Motion between a time and its nearest sampling instant (m).
 
     The tube holds at sampling instants (paper-notes 2). Within half a period of the
-    nearest sample the robot moves at most ``v_max (1 + beta) Ts / 2`` and the reference
-    ``vD Ts / 2``.
+    nearest sample the robot moves at most ``max_ground_speed Ts / 2``
+    (:func:`max_ground_speed`) and the reference ``vD Ts / 2``.
     """
-    control = scenario.control
-    return 0.5 * control.sampling_time * (scenario.limits.speed_max * (1.0 + control.slip_band)
-                                          + scenario.nominal_speed)
+    return 0.5 * scenario.control.sampling_time * (max_ground_speed(scenario)
+                                                   + scenario.nominal_speed)
 
 
 def stop_margin(scenario: Scenario) -> float:
     """Motion after arrival: stale commands for tau_max plus one period (m)."""
     control = scenario.control
-    return (scenario.limits.speed_max * (1.0 + control.slip_band)
-            * (control.max_delay + control.sampling_time))
+    return max_ground_speed(scenario) * (control.max_delay + control.sampling_time)
 
 
 def _contain_factor(base: np.ndarray, others: list[np.ndarray]) -> float:

@@ -30,7 +30,7 @@ whose bound depends on K, so the synthesis iterates until the assumed bound cove
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import math
 from typing import Callable, Optional, Sequence
 
@@ -44,6 +44,25 @@ from skidsync_ros.core.trajectory import TimedTrajectory
 
 
 @dataclass(frozen=True)
+class Certificate:
+    """The S-procedure multipliers of a solved tube LMI (module docstring).
+
+    Attributes:
+        disturbance_multipliers: mu_g, one per disturbance group of the model.
+        block_scalings: the PSD D-scaling of each norm-bounded block (Petersen's lemma
+            with repeated scalars).
+        status: the solver status (``optimal`` or ``optimal_inaccurate``).
+
+    With the tube's Q, Y = K Q and lambda they make the LMI matrix checkable without the
+    solver (:func:`skidsync_ros.core.verification.lmi_certificate`).
+    """
+
+    disturbance_multipliers: tuple[float, ...]
+    block_scalings: tuple[np.ndarray, ...]
+    status: str
+
+
+@dataclass(frozen=True)
 class Tube:
     """A synthesised controller and its robust invariant ellipsoid.
 
@@ -54,6 +73,7 @@ class Tube:
         contraction: lambda: ``V+ <= lam V + (1 - lam)`` under all admissible uncertainty.
         level_max: the largest level on which the state and input boxes still hold.
         objective: trace of the projected xy block (m^2), the synthesis objective.
+        certificate: the multipliers of the LMI solution, when synthesised here.
 
     """
 
@@ -63,6 +83,7 @@ class Tube:
     contraction: float
     level_max: float
     objective: float
+    certificate: Optional[Certificate] = field(default=None, compare=False, repr=False)
 
     @property
     def q_matrix(self) -> np.ndarray:
@@ -108,6 +129,7 @@ class TubeSynthesizer:
         scalings = [cp.Variable((blk.c_xi.shape[0], blk.c_xi.shape[0]), PSD=True)
                     for blk in model.blocks]
         self.q, self.y = q, y
+        self.mus, self.scalings = mus, scalings
         a_cl = model.phi_xi @ q + model.b_xi @ y
         # Block rows/columns: xi, each disturbance group, xi+, each uncertainty block.
         sizes = ([n] + [g.h.shape[1] for g in model.disturbances] + [n]
@@ -171,9 +193,34 @@ class TubeSynthesizer:
             return None
         gain = self.y.value @ np.linalg.inv(q)
         p = np.linalg.inv(q)
-        return Tube(model=self.model, gain=gain, shape_matrix=0.5 * (p + p.T),
+        certificate = Certificate(
+            disturbance_multipliers=tuple(float(mu.value) for mu in self.mus),
+            block_scalings=tuple(np.array(0.5 * (s.value + s.value.T)) for s in self.scalings),
+            status=str(self.problem.status))
+        tube = Tube(model=self.model, gain=gain, shape_matrix=0.5 * (p + p.T),
                     contraction=float(lam), level_max=self.level_max,
-                    objective=float(np.trace(q[:2, :2])))
+                    objective=float(np.trace(q[:2, :2])), certificate=certificate)
+        if self.problem.status == cp.OPTIMAL_INACCURATE and not _certificate_holds(tube):
+            return None
+        return tube
+
+
+#: Relative tolerance of the numerical LMI check of inaccurate solutions (Clarabel's
+#: default feasibility tolerance is 1e-8).
+CERTIFICATE_TOLERANCE = 1e-7
+
+
+def _certificate_holds(tube: Tube) -> bool:
+    """Check an inaccurate solution's LMI numerically, without the solver.
+
+    Clarabel sometimes stops at ``optimal_inaccurate``; such a solution is kept only if
+    the LMI matrix assembled in numpy from the returned K, P and multipliers
+    (:func:`skidsync_ros.core.verification.lmi_certificate`) is PSD to
+    :data:`CERTIFICATE_TOLERANCE` relative.
+    """
+    from skidsync_ros.core.verification import lmi_certificate
+
+    return lmi_certificate(tube).holds(CERTIFICATE_TOLERANCE)
 
 
 def initial_corner_states(model: AugmentedErrorModel,
@@ -266,6 +313,12 @@ def synthesize_tube(scenario: Scenario,
     then recomputed from its K; while it exceeds the bound assumed, the synthesis is
     repeated with the larger bound.
 
+    The input box bounds ``K xi`` of the true state, not the command ``K (xi + N n)``: the
+    tracker saturates the command to Table I, and since ``K xi`` lies inside the box,
+    each saturated component lies between ``(K xi)_j`` and ``(K xi + nu)_j``. The applied
+    command is ``K xi + theta nu`` with ``0 <= theta_j <= 1``, inside the same noise box
+    ``|nu_j| <= bound_j``, so saturation inside the tube is covered by the LMIs.
+
     Raises:
         SynthesisError: no lambda is feasible (naming the bound most likely too tight), or
             none is accepted.
@@ -292,7 +345,8 @@ def synthesize_tube(scenario: Scenario,
                 feasible.append(tube)
         if not feasible:
             if round_index == 0:
-                raise SynthesisError(_diagnose_infeasible(scenario), file=scenario.source)
+                key, message = _diagnose_infeasible(scenario)
+                raise SynthesisError(message, file=scenario.source, key=key)
             raise SynthesisError(
                 'the tube LMIs become infeasible once the odometry noise is accounted for '
                 f'(command disturbance {assumed[0]:.4f} m/s, {assumed[1]:.4f} rad/s)',
@@ -312,36 +366,65 @@ def synthesize_tube(scenario: Scenario,
                          file=scenario.source, key='control.odometry_noise_xy_m')
 
 
-def _diagnose_infeasible(scenario: Scenario) -> str:
-    """Find which bound, relaxed alone, restores feasibility (most likely too tight)."""
+#: How far the second pass of :func:`_diagnose_infeasible` relaxes a box bound.
+STRONG_RELAXATION = 100.0
+
+
+def _diagnose_infeasible(scenario: Scenario) -> tuple[Optional[str], str]:
+    """Find which bound, relaxed alone, restores feasibility (most likely too tight).
+
+    Two passes, each in the order below, stopping at the first bound whose relaxation
+    alone makes some lambda of the grid feasible: first mild relaxations (twice the
+    input and error boxes and the level cap, half or 0.4 times the slip band, no delay,
+    no initial error), then strong ones (the input and error boxes
+    :data:`STRONG_RELAXATION` times wider, no slip). A bound far too tight (a yaw-rate
+    limit barely above the feed-forward turn rate) is only found by the second pass.
+
+    Returns:
+        ``(key, message)``; key is None when no single bound is found.
+
+    """
     box = list(scenario.limits.error_box)
     inputs = _input_box(scenario)
-    candidates: list[tuple[str, dict[str, object]]] = [
-        ('limits.yaw_rate_max_degps', {'inputs': [inputs[0], 2.0 * inputs[1]]}),
-        ('control.slip_band', {'slip_band': scenario.control.slip_band * 0.5}),
-        ('control.slip_band', {'slip_band': scenario.control.slip_band * 0.4}),
-        ('control.max_delay_s', {'max_delay': 0.0}),
-        ('limits.speed_max_mps', {'inputs': [2.0 * inputs[0], inputs[1]]}),
-        ('limits (error box)', {'box': [2.0 * value for value in box]}),
-        ('tube.corner_level_max', {'level': 2.0 * scenario.tube.corner_level_max}),
-        ('initial_error', {'initial': (0.0, 0.0, 0.0)}),
+    band = scenario.control.slip_band
+    strong = STRONG_RELAXATION
+    passes: list[tuple[str, list[tuple[str, dict[str, object]]]]] = [
+        ('', [
+            ('limits.yaw_rate_max_degps', {'inputs': [inputs[0], 2.0 * inputs[1]]}),
+            ('control.slip_band', {'slip_band': band * 0.5}),
+            ('control.slip_band', {'slip_band': band * 0.4}),
+            ('control.max_delay_s', {'max_delay': 0.0}),
+            ('limits.speed_max_mps', {'inputs': [2.0 * inputs[0], inputs[1]]}),
+            ('limits (error box)', {'box': [2.0 * value for value in box]}),
+            ('tube.corner_level_max', {'level': 2.0 * scenario.tube.corner_level_max}),
+            ('initial_error', {'initial': (0.0, 0.0, 0.0)}),
+        ]),
+        (' (far beyond twice its value)', [
+            ('limits.yaw_rate_max_degps', {'inputs': [inputs[0], strong * inputs[1]]}),
+            ('control.slip_band', {'slip_band': 0.0}),
+            ('limits.speed_max_mps', {'inputs': [strong * inputs[0], inputs[1]]}),
+            ('limits (error box)', {'box': [strong * value for value in box]}),
+        ]),
     ]
-    for key, change in candidates:
-        overrides = {name: float(change[name]) for name in ('max_delay', 'slip_band')
-                     if name in change}
-        model = scenario_model(scenario, (0.0, 0.0), **overrides)
-        synthesizer = TubeSynthesizer(
-            model, change.get('box', box), change.get('inputs', inputs),  # type: ignore
-            initial_corner_states(model, change.get('initial',  # type: ignore
-                                                    scenario.initial_error)),
-            float(change.get('level', scenario.tube.corner_level_max)),  # type: ignore
-            departure_states(model, change.get('initial',  # type: ignore
-                                               scenario.initial_error)))
-        if any(synthesizer.solve(lam) is not None for lam in scenario.tube.lambda_grid):
-            return (f'the tube LMIs are infeasible for the given bounds; relaxing {key} '
-                    'alone makes them feasible, so that bound is most likely too tight')
-    return ('the tube LMIs are infeasible for the given bounds, and relaxing any single '
-            'bound does not help: check the delay, slip band, limits and noise together')
+    for how, candidates in passes:
+        for key, change in candidates:
+            overrides = {name: float(change[name]) for name in ('max_delay', 'slip_band')
+                         if name in change}
+            model = scenario_model(scenario, (0.0, 0.0), **overrides)
+            initial = change.get('initial', scenario.initial_error)
+            synthesizer = TubeSynthesizer(
+                model, change.get('box', box), change.get('inputs', inputs),  # type: ignore
+                initial_corner_states(model, initial),  # type: ignore
+                float(change.get('level', scenario.tube.corner_level_max)),  # type: ignore
+                departure_states(model, initial))  # type: ignore
+            if any(synthesizer.solve(lam) is not None for lam in scenario.tube.lambda_grid):
+                message = (f'the tube LMIs are infeasible for the given bounds; relaxing '
+                           f'{key} alone{how} makes them feasible, so that bound is most '
+                           'likely too tight')
+                return key.split(' ')[0], message
+    return None, ('the tube LMIs are infeasible for the given bounds, and relaxing any '
+                  'single bound does not help: check the delay, slip band, limits and noise '
+                  'together')
 
 
 def curvature_injection(tube: Tube, rate_change: float) -> float:
@@ -349,7 +432,8 @@ def curvature_injection(tube: Tube, rate_change: float) -> float:
 
     The commands already in the channel carry the old feed-forward for up to tau_max:
     the applied yaw rate differs by at most ``(1 + beta) |dw_D|`` (and the speed by
-    ``beta G / 4 |dw_D|``, eq. 5) for tau_max, after which the history is consistent.
+    ``G |mu_r - mu_l| / 4 |dw_D| <= beta G / 2 |dw_D|``, eq. 5) for tau_max, after which the
+    history is consistent.
     """
     model = tube.model
     p = tube.shape_matrix
@@ -357,7 +441,7 @@ def curvature_injection(tube: Tube, rate_change: float) -> float:
     beta = model.slip_band
     change = abs(rate_change) * tau
     return change * ((1.0 + beta) * math.sqrt(p[2, 2])
-                     + beta * model.track_gauge / 4.0 * math.sqrt(p[0, 0])
+                     + beta * model.track_gauge / 2.0 * math.sqrt(p[0, 0])
                      + model.speed * (1.0 + beta) * tau / 2.0 * math.sqrt(p[1, 1]))
 
 
@@ -400,10 +484,17 @@ def level_profile(tube: Tube, trajectory: TimedTrajectory, initial_error: Sequen
     padded = np.maximum(levels, np.maximum(np.roll(levels, 1), np.roll(levels, -1)))
     padded[0] = max(levels[0], levels[1])
     padded[-1] = levels[-1]
+    # Rows: a new one where the excess over 1 falls below excess_ratio of the row's, or
+    # rises above the row's by more than 1 / excess_ratio; otherwise the row's level is
+    # raised to cover the value (a row's level is the maximum over its interval).
     rows: list[list[float]] = []
     for k, value in enumerate(padded):
-        if not rows or value > rows[-1][1] or \
-                value - 1.0 < excess_ratio * (rows[-1][1] - 1.0) and rows[-1][1] - 1.0 > tolerance:
+        excess = float(value) - 1.0
+        if rows:
+            row_excess = rows[-1][1] - 1.0
+            falls = excess < excess_ratio * row_excess and row_excess > tolerance
+            rises = excess > max(row_excess, tolerance) / excess_ratio
+        if not rows or falls or rises:
             rows.append([k * ts, float(value)])
         else:
             rows[-1][1] = max(rows[-1][1], float(value))

@@ -1,4 +1,4 @@
-"""Monitor node: pairwise distances, safety-distance violations and RViz markers.
+"""Monitor node: pairwise distances, the safety stop, the departure hold and RViz markers.
 
 Node ``monitor``. It loads the delays file as a parameter file (``--ros-args --params-file
 DELAYS.yaml``) for the robot names, gamma, the safety distance 2 gamma (eq. 33), the tube's
@@ -11,11 +11,22 @@ Parameters (besides the delays file's; all range-checked at start-up and at run 
   that far from the last kept point.
 - ``path_max_points`` (integer >= 2, default 5000): longest driven path per robot; older
   points are thinned beyond it.
+- ``safety_stop`` (bool, default true): command zero velocity to the robots an alarm
+  involves; false: alarm and hold only (advisory mode).
+- ``stop_scope`` (``neighbors`` or ``component``, default ``neighbors``): the robots that
+  "could meet" a faulty robot: those sharing a forbidden window with it, or its whole
+  connected component of such pairs (:mod:`skidsync_ros.core.safety`).
+- ``input_timeout`` (s, > 0, default 1.0): a robot whose ``tracker_status`` (or ``pose``)
+  stops for that long on the node clock, after it was heard once, is a fault.
+- ``cmd_vel_stamped`` (bool, default false, read-only): zero commands as
+  geometry_msgs/TwistStamped instead of Twist (match the trackers).
 
 Topics (absolute names):
 
-- subscribes ``/<robot>/pose`` (geometry_msgs/PoseStamped, the true pose, frame ``map``) and
-  ``/<robot>/plan`` (nav_msgs/Path, TRANSIENT_LOCAL) for every robot of the delays file;
+- subscribes ``/<robot>/pose`` (geometry_msgs/PoseStamped, the true pose, frame ``map``),
+  ``/<robot>/plan`` (nav_msgs/Path, TRANSIENT_LOCAL), ``/<robot>/tube_level``
+  (std_msgs/Float64) and ``/<robot>/tracker_status`` (diagnostic_msgs/DiagnosticStatus)
+  for every robot of the delays file;
 - publishes ``/distances`` (std_msgs/Float64MultiArray) and ``/min_distance``
   (std_msgs/Float64) once per pose round. A round is complete when every robot has
   published a pose since the previous round; in the simulation all robots publish one
@@ -31,7 +42,22 @@ Topics (absolute names):
   then per robot the footprint (cylinder of radius gamma, namespace ``footprint``), the
   tube ellipse around its current reference point (``tube``: the shape
   ``world_shape(c(tau) * Q_xy, theta_seg)``, tau taken from the plan and the node clock),
-  the planned path (``planned``) and the decimated driven path (``driven``).
+  the planned path (``planned``) and the decimated driven path (``driven``);
+- publishes ``/safety_alarm`` (diagnostic_msgs/DiagnosticStatus, reliable, TRANSIENT_LOCAL,
+  depth 1; name ``skidsync_safety``): level ERROR with the values of
+  :func:`skidsync_ros.core.safety.alarm_values` whenever the set of faults, stopped or held
+  robots changes, and level OK (message ``ok``) at start-up and when the faults clear;
+- publishes ``/departure_hold`` (std_msgs/String, latched): the comma-separated robots
+  that must not depart (empty: none), on every change;
+- publishes ``/<robot>/safety_stop`` (std_msgs/Bool, latched) for every robot once per
+  sampling period (a heartbeat: a mux lock with a timeout stops the robot when the monitor
+  dies), true while the robot is stopped;
+- while ``safety_stop`` is true, publishes zero ``/<robot>/cmd_vel`` to every stopped robot
+  once per sampling period (the delays file's ``sampling_time`` on the node clock) and at
+  once when a stop begins.
+
+The safety decisions are :class:`skidsync_ros.core.safety.SafetySupervisor`'s; the
+guarantees and their limits are in ``docs/safety.md``.
 """
 
 from __future__ import annotations
@@ -40,7 +66,8 @@ import math
 import sys
 from typing import Any, Optional
 
-from geometry_msgs.msg import Point, PoseStamped
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Path
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
@@ -48,7 +75,8 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from std_msgs.msg import ColorRGBA, Float64, Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import (
+    Bool, ColorRGBA, Float64, Float64MultiArray, MultiArrayDimension, String)
 from visualization_msgs.msg import Marker, MarkerArray
 
 from skidsync_ros.core.control import trajectory_from_stamps
@@ -57,6 +85,8 @@ from skidsync_ros.core.errors import InputError
 from skidsync_ros.core.monitoring import (
     PathDecimator, ViolationTracker, footprint_radius, minimum_distance, pairwise_distances,
     tube_ellipse)
+from skidsync_ros.core.safety import (
+    alarm_message, alarm_values, parse_tracker_status, SafetyDecision, SafetySupervisor, SCOPES)
 from skidsync_ros.core.trajectory import TimedTrajectory
 
 NODE_NAME = 'monitor'
@@ -64,7 +94,14 @@ DEFAULTS: dict[str, Any] = {
     'marker_period': 0.5,
     'path_spacing': 0.05,
     'path_max_points': 5000,
+    'safety_stop': True,
+    'stop_scope': 'neighbors',
+    'input_timeout': 1.0,
+    'cmd_vel_stamped': False,
 }
+#: Parameters fixed at start-up.
+READ_ONLY = ('cmd_vel_stamped',)
+ALARM_NAME = 'skidsync_safety'
 PALETTE = [(0.12, 0.47, 0.71), (0.84, 0.15, 0.16), (0.17, 0.63, 0.17), (1.0, 0.5, 0.05),
            (0.58, 0.40, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5)]
 
@@ -76,7 +113,7 @@ def check_parameter(name: str, value: Any) -> Any:
         InputError: naming the parameter and the expected range.
 
     """
-    if name in ('marker_period', 'path_spacing'):
+    if name in ('marker_period', 'path_spacing', 'input_timeout'):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f'expected a number, got {value!r}', key=name)
         if not (math.isfinite(float(value)) and float(value) > 0):
@@ -86,6 +123,14 @@ def check_parameter(name: str, value: Any) -> Any:
         if isinstance(value, bool) or not isinstance(value, int) or value < 2:
             raise InputError(f'expected an integer >= 2, got {value!r}', key=name)
         return int(value)
+    if name in ('safety_stop', 'cmd_vel_stamped'):
+        if not isinstance(value, bool):
+            raise InputError(f'expected true or false, got {value!r}', key=name)
+        return value
+    if name == 'stop_scope':
+        if value not in SCOPES:
+            raise InputError(f'expected one of {", ".join(SCOPES)}, got {value!r}', key=name)
+        return str(value)
     return value
 
 
@@ -101,7 +146,11 @@ class _Plan:
 
 
 class MonitorNode(Node):
-    """Distances between the robots' true positions, violations, and markers."""
+    """Distances between the robots' true positions, the safety stop, the hold, markers.
+
+    Attributes read by tests and tools: ``rounds`` (complete pose rounds) and
+    ``decision`` (the current :class:`~skidsync_ros.core.safety.SafetyDecision`).
+    """
 
     def __init__(self, **kwargs: Any) -> None:
         """Declare and validate the parameters, wire the subscriptions and timers.
@@ -121,11 +170,18 @@ class MonitorNode(Node):
             raise InputError('no delays-file parameters: run with --ros-args --params-file '
                              'DELAYS.yaml (the output of the offline phase)')
         self._data: DelaysData = parse_delays(values, file='delays parameters')
-        self._read_only = set(values) - set(DEFAULTS) - {'use_sim_time'}
+        self._read_only = (set(values) - set(DEFAULTS) - {'use_sim_time'}) | set(READ_ONLY)
         settings = {name: check_parameter(name, values[name]) for name in DEFAULTS}
         self._radius = footprint_radius(self._data.gamma)
         self._violations = ViolationTracker(self._data.safety_distance)
         robots = self._data.robots
+        self._pairs = [(a, b) for i, a in enumerate(robots) for b in robots[i + 1:]]
+        self._supervisor = SafetySupervisor(self._data, settings['stop_scope'],
+                                            settings['input_timeout'])
+        self._stop_enabled: bool = settings['safety_stop']
+        self._stamped: bool = settings['cmd_vel_stamped']
+        self.decision = SafetyDecision()
+        self._published_key: Optional[tuple[object, ...]] = None
         self._poses: dict[str, tuple[float, float, float]] = {}
         self._fresh: set[str] = set()
         self._plans: dict[str, Optional[_Plan]] = {robot: None for robot in robots}
@@ -138,31 +194,48 @@ class MonitorNode(Node):
         self._distances_pub = self.create_publisher(Float64MultiArray, '/distances', 10)
         self._min_pub = self.create_publisher(Float64, '/min_distance', 10)
         self._markers_pub = self.create_publisher(MarkerArray, '/markers', 10)
+        self._alarm_pub = self.create_publisher(DiagnosticStatus, '/safety_alarm', latched)
+        self._hold_pub = self.create_publisher(String, '/departure_hold', latched)
+        self._stop_pubs = {robot: self.create_publisher(Bool, f'/{robot}/safety_stop',
+                                                        latched) for robot in robots}
+        self._cmd_pubs: dict[str, Any] = {}
+        if self._stop_enabled:
+            self._create_command_publishers()
         for robot in robots:
             self.create_subscription(PoseStamped, f'/{robot}/pose',
                                      lambda msg, r=robot: self._on_pose(r, msg), 10)
             self.create_subscription(Path, f'/{robot}/plan',
                                      lambda msg, r=robot: self._on_plan(r, msg), latched)
+            self.create_subscription(Float64, f'/{robot}/tube_level',
+                                     lambda msg, r=robot: self._on_tube_level(r, msg), 10)
+            self.create_subscription(DiagnosticStatus, f'/{robot}/tracker_status',
+                                     lambda msg, r=robot: self._on_status(r, msg), 10)
         self._marker_timer = self.create_timer(settings['marker_period'], self._on_markers)
+        self._safety_timer = self.create_timer(self._data.sampling_time, self._on_safety_tick)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
+        self._publish_decision(force=True)
+        self._publish_stop_flags()
+        mode = 'zero commands' if self._stop_enabled else 'advisory only (safety_stop false)'
         self.get_logger().info(f'monitoring {len(robots)} robots, safety distance '
-                               f'{self._data.safety_distance:.4f} m')
+                               f'{self._data.safety_distance:.4f} m; safety stop: {mode}, '
+                               f'scope {settings["stop_scope"]}')
 
     # ------------------------------------------------------------------ parameters
 
     def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         for parameter in parameters:
             try:
+                if parameter.name in self._read_only:
+                    raise InputError('read-only after start-up', key=parameter.name)
                 if parameter.name in DEFAULTS:
                     check_parameter(parameter.name, parameter.value)
-                elif parameter.name in self._read_only:
-                    raise InputError('read-only after start-up', key=parameter.name)
             except InputError as error:
                 return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
 
     def _after_set_parameters(self, parameters: list[Parameter]) -> None:
+        before = set(self._stopping())
         for parameter in parameters:
             if parameter.name == 'marker_period':
                 self._marker_timer.cancel()
@@ -175,6 +248,16 @@ class MonitorNode(Node):
             elif parameter.name == 'path_max_points':
                 for path in self._paths.values():
                     path.max_points = int(parameter.value)
+            elif parameter.name == 'safety_stop':
+                self._stop_enabled = bool(parameter.value)
+                if self._stop_enabled:
+                    self._create_command_publishers()
+                self.get_logger().warning(f'safety_stop set to {self._stop_enabled}')
+            elif parameter.name == 'stop_scope':
+                self._supervisor.scope = str(parameter.value)
+            elif parameter.name == 'input_timeout':
+                self._supervisor.input_timeout = float(parameter.value)
+        self._refresh(before)
 
     # ------------------------------------------------------------------ inputs
 
@@ -202,11 +285,22 @@ class MonitorNode(Node):
                                     throttle_duration_sec=5.0)
             return
         self._poses[robot] = (x, y, yaw)
+        self._supervisor.note_pose(robot)
         self._paths[robot].add((x, y))
         self._fresh.add(robot)
         if len(self._fresh) == len(self._data.robots):
             self._fresh.clear()
             self._evaluate(stamp_nanoseconds(msg.header.stamp) * 1e-9)
+
+    def _on_tube_level(self, robot: str, msg: Float64) -> None:
+        self._supervisor.update_tube_level(robot, float(msg.data))
+        self._refresh()
+
+    def _on_status(self, robot: str, msg: DiagnosticStatus) -> None:
+        level = msg.level[0] if isinstance(msg.level, (bytes, bytearray)) else int(msg.level)
+        values = {kv.key: kv.value for kv in msg.values}
+        self._supervisor.update_status(robot, parse_tracker_status(level, values))
+        self._refresh()
 
     # ------------------------------------------------------------------ distances
 
@@ -218,6 +312,8 @@ class MonitorNode(Node):
         self._distances_pub.publish(message)
         self._min_pub.publish(Float64(data=minimum_distance(distances)))
         self.rounds += 1
+        self._supervisor.update_distances(self._pairs, distances)
+        self._refresh()
         for event in self._violations.update(labels, distances, t):
             if event.began:
                 self.get_logger().warning(
@@ -227,6 +323,78 @@ class MonitorNode(Node):
                 self.get_logger().info(
                     f'safety distance restored: {event.pair} at {event.distance:.4f} m '
                     f'(t = {t:.3f} s)')
+
+    # ------------------------------------------------------------------ safety
+
+    def _create_command_publishers(self) -> None:
+        kind = TwistStamped if self._stamped else Twist
+        for robot in self._data.robots:
+            if robot not in self._cmd_pubs:
+                self._cmd_pubs[robot] = self.create_publisher(kind, f'/{robot}/cmd_vel', 10)
+
+    def _stopping(self) -> tuple[str, ...]:
+        return self.decision.stop if self._stop_enabled else ()
+
+    def _on_safety_tick(self) -> None:
+        """Once per sampling period: input silence, zero commands, the stop heartbeat."""
+        self._supervisor.tick(self.get_clock().now().nanoseconds * 1e-9)
+        self._refresh()
+        self._send_zero(self._stopping())
+        self._publish_stop_flags()
+
+    def _refresh(self, before: Optional[set[str]] = None) -> None:
+        """Recompute the decision; publish and log it when it changed.
+
+        ``before`` is the set of robots stopped before (default: as of now); robots that
+        are stopped now and were not get a zero command at once.
+        """
+        before = set(self._stopping()) if before is None else before
+        self.decision = self._supervisor.decision()
+        self._publish_decision()
+        started = [robot for robot in self._stopping() if robot not in before]
+        if started:
+            self._send_zero(tuple(started))
+        if set(self._stopping()) != before:
+            self._publish_stop_flags()
+
+    def _send_zero(self, robots: tuple[str, ...]) -> None:
+        stamp = self.get_clock().now().to_msg()
+        for robot in robots:
+            if self._stamped:
+                message = TwistStamped()
+                message.header.stamp = stamp
+                message.header.frame_id = f'{robot}/base_link'
+                self._cmd_pubs[robot].publish(message)
+            else:
+                self._cmd_pubs[robot].publish(Twist())
+
+    def _publish_stop_flags(self) -> None:
+        stopping = set(self._stopping())
+        for robot, publisher in self._stop_pubs.items():
+            publisher.publish(Bool(data=robot in stopping))
+
+    def _publish_decision(self, force: bool = False) -> None:
+        decision = self.decision
+        key = (decision.key, self._stop_enabled)
+        if key == self._published_key and not force:
+            return
+        was_alarm = self._published_key is not None and bool(self._published_key[0][0])
+        self._published_key = key
+        status = DiagnosticStatus()
+        status.level = DiagnosticStatus.ERROR if decision.alarm else DiagnosticStatus.OK
+        status.name = ALARM_NAME
+        status.message = alarm_message(decision)
+        status.values = [KeyValue(key=k, value=v)
+                         for k, v in alarm_values(decision, self._stop_enabled)]
+        self._alarm_pub.publish(status)
+        self._hold_pub.publish(String(data=','.join(decision.hold)))
+        if decision.alarm:
+            action = (f'stopping {",".join(decision.stop)}' if self._stop_enabled
+                      else 'not stopping (safety_stop false)')
+            self.get_logger().error(f'safety alarm: {status.message}; {action}; holding '
+                                    f'{",".join(decision.hold) or "none"}')
+        elif was_alarm:
+            self.get_logger().info('safety alarm cleared')
 
     # ------------------------------------------------------------------ markers
 

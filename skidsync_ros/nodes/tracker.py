@@ -30,7 +30,11 @@ Topics (relative names, so they live under ``/<robot>``):
   from the odometry stamp, not from the node clock, so runs are deterministic), plus
   ``tracking_error`` (Vector3Stamped, frame ``<robot>/segment``), ``tube_level`` (Float64),
   ``wheel_speeds`` (Float64MultiArray ``[rho_r, rho_l]``, eq. 3) and ``tracker_status``
-  (DiagnosticStatus, name = robot; values state, tube_level, progress_lag, segment, tau);
+  (DiagnosticStatus, name = robot; values state, tube_level, progress_lag, segment, tau,
+  plan_start). ``tracker_status`` is also published at once when the plan changes (state
+  ``waiting``, ``plan_start`` = the granted start it now holds, s with 9 decimals, or
+  empty without a plan): a lockstep driver that makes a request at sim time t_k waits for
+  it before acknowledging t_k, so that the tracker follows the grant from t_k+1 on;
 - calls ``request_start`` (std_srvs/Trigger) once per missed departure, asynchronously.
 
 The odometry pose is taken as a pose in ``map``: in the simulator every robot's odom frame
@@ -60,7 +64,7 @@ from std_srvs.srv import Trigger
 
 from skidsync_ros.core.control import (
     ControlOutput, MISSED_DEPARTURE, STALE_ODOM, TrackingController, trajectory_from_stamps,
-    yaw_from_quaternion)
+    WAITING, yaw_from_quaternion)
 from skidsync_ros.core.delays import DelaysData, parse_delays
 from skidsync_ros.core.errors import InputError
 from skidsync_ros.nodes.simulation import make_executor
@@ -201,6 +205,7 @@ class TrackerNode(Node):
             self._controller.clear_reference()
             self._plan_key = None
             self._reset_request()
+            self._publish_status(WAITING, None)
             return
         start_ns = stamp_nanoseconds(msg.header.stamp)
         positions = [(p.pose.position.x, p.pose.position.y) for p in msg.poses]
@@ -225,6 +230,7 @@ class TrackerNode(Node):
         self.get_logger().info(f'plan received: start {start_ns * 1e-9:.3f} s, '
                                f'{trajectory.segment_count} segments, '
                                f'{trajectory.duration:.3f} s')
+        self._publish_status(WAITING, None)
 
     # ------------------------------------------------------------------ odometry
 
@@ -299,9 +305,17 @@ class TrackerNode(Node):
             KeyValue(key='progress_lag', value=f'{lag:.6g}'),
             KeyValue(key='segment', value=str(-1 if output is None else output.segment)),
             KeyValue(key='tau', value=f'{math.nan if output is None else output.tau:.6g}'),
+            KeyValue(key='plan_start', value=self._plan_start()),
         ]
         self._status_pub.publish(status)
         self._last_state = state
+
+    def _plan_start(self) -> str:
+        """Return the granted start of the plan held (s, 9 decimals); empty without one."""
+        if self._plan_key is None:
+            return ''
+        seconds, nanoseconds = divmod(self._plan_key[0], 1_000_000_000)
+        return f'{seconds}.{nanoseconds:09d}'
 
     # ------------------------------------------------------------------ watchdog
 
@@ -367,7 +381,8 @@ def main(args: list[str] | None = None) -> None:
 
     The node spins on rclpy's EventsExecutor where this rclpy has it (about half the CPU
     time per lockstep step), else on the SingleThreadedExecutor
-    (:func:`skidsync_ros.nodes.simulation.make_executor`).
+    (:func:`skidsync_ros.nodes.simulation.make_executor`). It is spun with ``spin_once``:
+    the EventsExecutor's ``spin()`` of rclpy 7.1 keeps the GIL and processes no callback.
     """
     rclpy.init(args=args)
     try:
@@ -379,7 +394,8 @@ def main(args: list[str] | None = None) -> None:
     executor = make_executor('auto')
     executor.add_node(node)
     try:
-        executor.spin()
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

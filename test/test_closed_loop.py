@@ -1,0 +1,652 @@
+"""Closed-loop tests: the tube on the nonlinear model, and the fleet kept 2 gamma apart.
+
+Pure part (:mod:`skidsync_ros.core.closed_loop`, no ROS):
+
+* one robot of ``config/paper_delays.yaml`` under time-varying slip, random or maximal
+  delay and odometry noise (eqs. 1-5): the tube level of the TRUE augmented state stays
+  <= 1, the true error and the commands inside Table I; with three times the certified
+  slip band the same check reports a level above 1 (so it can fail);
+* two robots of a small crossing scenario (offline phase run here, once per module):
+  starts granted by the scheduler at the edge of the exact windows keep them >= 2 gamma
+  apart, an offset in the middle of a window does not.
+
+ROS part (domains 90-92): the same two robots with the real coordinator granting through
+its service, the simulation in lockstep, two trackers and the monitor, first in-process on
+one executor (twice: the runs are identical, and equal to the pure closed loop with the
+same seed and grants), then each node in its own process over DDS on loopback.
+
+The driver of the ROS runs is a lockstep participant (docs/design.md, Lockstep): it
+acknowledges sim time t_k only once it has the poses of t_k, the answers to the requests it
+makes at t_k, the trackers' reports that they hold the plans granted (``tracker_status``
+``plan_start``), and the monitor's ``/min_distance`` of t_k; so requests happen at exact
+sim times, each tracker follows its grant from t_k+1 on, and every period is observed.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+from typing import Any, Callable, Iterator, Optional
+
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path as PathMsg
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64, Header
+from std_srvs.srv import Trigger
+import yaml
+
+from skidsync_ros.core.closed_loop import (
+    ClosedLoopTrace, FleetTrace, granted_trajectory, simulate_fleet, simulate_robot)
+from skidsync_ros.core.control import ARRIVED, trajectory_from_stamps
+from skidsync_ros.core.delays import DelaysData, delays_to_parameters, load_delays, write_delays
+from skidsync_ros.core.grants import parse_message
+from skidsync_ros.core.monitoring import minimum_distance, pairwise_distances
+from skidsync_ros.core.offline import run_offline
+from skidsync_ros.core.scenario import load_scenario, parse_scenario, Scenario
+from skidsync_ros.core.scheduler import earliest_start, windows_for_mode
+from skidsync_ros.core.trajectory import TimedTrajectory
+from skidsync_ros.nodes.coordinator import Coordinator
+from skidsync_ros.nodes.monitor import MonitorNode
+from skidsync_ros.nodes.simulation import Simulation
+from skidsync_ros.nodes.tracker import TrackerNode
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_SCENARIO = ROOT / 'config' / 'paper_scenario.yaml'
+PAPER_DELAYS = ROOT / 'config' / 'paper_delays.yaml'
+ROBOTS = ('robot1', 'robot2')
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                     reliability=ReliabilityPolicy.RELIABLE)
+#: Requests of the ROS runs (sim time, s): robot2 asks inside robot1's window.
+REQUESTS = {'robot1': 0.5, 'robot2': 2.0}
+SEED = 2027
+
+
+# ------------------------------------------------------------------------------ fixtures
+
+@pytest.fixture(scope='module')
+def paper() -> tuple[DelaysData, Scenario]:
+    """The shipped delays file and the scenario it was computed from."""
+    delays = load_delays(PAPER_DELAYS)
+    scenario = load_scenario(PAPER_SCENARIO)
+    assert delays.scenario_digest == scenario.digest, 'regenerate config/paper_delays.yaml'
+    return delays, scenario
+
+
+def crossing_document() -> dict[str, Any]:
+    """Two robots crossing at (2.5, 2.5) at right angles; robot2 turns after the crossing.
+
+    The controller, slip and noise settings are the paper scenario's (one lambda only, to
+    keep the synthesis short); two slip areas with different coefficients.
+    """
+    document = yaml.safe_load(PAPER_SCENARIO.read_text(encoding='utf-8'))
+    document['name'] = 'closed_loop_crossing'
+    document['tube']['lambda_grid'] = [0.97]
+    document['environment'] = {
+        'bounds_m': [[-1.0, -1.0], [6.0, 6.0]], 'slip_variation_period_s': 5.0,
+        'default_mu': 1.0, 'default_variation': 0.05,
+        'areas': [
+            {'name': 'west', 'polygon_m': [[-1.0, -1.0], [2.5, -1.0], [2.5, 6.0], [-1.0, 6.0]],
+             'mu_left': 1.0, 'mu_right': 1.0, 'variation': 0.10},
+            {'name': 'east', 'polygon_m': [[2.5, -1.0], [6.0, -1.0], [6.0, 6.0], [2.5, 6.0]],
+             'mu_left': 0.97, 'mu_right': 1.03, 'variation': 0.07}]}
+    document['robots'] = [
+        {'name': 'robot1', 'waypoints_m': [[0.0, 2.5], [5.0, 2.5]]},
+        {'name': 'robot2', 'waypoints_m': [[2.5, 0.0], [2.5, 3.5], [4.5, 4.7]]}]
+    return document
+
+
+class Crossing:
+    """The crossing scenario's files and data."""
+
+    def __init__(self, directory: Path) -> None:
+        """Write the scenario, run the offline phase, write and reload the delays file."""
+        self.scenario_file = directory / 'crossing.yaml'
+        self.scenario_file.write_text(yaml.safe_dump(crossing_document()), encoding='utf-8')
+        self.scenario = load_scenario(self.scenario_file)
+        result = run_offline(self.scenario)
+        self.delays_file = directory / 'crossing_delays.yaml'
+        write_delays(self.delays_file, result.delays_data())
+        self.delays = load_delays(self.delays_file)
+        self.windows = self.delays.pair_windows('robot1', 'robot2')
+        assert len(self.windows) == 1, self.windows
+
+
+@pytest.fixture(scope='module')
+def crossing(tmp_path_factory: pytest.TempPathFactory) -> Crossing:
+    """The crossing scenario, with its offline phase run once per module (~10-30 s)."""
+    return Crossing(tmp_path_factory.mktemp('crossing'))
+
+
+# ------------------------------------------------------------------------------ checks
+
+def assert_in_tube(trace: ClosedLoopTrace, delays: DelaysData) -> None:
+    """Tube level <= 1 (true and measured state), true error and commands in Table I."""
+    guaranteed, tracking = trace.guaranteed, trace.tracking
+    assert tracking.sum() > 0.9 * delays.trajectories[trace.robot].duration \
+        / delays.sampling_time
+    assert trace.states[-1] == ARRIVED
+    assert np.all(trace.true_levels[guaranteed] <= 1.0), trace.true_levels[guaranteed].max()
+    assert np.all(trace.tube_levels[guaranteed] <= 1.0), trace.tube_levels[guaranteed].max()
+    box = np.asarray(delays.error_box)
+    assert np.all(np.abs(trace.true_errors[guaranteed]) <= box), \
+        np.abs(trace.true_errors[guaranteed]).max(axis=0)
+    # Strictly inside the input box: the saturation (which would put v or w on a bound)
+    # never engages, as the synthesis' input constraints promise (eq. 13).
+    v, w = trace.commands[tracking, 0], trace.commands[tracking, 1]
+    assert np.all((delays.speed_min < v) & (v < delays.speed_max)), (v.min(), v.max())
+    assert np.all(np.abs(w) < delays.yaw_rate_max), np.abs(w).max()
+
+
+# ------------------------------------------------------------------------------ pure: tube
+
+PAPER_CASES = [(robot, 100 + 10 * index + variant, slip, delay)
+               for index, robot in enumerate(('robot1', 'robot2', 'robot3'))
+               for variant, (slip, delay) in enumerate((('random', 'random'),
+                                                        ('extreme', 'max'),
+                                                        ('random', 'max'),
+                                                        ('extreme', 'random')))]
+
+
+@pytest.mark.parametrize('robot,seed,slip,delay', PAPER_CASES)
+def test_paper_robot_stays_in_its_tube(paper: tuple[DelaysData, Scenario], robot: str,
+                                       seed: int, slip: str, delay: str) -> None:
+    """Eqs. 1-5 with slip, delay and noise: xi' P xi <= c(tau), errors and inputs in bounds."""
+    delays, scenario = paper
+    trace = simulate_robot(delays, scenario, robot, 1.0, seed, slip, delay)
+    assert_in_tube(trace, delays)
+    # The run really is perturbed: slip, delay and noise move the error off zero.
+    assert np.abs(trace.true_errors[trace.tracking]).max() > 0.01
+    assert not np.array_equal(trace.true_poses, trace.measured_poses)
+
+
+def test_slip_beyond_the_certified_band_leaves_the_tube(paper: tuple[DelaysData,
+                                                                     Scenario]) -> None:
+    """With +-30 % slip (the tube certifies +-10 %), the same check reports a level > 1."""
+    delays, _ = paper
+    document = yaml.safe_load(PAPER_SCENARIO.read_text(encoding='utf-8'))
+    document['control']['slip_band'] = 0.3
+    environment = document['environment']
+    environment['default_variation'] = 0.3
+    for area in environment['areas']:
+        area.update(mu_left=1.0, mu_right=1.0, variation=0.3)
+    rough = parse_scenario(copy.deepcopy(document), file='<rough floor>')
+    levels = [simulate_robot(delays, rough, robot, 1.0, 100 + index, 'extreme', 'max')
+              for index, robot in enumerate(delays.robots)]
+    worst = max(float(np.nanmax(trace.true_levels[trace.tracking])) for trace in levels)
+    assert worst > 1.0
+
+
+# ------------------------------------------------------------------------------ pure: fleet
+
+def scheduled_starts(delays: DelaysData, first: str, second: str, first_start: float,
+                     request: float) -> dict[str, float]:
+    """``first`` departs at its request; ``second`` asks at ``request`` (exact windows)."""
+    decision = earliest_start(request, {first: first_start}, second,
+                              windows_for_mode(delays, 'exact'))
+    return {first: first_start, second: decision.start_time}
+
+
+@pytest.mark.parametrize('first,second,slip,delay,seed', [
+    ('robot1', 'robot2', 'extreme', 'max', 7), ('robot1', 'robot2', 'random', 'random', 8),
+    ('robot2', 'robot1', 'extreme', 'max', 9), ('robot2', 'robot1', 'random', 'max', 10)])
+def test_scheduled_starts_keep_two_gamma(crossing: Crossing, first: str, second: str,
+                                         slip: str, delay: str, seed: int) -> None:
+    """The scheduler's start at the window edge keeps the pair >= 2 gamma apart."""
+    delays = crossing.delays
+    starts = scheduled_starts(delays, first, second, 0.5, 2.0)
+    # The request lies inside the window, so the grant is its right end exactly.
+    (_, high), = delays.pair_windows(first, second)
+    assert starts[second] == 0.5 + high
+    run = simulate_fleet(delays, crossing.scenario, starts, seed, slip, delay)
+    assert run.min_distance >= delays.safety_distance, run.min_distance
+    for trace in run.traces.values():
+        assert_in_tube(trace, delays)
+
+
+@pytest.mark.parametrize('slip,delay,seed', [('extreme', 'max', 7), ('random', 'random', 8)])
+def test_offset_inside_a_window_comes_too_close(crossing: Crossing, slip: str, delay: str,
+                                                seed: int) -> None:
+    """Converse: an offset in the middle of the forbidden window violates 2 gamma."""
+    delays = crossing.delays
+    (low, high), = crossing.windows
+    starts = {'robot1': 0.5, 'robot2': 0.5 + 0.5 * (low + high)}
+    run = simulate_fleet(delays, crossing.scenario, starts, seed, slip, delay)
+    assert run.min_distance < delays.safety_distance, run.min_distance
+    for trace in run.traces.values():       # each robot tracked its tube as before
+        assert_in_tube(trace, delays)
+
+
+# ------------------------------------------------------------------------------ ROS helpers
+
+def flatten(prefix: str, value: Any) -> Iterator[tuple[str, Any]]:
+    """Nested parameter mappings as rclpy's dotted names."""
+    if isinstance(value, dict):
+        for key, item in value.items():
+            yield from flatten(f'{prefix}.{key}' if prefix else str(key), item)
+    else:
+        yield prefix, value
+
+
+def parameters(delays: DelaysData, **own: Any) -> list[Parameter]:
+    """The delays file as parameter overrides, plus a node's own parameters."""
+    values = dict(flatten('', delays_to_parameters(delays)))
+    values.update(own)
+    return [Parameter(key, value=value) for key, value in values.items()]
+
+
+def stamp_ns(stamp: Any) -> int:
+    """Nanoseconds of a builtin_interfaces/Time."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def expected_run(crossing: Crossing) -> tuple[dict[str, float], float]:
+    """Grants the coordinator will give for REQUESTS (the pure scheduler), and end_time."""
+    delays = crossing.delays
+    # The coordinator's clock is the sim time in nanoseconds, read as seconds.
+    requests = {robot: int(round(t * 1e9)) * 1e-9 for robot, t in REQUESTS.items()}
+    starts = scheduled_starts(delays, 'robot1', 'robot2', requests['robot1'],
+                              requests['robot2'])
+    end = max(starts[r] + delays.trajectories[r].duration for r in ROBOTS) + 1.0
+    return starts, math.ceil(end / delays.sampling_time) * delays.sampling_time
+
+
+class Driver(Node):
+    """The experiment driver: a lockstep participant that makes the requests.
+
+    Call :meth:`poll` after every spin; it acknowledges the current sim time once
+    everything of that period has been observed (see the module docstring).
+    """
+
+    def __init__(self, delays: DelaysData, requests: dict[str, float], exact_rounds: bool,
+                 **kwargs: Any) -> None:
+        """Subscribe to /clock, poses, plans and /min_distance; one client per robot.
+
+        With ``exact_rounds`` every period t_k, from the first, is complete when a
+        ``/min_distance`` equal to the distance of the poses of t_k has arrived (the
+        monitor's round of t_k; for a monitor that sees every pose from the start, as in
+        one process). Otherwise a period is complete when any new ``/min_distance`` has
+        arrived since the previous one, from the first ``/min_distance`` or the first
+        request on (a monitor process may miss the first periods while DDS discovery
+        completes).
+        """
+        super().__init__('driver', **kwargs)
+        self.exact_rounds = exact_rounds
+        self.period_ns = int(round(delays.sampling_time * 1e9))
+        self.requests = {robot: int(round(t * 1e9)) for robot, t in requests.items()}
+        self.clock_ns: Optional[int] = None
+        self.acked: list[int] = []
+        self.poses: dict[str, list[tuple[int, float, float, float, float]]] = {
+            robot: [] for robot in ROBOTS}
+        self.plans: dict[str, int] = {}
+        self.plan_messages: dict[str, PathMsg] = {}
+        self.nominal_speed = delays.nominal_speed
+        self.held: dict[str, str] = {}      # plan_start of each tracker's latest status
+        self.min_distances: list[float] = []
+        self.matched: list[tuple[int, float]] = []     # (t_k, /min_distance awaited)
+        self.grants: dict[str, dict[str, str]] = {}
+        self.futures: dict[str, Any] = {}
+        self._used = -1
+        self.clients_ = {robot: self.create_client(Trigger, f'/{robot}/request_start')
+                         for robot in ROBOTS}
+        self.ack_pub = self.create_publisher(Header, '/lockstep_ack', 10)
+        self.create_subscription(Clock, '/clock', self._on_clock, 10)
+        self.create_subscription(Float64, '/min_distance',
+                                 lambda msg: self.min_distances.append(msg.data), 100)
+        for robot in ROBOTS:
+            self.create_subscription(PoseStamped, f'/{robot}/pose',
+                                     lambda msg, r=robot: self._on_pose(r, msg), 100)
+            self.create_subscription(PathMsg, f'/{robot}/plan',
+                                     lambda msg, r=robot: self._on_plan(r, msg), LATCHED)
+            self.create_subscription(DiagnosticStatus, f'/{robot}/tracker_status',
+                                     lambda msg, r=robot: self._on_status(r, msg), 100)
+
+    def _on_clock(self, msg: Clock) -> None:
+        self.clock_ns = stamp_ns(msg.clock)
+
+    def _on_pose(self, robot: str, msg: PoseStamped) -> None:
+        pose = msg.pose
+        self.poses[robot].append((stamp_ns(msg.header.stamp), pose.position.x,
+                                  pose.position.y, pose.orientation.z, pose.orientation.w))
+
+    def _on_status(self, robot: str, msg: DiagnosticStatus) -> None:
+        self.held[robot] = next((kv.value for kv in msg.values if kv.key == 'plan_start'),
+                                '')
+
+    def _on_plan(self, robot: str, msg: PathMsg) -> None:
+        if msg.poses:
+            self.plans[robot] = stamp_ns(msg.header.stamp)
+            self.plan_messages[robot] = msg
+
+    def reference(self, robot: str) -> tuple[TimedTrajectory, float]:
+        """The timed reference and start the robot's tracker rebuilt from its plan."""
+        msg = self.plan_messages[robot]
+        start = stamp_ns(msg.header.stamp)
+        positions = [(p.pose.position.x, p.pose.position.y) for p in msg.poses]
+        offsets = [(stamp_ns(p.header.stamp) - start) * 1e-9 for p in msg.poses]
+        return trajectory_from_stamps(positions, offsets, self.nominal_speed), start * 1e-9
+
+    def poll(self, request_ready: Callable[[int], bool] = lambda t: True) -> None:
+        """Make the requests due now and acknowledge the period once it is complete."""
+        t = self.clock_ns
+        if t is None or (self.acked and t <= self.acked[-1]):
+            return
+        if any(not poses or poses[-1][0] != t for poses in self.poses.values()):
+            return
+        for robot, request in self.requests.items():
+            if request == t and robot not in self.futures:
+                if not request_ready(t):
+                    return
+                self.futures[robot] = self.clients_[robot].call_async(Trigger.Request())
+        for robot, future in self.futures.items():
+            if not future.done():
+                return
+            response = future.result()
+            assert response.success, response.message
+            self.grants[robot] = parse_message(response.message)
+            start = self.plans.get(robot)
+            granted = float(self.grants[robot]['start_time'])
+            if start is None or abs(start - granted * 1e9) > 1.0:
+                return                  # the latched plan of the grant has not arrived
+            seconds, nanoseconds = divmod(start, 1_000_000_000)
+            if self.held.get(robot) != f'{seconds}.{nanoseconds:09d}':
+                return                  # its tracker does not hold the plan yet
+        positions = {robot: poses[-1][1:3] for robot, poses in self.poses.items()}
+        expected = minimum_distance(pairwise_distances(positions, list(ROBOTS))[1])
+        if self.exact_rounds or self.min_distances or any(request <= t for request
+                                                          in self.requests.values()):
+            if self.exact_rounds:
+                index = next((i for i in range(self._used + 1, len(self.min_distances))
+                              if self.min_distances[i] == expected), None)
+                if index is None:
+                    self._check_pairing(expected)
+                    return              # the monitor has not published this period yet
+            elif len(self.min_distances) > self._used + 1:
+                index = len(self.min_distances) - 1
+            else:
+                return                  # the monitor has not published since the last one
+            self._used = index
+            self.matched.append((t, self.min_distances[index]))
+        header = Header(frame_id='driver')
+        header.stamp.sec, header.stamp.nanosec = divmod(t, 1_000_000_000)
+        self.ack_pub.publish(header)
+        self.acked.append(t)
+
+    def _check_pairing(self, expected: float) -> None:
+        """Fail at once if the monitor's newest distance pairs poses of different periods.
+
+        The contract (docs/design.md, monitor) is the distance between the poses of the
+        same instant; a round that pairs one robot's pose of t_k with the other's of
+        t_k-1 would never match, and the lockstep would stall.
+        """
+        if len(self.min_distances) <= self._used + 1 or any(len(p) < 2
+                                                            for p in self.poses.values()):
+            return
+        newest = self.min_distances[-1]
+        (a, b) = ROBOTS
+        for old, new in ((a, b), (b, a)):
+            mixed = {old: self.poses[old][-2][1:3], new: self.poses[new][-1][1:3]}
+            crossed = minimum_distance(pairwise_distances(mixed, list(ROBOTS))[1])
+            if newest == crossed != expected:
+                raise AssertionError(
+                    f'/min_distance at t = {self.clock_ns} ns is {newest!r}: the distance '
+                    f'between {new} at t_k and {old} at t_k-1, not {expected!r} (same '
+                    'instant); the monitor pairs poses of different periods')
+
+    def describe(self) -> str:
+        """Return the driver's state, for failure messages."""
+        last = {robot: poses[-1][0] if poses else None for robot, poses in self.poses.items()}
+        return (f'clock {self.clock_ns}, last ack {self.acked[-1] if self.acked else None}, '
+                f'last poses {last}, plans {self.plans}, grants {sorted(self.grants)}, '
+                f'{len(self.min_distances)} /min_distance (matched up to {self._used}): '
+                f'{self.min_distances[-3:]}')
+
+    def pose_table(self, robot: str) -> np.ndarray:
+        """Rows (t_k [ns], x, y, qz, qw) of the robot's true poses, one per period."""
+        return np.array(self.poses[robot], dtype=float)
+
+
+def pure_pose_table(run: FleetTrace, robot: str) -> np.ndarray:
+    """The pure run's true poses in the form of :meth:`Driver.pose_table`."""
+    trace = run.traces[robot]
+    theta = trace.true_poses[:, 2]
+    return np.column_stack([np.round(run.times * 1e9), trace.true_poses[:, 0],
+                            trace.true_poses[:, 1], np.sin(0.5 * theta), np.cos(0.5 * theta)])
+
+
+# ------------------------------------------------------------------------------ ROS in-process
+
+def run_in_process(crossing: Crossing, domain_id: int, end_time: float) -> dict[str, Any]:
+    """One lockstep run with every node on one executor; return what the driver saw."""
+    delays = crossing.delays
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    executor = SingleThreadedExecutor(context=context)
+    nodes: list[Node] = []
+    try:
+        def add(node: Node) -> Any:
+            nodes.append(node)
+            executor.add_node(node)
+            return node
+
+        coordinator = add(Coordinator(context=context, parameter_overrides=parameters(
+            delays, use_sim_time=True)))
+        trackers = {robot: add(TrackerNode(context=context, namespace=f'/{robot}',
+                                           parameter_overrides=parameters(
+                                               delays, use_sim_time=True)))
+                    for robot in ROBOTS}
+        monitor = add(MonitorNode(context=context, parameter_overrides=parameters(
+            delays, use_sim_time=True)))
+        driver = add(Driver(delays, REQUESTS, True, context=context))
+        sim = add(Simulation(context=context, parameter_overrides=parameters(
+            delays, scenario_file=str(crossing.scenario_file), seed=SEED, end_time=end_time,
+            lockstep_participants=['driver'], lockstep_timeout=60.0, startup_wait=30.0)))
+
+        def coordinator_at(t: int) -> bool:
+            return coordinator.get_clock().now().nanoseconds == t
+
+        end_ns = int(round(end_time * 1e9))
+        deadline = time.monotonic() + 120.0       # only turns a hang into a failure
+        while not (sim.finished and driver.acked and driver.acked[-1] == end_ns):
+            assert time.monotonic() < deadline, driver.describe()
+            executor.spin_once(timeout_sec=0.05)
+            driver.poll(coordinator_at)
+        assert sim.not_running == set()
+        for robot, tracker in trackers.items():
+            assert int(round(tracker._controller.start_time * 1e9)) == driver.plans[robot]
+        grants = coordinator.book.grants()
+        return {'poses': {robot: driver.pose_table(robot) for robot in ROBOTS},
+                'starts': {robot: grants[robot].start_time for robot in ROBOTS},
+                'requests': {robot: grants[robot].request_time for robot in ROBOTS},
+                'matched': list(driver.matched), 'rounds': monitor.rounds,
+                'acked': list(driver.acked)}
+    finally:
+        for node in nodes:
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown()
+        rclpy.shutdown(context=context)
+
+
+def test_coordinator_grants_keep_two_gamma_in_lockstep(crossing: Crossing) -> None:
+    """Real coordinator, simulation, trackers and monitor on one executor, twice."""
+    delays = crossing.delays
+    expected_starts, end_time = expected_run(crossing)
+    first = run_in_process(crossing, 90, end_time)
+    second = run_in_process(crossing, 91, end_time)
+    # The coordinator granted what the pure scheduler gives for the same requests.
+    assert first['requests'] == {robot: int(round(t * 1e9)) * 1e-9
+                                 for robot, t in REQUESTS.items()}
+    assert first['starts'] == expected_starts
+    # Every period was observed: the monitor published the distance of the poses of every
+    # period, and all are >= 2 gamma.
+    period_ns = int(round(delays.sampling_time * 1e9))
+    end_ns = int(round(end_time * 1e9))
+    for run in (first, second):
+        assert run['acked'] == list(range(0, end_ns + 1, period_ns))
+        assert [t for t, _ in run['matched']] == run['acked']
+    distances = np.array([d for _, d in first['matched']])
+    assert distances.min() >= delays.safety_distance, distances.min()
+    # Lockstep determinism: the same seed gives identical trajectories ...
+    for robot in ROBOTS:
+        np.testing.assert_array_equal(first['poses'][robot], second['poses'][robot])
+    assert first['matched'] == second['matched']
+    # ... equal, bit for bit, to the pure closed loop with the same seed and grants (each
+    # tracker holds its plan from the period after its request).
+    plan_times = {robot: t + delays.sampling_time for robot, t in REQUESTS.items()}
+    pure = simulate_fleet(delays, crossing.scenario, first['starts'], SEED,
+                          duration=end_time, plan_times=plan_times)
+    for robot in ROBOTS:
+        np.testing.assert_array_equal(first['poses'][robot], pure_pose_table(pure, robot))
+    np.testing.assert_array_equal(distances, pure.min_distances)
+    # The robots did cross: both moved their whole route.
+    for robot in ROBOTS:
+        goal = delays.trajectories[robot].waypoints[-1]
+        assert np.linalg.norm(first['poses'][robot][-1, 1:3] - goal) < 0.35
+
+
+def test_pure_run_reproduces_the_tracker_plan(crossing: Crossing) -> None:
+    """The pure closed loop rebuilds the granted plan exactly as the tracker does."""
+    trajectory = crossing.delays.trajectories['robot2']
+    start = 0.5 + crossing.windows[0][1]
+    rebuilt, held = granted_trajectory(trajectory, start, crossing.delays.nominal_speed)
+    start_ns = int(round(start * 1e9))
+    assert held == start_ns * 1e-9
+    stamps = [int(round((start + float(t)) * 1e9)) for t in trajectory.times]
+    assert rebuilt.times.tolist() == [(s - start_ns) * 1e-9 for s in stamps]
+    assert np.array_equal(rebuilt.waypoints, trajectory.waypoints)
+
+
+# ------------------------------------------------------------------------------ ROS processes
+
+def node_command(module: str, delays_file: Path, *arguments: str) -> list[str]:
+    """``python -m skidsync_ros.nodes.<module> --ros-args --params-file DELAYS ...``."""
+    return [sys.executable, '-m', f'skidsync_ros.nodes.{module}', '--ros-args',
+            '--params-file', str(delays_file), *arguments]
+
+
+def test_nodes_in_separate_processes_keep_two_gamma(crossing: Crossing,
+                                                    tmp_path: Path) -> None:
+    """Simulation, coordinator, trackers and monitor as processes over loopback DDS."""
+    delays = crossing.delays
+    _, end_time = expected_run(crossing)
+    domain_id = 92
+    env = {**os.environ, 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+           'ROS_DOMAIN_ID': str(domain_id), 'PYTHONUNBUFFERED': '1'}
+    sim_time = ['-p', 'use_sim_time:=true']
+    commands = {
+        'coordinator': node_command('coordinator', crossing.delays_file, *sim_time),
+        'monitor': node_command('monitor', crossing.delays_file, *sim_time),
+        **{f'tracker_{robot}': node_command('tracker', crossing.delays_file, '-r',
+                                            f'__ns:=/{robot}', *sim_time)
+           for robot in ROBOTS}}
+    simulation = node_command(
+        'simulation', crossing.delays_file, '-p', f'scenario_file:={crossing.scenario_file}',
+        '-p', f'seed:={SEED}', '-p', f'end_time:={end_time}',
+        '-p', 'lockstep_participants:=[driver]', '-p', 'lockstep_timeout:=60.0',
+        '-p', 'startup_wait:=60.0')
+    processes: dict[str, subprocess.Popen] = {}
+    logs: dict[str, Any] = {}
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    executor = SingleThreadedExecutor(context=context)
+    driver = Driver(delays, REQUESTS, False, context=context)
+    executor.add_node(driver)
+
+    def output() -> str:
+        text = []
+        for name, log in logs.items():
+            log.flush()
+            lines = Path(log.name).read_text(encoding='utf-8', errors='replace').splitlines()
+            text.append(f'--- {name} (rc {processes[name].poll()})\n' + '\n'.join(lines[-15:]))
+        return '\n'.join(text)
+
+    def start(name: str, command: list[str]) -> None:
+        logs[name] = open(tmp_path / f'{name}.log', 'w', encoding='utf-8')
+        processes[name] = subprocess.Popen(command, env=env, stdout=logs[name],
+                                           stderr=subprocess.STDOUT)
+
+    def spin_until(condition: Callable[[], bool], what: str) -> None:
+        deadline = time.monotonic() + 40.0        # only turns a hang into a failure
+        while not condition():
+            assert time.monotonic() < deadline, f'{what}: {driver.describe()}\n{output()}'
+            assert all(p.poll() in (None, 0) for p in processes.values()), output()
+            executor.spin_once(timeout_sec=0.05)
+            driver.poll()
+
+    try:
+        for name, command in commands.items():
+            start(name, command)
+        spin_until(lambda: all(client.service_is_ready() for client in driver.clients_.values())
+                   and driver.count_publishers('/min_distance') > 0
+                   and all(driver.count_subscribers(f'/{r}/pose') >= 2
+                           and driver.count_publishers(f'/{r}/cmd_vel') >= 1 for r in ROBOTS),
+                   'the nodes did not come up')
+        start('simulation', simulation)
+        end_ns = int(round(end_time * 1e9))
+        spin_until(lambda: processes['simulation'].poll() is not None
+                   and bool(driver.acked) and driver.acked[-1] >= end_ns - driver.period_ns,
+                   'the lockstep run did not finish')
+        assert processes['simulation'].returncode == 0, output()
+    finally:
+        for process in processes.values():
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+        for process in processes.values():
+            try:
+                process.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        for log in logs.values():
+            log.close()
+        executor.remove_node(driver)
+        driver.destroy_node()
+        executor.shutdown()
+        rclpy.shutdown(context=context)
+    period_ns = driver.period_ns
+    assert driver.acked == list(range(0, driver.acked[-1] + 1, period_ns))
+    # The monitor published at least once per period from the first request to the end
+    # (the driver waited for it), and every /min_distance is >= 2 gamma ...
+    monitored = [t for t, _ in driver.matched]
+    assert monitored and monitored[0] <= int(round(REQUESTS['robot1'] * 1e9))
+    assert monitored == list(range(monitored[0], monitored[-1] + 1, period_ns))
+    assert monitored[-1] >= end_ns - period_ns
+    assert len(driver.min_distances) >= len(monitored)
+    assert min(driver.min_distances) >= delays.safety_distance, min(driver.min_distances)
+    # ... and so is the distance of the true poses of every period.
+    tables = {robot: driver.pose_table(robot) for robot in ROBOTS}
+    count = min(len(table) for table in tables.values())
+    assert count >= len(driver.acked)
+    same_instant = np.linalg.norm(tables['robot1'][:count, 1:3]
+                                  - tables['robot2'][:count, 1:3], axis=1)
+    assert same_instant.min() >= delays.safety_distance, same_instant.min()
+    # Across processes too the lockstep run is the pure closed loop with the same seed and
+    # the plans the trackers held (from the period after each request), bit for bit.
+    pure = simulate_fleet(delays, crossing.scenario, REQUESTS, SEED, duration=end_time,
+                          plan_times={robot: t + delays.sampling_time
+                                      for robot, t in REQUESTS.items()},
+                          references={robot: driver.reference(robot) for robot in ROBOTS})
+    for robot in ROBOTS:
+        np.testing.assert_array_equal(tables[robot][:count],
+                                      pure_pose_table(pure, robot)[:count])
+    # The grants are the scheduler's for the coordinator's request times; both robots
+    # departed and arrived.
+    starts = {robot: float(driver.grants[robot]['start_time']) for robot in ROBOTS}
+    assert starts['robot2'] > float(driver.grants['robot2']['request_time'])
+    for robot in ROBOTS:
+        goal = delays.trajectories[robot].waypoints[-1]
+        assert np.linalg.norm(driver.pose_table(robot)[-1, 1:3] - goal) < 0.35

@@ -1,0 +1,404 @@
+"""Tests of the robust tube (paper eqs. 9-15, paper-notes 2) on a small, fast scenario.
+
+The scenario (two robots, one corner, Nbar = 2, slip +-10 %, two lambdas) synthesises in a
+few seconds. The tube is checked against its own claims without trusting the solver: the
+exact projection (support functions), the LMI matrix assembled in numpy, sampled and
+worst-case one-period invariance with the exact dynamics, the boxes, the departure set
+and the contracting level profile.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import cvxpy as cp
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+import yaml
+
+from skidsync_ros.core.control import saturate
+from skidsync_ros.core.errors import SynthesisError
+from skidsync_ros.core.model import build_error_model
+from skidsync_ros.core.offline import filleted_waypoints
+from skidsync_ros.core.scenario import load_scenario, parse_scenario, RobotGeometry, Scenario
+from skidsync_ros.core.trajectory import TimedTrajectory
+from skidsync_ros.core import tube as tube_module
+from skidsync_ros.core.tube import (curvature_injection, departure_level, departure_states,
+                                    initial_corner_states, level_profile, noise_input_bound,
+                                    synthesize_tube, Tube, TubeSynthesizer)
+from skidsync_ros.core.verification import (ellipsoid_surface_samples, exact_step,
+                                            lmi_certificate, noise_map, random_arrivals,
+                                            sampled_invariance_check,
+                                            worst_case_invariance_check)
+
+SMALL = {
+    'name': 'small_test',
+    'robot': {'footprint_width_m': 0.5, 'footprint_length_m': 0.7, 'track_gauge_m': 0.45,
+              'gear_radius_m': 0.08},
+    'nominal_speed_mps': 0.2,
+    'control': {'sampling_time_s': 0.1, 'max_delay_s': 0.2, 'slip_band': 0.1,
+                'odometry_noise_xy_m': 0.002, 'odometry_noise_theta_rad': 0.002},
+    'limits': {'error_x_m': 0.35, 'error_y_m': 0.45, 'error_theta_deg': 60.0,
+               'speed_min_mps': 0.0, 'speed_max_mps': 0.4, 'yaw_rate_max_degps': 35.0},
+    'initial_error': {'x_m': 0.03, 'y_m': 0.03, 'theta_deg': 2.0},
+    'tube': {'corner_level_max': 3.0, 'max_turn_rate_degps': 6.0,
+             'lambda_grid': [0.95, 0.97], 'level_excess_ratio': 0.25},
+    'environment': {'bounds_m': [[0.0, 0.0], [20.0, 12.0]], 'slip_variation_period_s': 5.0,
+                    'default_mu': 1.0, 'default_variation': 0.05, 'areas': []},
+    'robots': [{'name': 'a', 'waypoints_m': [[1.0, 2.0], [10.0, 2.0], [10.0, 10.0]]},
+               {'name': 'b', 'waypoints_m': [[6.0, 8.0], [6.0, 1.0]]}],
+}
+
+
+def small_scenario(directory: Path, **changes: dict) -> Scenario:
+    """Write the small scenario (with section updates) to a file and load it."""
+    data = {key: (dict(value) if isinstance(value, dict) else value)
+            for key, value in SMALL.items()}
+    for section, update in changes.items():
+        data[section].update(update)
+    path = directory / 'scenario.yaml'
+    path.write_text(yaml.safe_dump(data))
+    return load_scenario(path)
+
+
+@pytest.fixture(scope='module')
+def scenario(tmp_path_factory: pytest.TempPathFactory) -> Scenario:
+    """Load the small scenario from a file."""
+    return small_scenario(tmp_path_factory.mktemp('tube'))
+
+
+@pytest.fixture(scope='module')
+def tube(scenario: Scenario) -> Tube:
+    """Synthesise the tube of the small scenario (a few seconds)."""
+    return synthesize_tube(scenario)
+
+
+def test_fixture_is_what_the_tests_assume(tube: Tube) -> None:
+    """Nbar = 2, slip and curvature present, a certificate from the solver."""
+    assert tube.model.delay_steps == 2
+    assert tube.model.slip_band == 0.1
+    assert tube.model.turn_rate == pytest.approx(math.radians(6.0))
+    assert tube.certificate is not None
+    assert min(tube.model.input_noise) > 0.0
+
+
+# --------------------------------------------------------------------------- projection
+
+def test_projection_is_the_shadow_of_the_ellipsoid(tube: Tube) -> None:
+    """The support function of Gamma_0's (ex, ey) shadow is ``sqrt(c' E Q E' c)``."""
+    q = tube.q_matrix
+    np.testing.assert_allclose(tube.xy_shape, q[:2, :2], rtol=1e-14)
+    p = tube.shape_matrix
+    n = p.shape[0]
+    rng = np.random.default_rng(4)
+    points = ellipsoid_surface_samples(p, 1.0, 4000, rng)
+    np.testing.assert_allclose(np.einsum('ij,jk,ik->i', points, p, points), 1.0, rtol=1e-10)
+    for angle in np.linspace(0.0, math.pi, 7):
+        c = np.array([math.cos(angle), math.sin(angle)])
+        support = math.sqrt(c @ tube.xy_shape @ c)
+        # Sampling never exceeds it.
+        assert (points[:, :2] @ c).max() <= support * (1.0 + 1e-12)
+        # The analytic maximiser lies on the boundary and attains it.
+        e_c = np.concatenate([c, np.zeros(n - 2)])
+        best = q @ e_c / math.sqrt(e_c @ q @ e_c)
+        assert best @ p @ best == pytest.approx(1.0, rel=1e-10)
+        assert best[:2] @ c == pytest.approx(support, rel=1e-10)
+        # A generic optimiser, started elsewhere, finds the same maximum.
+        found = minimize(lambda x: -(x[:2] @ c), points[0], method='SLSQP',
+                         constraints=[{'type': 'ineq', 'fun': lambda x: 1.0 - x @ p @ x}],
+                         options={'ftol': 1e-12, 'maxiter': 500})
+        assert -found.fun == pytest.approx(support, rel=1e-5)
+
+
+def test_slice_of_p_is_strictly_smaller_than_the_shadow(tube: Tube) -> None:
+    """``inv(P[:2, :2])`` (the slice) misses part of the shadow: the unsafe choice."""
+    p = tube.shape_matrix
+    q = tube.q_matrix
+    slice_shape = np.linalg.inv(p[:2, :2])
+    shadow = tube.xy_shape
+    # The shadow contains the slice (Schur complement) ...
+    assert np.linalg.eigvalsh(shadow - slice_shape).min() >= -1e-12 * np.abs(shadow).max()
+    # ... strictly: there is a direction where the slice is narrower, and the shadow's
+    # extreme point in that direction lies outside the slice.
+    values, vectors = np.linalg.eigh(shadow - slice_shape)
+    c = vectors[:, -1]
+    assert math.sqrt(c @ slice_shape @ c) < 0.99 * math.sqrt(c @ shadow @ c)
+    e_c = np.concatenate([c, np.zeros(p.shape[0] - 2)])
+    best = q @ e_c / math.sqrt(e_c @ q @ e_c)
+    assert best @ p @ best == pytest.approx(1.0, rel=1e-10)
+    assert best[:2] @ p[:2, :2] @ best[:2] > 1.0 + 1e-3
+
+
+# --------------------------------------------------------------------------- invariance
+
+def test_lmi_certificate_holds_at_the_solution(tube: Tube) -> None:
+    """The LMI matrix, assembled in numpy, is PSD at the solution (solver tolerance)."""
+    report = lmi_certificate(tube)
+    # Clarabel's default tolerances are 1e-8 relative.
+    assert report.min_eigenvalue >= -1e-8 * report.scale
+    assert report.multiplier_sum <= 1.0 + 1e-8
+    assert report.min_scaling_eigenvalue >= -1e-8 * report.scale
+    assert report.holds(1e-8)
+
+
+@pytest.mark.parametrize('level', [1.0, 3.0])
+@pytest.mark.parametrize('curved', [False, True])
+def test_sampled_invariance(tube: Tube, scenario: Scenario, level: float,
+                            curved: bool) -> None:
+    """Sampled one-period transitions keep ``xi+' P xi+ <= lam c + 1 - lam``."""
+    control = scenario.control
+    turn_rate = tube.model.turn_rate if curved else 0.0
+    report = sampled_invariance_check(tube, 600, seed=17, level=level,
+                                      noise_xy=control.noise_xy,
+                                      noise_theta=control.noise_theta, turn_rate=turn_rate,
+                                      max_delay=control.max_delay)
+    assert report.noise_covered
+    assert report.max_next_level <= report.promise + 1e-6, report.summary()
+    assert report.max_next_level <= level + 1e-6
+    # The samples came close to the boundary they started on (the check has teeth).
+    assert report.max_next_level > 0.5 * level
+
+
+@pytest.mark.parametrize('curved', [False, True])
+def test_worst_case_invariance(tube: Tube, scenario: Scenario, curved: bool) -> None:
+    """Exact worst case over the level set, slip and noise vertices, sampled delays."""
+    turn_rate = tube.model.turn_rate if curved else 0.0
+    report = worst_case_invariance_check(tube, 40, seed=5, level=1.0, turn_rate=turn_rate,
+                                         max_delay=scenario.control.max_delay)
+    assert report.max_next_level <= report.promise + 1e-6
+    assert report.max_linear_gain <= tube.contraction + 1e-6
+
+
+def test_broken_tubes_fail_the_checks(tube: Tube, scenario: Scenario) -> None:
+    """A shrunken ellipsoid or a perturbed gain fails the sampled check and the LMI."""
+    control = scenario.control
+    options = dict(noise_xy=control.noise_xy, noise_theta=control.noise_theta,
+                   max_delay=control.max_delay)
+    shrunk = dataclasses.replace(tube, shape_matrix=16.0 * tube.shape_matrix)
+    report = sampled_invariance_check(shrunk, 600, seed=17, **options)
+    assert report.max_next_level > report.promise
+    rng = np.random.default_rng(2)
+    detuned = dataclasses.replace(
+        tube, gain=tube.gain + 0.5 * np.abs(tube.gain).max() * rng.standard_normal(
+            tube.gain.shape))
+    report = sampled_invariance_check(detuned, 600, seed=17, **options)
+    assert report.max_next_level > report.promise
+    certificate = lmi_certificate(detuned)
+    assert certificate.min_eigenvalue < -1e-6 * certificate.scale
+    assert not certificate.holds(1e-8)
+
+
+def test_inaccurate_solutions_are_kept_only_with_a_valid_certificate(
+        tube: Tube, scenario: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An ``optimal_inaccurate`` solution passes only if its LMI checks numerically."""
+    assert tube_module._certificate_holds(tube)
+    detuned = dataclasses.replace(tube, gain=1.5 * tube.gain)
+    assert not tube_module._certificate_holds(detuned)
+    model = tube.model
+    synthesizer = TubeSynthesizer(model, list(scenario.limits.error_box),
+                                  tube_module._input_box(scenario),
+                                  initial_corner_states(model, scenario.initial_error),
+                                  scenario.tube.corner_level_max,
+                                  departure_states(model, scenario.initial_error))
+    monkeypatch.setattr(cp.Problem, 'status', property(lambda self: cp.OPTIMAL_INACCURATE))
+    kept = synthesizer.solve(tube.contraction)
+    assert kept is not None and kept.certificate.status == cp.OPTIMAL_INACCURATE
+    checked = []
+
+    def failing(candidate: Tube) -> bool:
+        checked.append(candidate)
+        return False
+
+    monkeypatch.setattr(tube_module, '_certificate_holds', failing)
+    assert synthesizer.solve(tube.contraction) is None
+    assert len(checked) == 1
+
+
+# --------------------------------------------------------------------------- boxes
+
+def test_boxes_hold_on_the_largest_level(tube: Tube, scenario: Scenario) -> None:
+    """Table I error box and the input box hold on ``xi' P xi <= corner_level_max``."""
+    level = tube.level_max
+    assert level == scenario.tube.corner_level_max
+    q = tube.q_matrix
+    for axis, bound in enumerate(scenario.limits.error_box):
+        assert math.sqrt(level * q[axis, axis]) <= bound * (1.0 + 1e-7)
+    speed = scenario.nominal_speed
+    limits = scenario.limits
+    inputs = [min(speed - limits.speed_min, limits.speed_max - speed),
+              limits.yaw_rate_max - scenario.tube.max_turn_rate]
+    for row, bound in enumerate(inputs):
+        k = tube.gain[row]
+        assert math.sqrt(level * k @ q @ k) <= bound * (1.0 + 1e-7)
+    # The same, by sampling the boundary of the level set.
+    points = ellipsoid_surface_samples(tube.shape_matrix, level, 3000,
+                                       np.random.default_rng(9))
+    assert np.all(np.abs(points[:, :3]) <= np.asarray(scenario.limits.error_box) * 1.0000001)
+    assert np.all(np.abs(points @ tube.gain.T) <= np.asarray(inputs) * 1.0000001)
+
+
+def test_saturated_noisy_command_stays_in_the_noise_box(
+        tube: Tube, scenario: Scenario) -> None:
+    """Saturating ``K xi + nu`` with ``K xi`` in the box gives ``K xi + theta nu``.
+
+    This is why the input box bounds K xi of the true state and not the noisy command
+    (synthesize_tube docstring): the tracker's saturation keeps the applied command inside
+    the noise box the LMIs assumed.
+    """
+    limits = scenario.limits
+    speed = scenario.nominal_speed
+    turn = scenario.tube.max_turn_rate
+    bound = np.array(noise_input_bound(tube.gain, scenario.control.noise_xy,
+                                       scenario.control.noise_theta))
+    assert np.all(bound <= np.asarray(tube.model.input_noise) + 1e-15)
+    points = ellipsoid_surface_samples(tube.shape_matrix, tube.level_max, 2000,
+                                       np.random.default_rng(10))
+    rng = np.random.default_rng(12)
+    for xi in points:
+        feed = turn * rng.uniform(-1.0, 1.0)
+        nominal = tube.gain @ xi
+        nu = bound * rng.choice([-1.0, 1.0], 2)
+        v, w = saturate(speed + nominal[0] + nu[0], feed + nominal[1] + nu[1],
+                        limits.speed_min, limits.speed_max, limits.yaw_rate_max)
+        applied = np.array([v - speed, w - feed]) - nominal
+        assert np.all(np.abs(applied) <= np.abs(nu) + 1e-12)
+        assert np.all(applied * nu >= -1e-15)
+
+
+# --------------------------------------------------------------------------- bounds
+
+def test_infeasible_bound_is_named(tmp_path: Path) -> None:
+    """A yaw-rate limit barely above the feed-forward turn rate names that bound."""
+    scenario = small_scenario(tmp_path, limits={'yaw_rate_max_degps': 6.5})
+    with pytest.raises(SynthesisError) as caught:
+        synthesize_tube(scenario)
+    assert caught.value.key == 'limits.yaw_rate_max_degps'
+    assert 'limits.yaw_rate_max_degps' in str(caught.value)
+    assert str(tmp_path / 'scenario.yaml') in str(caught.value)
+
+
+def test_turn_rate_above_the_yaw_limit_is_named(tmp_path: Path) -> None:
+    """Feed-forward turn rate at the yaw-rate limit: no feedback left."""
+    scenario = small_scenario(tmp_path, tube={'max_turn_rate_degps': 35.0})
+    with pytest.raises(SynthesisError) as caught:
+        synthesize_tube(scenario)
+    assert caught.value.key == 'tube.max_turn_rate_degps'
+
+
+def test_paper_gamma() -> None:
+    """Eq. 33 for the paper's 0.50 x 0.70 m footprint: gamma = 0.4301 m, 2 gamma = 0.86 m."""
+    geometry = RobotGeometry(0.50, 0.70, 0.45, 0.08)
+    assert round(geometry.gamma, 4) == 0.4301
+    assert round(2.0 * geometry.gamma, 2) == 0.86
+    scenario = parse_scenario(SMALL)
+    assert scenario.gamma == pytest.approx(math.sqrt(0.25 ** 2 + 0.35 ** 2), rel=1e-15)
+
+
+# --------------------------------------------------------------------------- departure
+
+def test_departure_states_lie_within_the_level_cap(tube: Tube, scenario: Scenario) -> None:
+    """Every departure vertex has ``xi' P xi <= corner_level_max`` (synthesis constraint)."""
+    states = departure_states(tube.model, scenario.initial_error)
+    assert len(states) == 8
+    for xi in states:
+        assert tube.level(xi) <= tube.level_max * (1.0 + 1e-7)
+        for lag in range(1, tube.model.delay_steps + 1):
+            np.testing.assert_array_equal(xi[tube.model.history_index(lag)],
+                                          [-scenario.nominal_speed, 0.0])
+    level = departure_level(tube, scenario.initial_error)
+    assert 1.0 <= level <= tube.level_max * (1.0 + 1e-7)
+    assert level == pytest.approx(max(tube.level(xi) for xi in states))
+
+
+def test_level_profile_contracts_and_bounds_the_closed_loop(
+        tube: Tube, scenario: Scenario) -> None:
+    """On a straight reference the level bound falls from departure towards 1.
+
+    It also bounds the exact closed loop started at the worst departure vertex.
+    """
+    trajectory = TimedTrajectory.from_waypoints(np.array([[0.0, 0.0], [6.0, 0.0]]),
+                                                scenario.nominal_speed)
+    profile = level_profile(tube, trajectory, scenario.initial_error,
+                            scenario.tube.level_excess_ratio)
+    start = departure_level(tube, scenario.initial_error)
+    assert profile[0, 1] >= start
+    assert np.all(np.diff(profile[:, 1]) < 0.0)
+    assert profile[-1, 1] - 1.0 < 0.25 * (start - 1.0)
+    assert np.all(np.diff(profile[:, 0]) > 0.0)
+
+    def bound_at(t: float) -> float:
+        return float(profile[np.searchsorted(profile[:, 0], t + 1e-9, side='right') - 1, 1])
+
+    # The contraction formula itself: V_k <= 1 + lam^k (c_0 - 1).
+    ts = scenario.control.sampling_time
+    for k in range(0, int(trajectory.duration / ts)):
+        assert bound_at(k * ts) >= 1.0 + tube.contraction ** k * (start - 1.0) - 1e-12
+    model = tube.model
+    control = scenario.control
+    worst = max(departure_states(model, scenario.initial_error), key=tube.level)
+    beta = model.slip_band
+    box = np.array([control.noise_xy, control.noise_xy, control.noise_theta])
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        xi = worst.copy()
+        for k in range(int(trajectory.duration / ts)):
+            assert tube.level(xi) <= bound_at(k * ts) + 1e-9
+            noise = noise_map(box * rng.choice([-1.0, 1.0], 3), 0.0, model.state_dim)
+            mu = 1.0 + beta * rng.choice([-1.0, 1.0], 2)
+            arrival = random_arrivals(model, rng, control.max_delay, bool(k % 2))
+            xi = exact_step(model, xi, tube.gain @ (xi + noise), arrival, mu[0], mu[1])
+
+
+def test_level_profile_rises_after_a_corner_and_contracts_back(
+        tube: Tube, scenario: Scenario) -> None:
+    """A filleted 90 deg corner injects level where w_D changes; it contracts again."""
+    plan = scenario.robots[0]
+    dense = filleted_waypoints(scenario, plan.name, plan.waypoints)
+    trajectory = TimedTrajectory.from_waypoints(dense, scenario.nominal_speed)
+    profile = level_profile(tube, trajectory, scenario.initial_error,
+                            scenario.tube.level_excess_ratio)
+    arc_start = trajectory.times[1]
+    before = profile[profile[:, 0] < arc_start - 5.0]
+    during = profile[(profile[:, 0] >= arc_start - 1.0) & (profile[:, 0] <= arc_start + 2.0)]
+    assert during[:, 1].max() > before[-1, 1]
+    assert profile[:, 1].max() <= tube.level_max
+    assert profile[-1, 1] < during[:, 1].max()
+
+
+# --------------------------------------------------------------------------- corners
+
+def test_curvature_injection_bounds_the_stale_feed_forward() -> None:
+    """Regression: the stale feed-forward's speed term is ``beta G / 2 |dw_D|``.
+
+    Commands in the channel carry the old w_D for tau_max; with eq. 5 the mismatch
+    ``S [0, -dw]`` moves the error by ``int expm(A s) B S [0, -dw] ds``. Its P-norm must be
+    below :func:`curvature_injection` for every slip in the band, also for a tube whose
+    P weighs ex heavily (where the former ``beta G / 4`` bound was too small).
+    """
+    model = build_error_model(0.1, 0.2, 0.45, 0.4, 0.25, turn_rate=0.1, input_bound_v=0.2)
+    n = model.state_dim
+    p = np.diag([1.0e4, 1.0, 1.0] + [1.0] * (n - 3))
+    synthetic = Tube(model=model, gain=np.zeros((2, n)), shape_matrix=p, contraction=0.9,
+                     level_max=3.0, objective=0.0)
+    tau = model.delay_steps * model.sampling_time
+    change = 0.1
+    bound = curvature_injection(synthetic, change)
+    xi = np.zeros(n)
+    largest = 0.0
+    for mu_left in np.linspace(0.75, 1.25, 5):
+        for mu_right in np.linspace(0.75, 1.25, 5):
+            # Stale feed-forward for tau: the old command [0, +dw] relative to the new.
+            steps = int(round(tau / model.sampling_time))
+            state = xi.copy()
+            for _ in range(steps):
+                arrival = np.zeros(model.delay_steps + 1)
+                state = exact_step(model, state, np.array([0.0, change]), arrival, mu_left,
+                                   mu_right) - exact_step(model, np.zeros(n), np.zeros(2),
+                                                          arrival, mu_left, mu_right)
+                state[3:] = 0.0
+            largest = max(largest, math.sqrt(state @ p @ state))
+    assert largest <= bound
+    assert largest > 0.5 * bound
