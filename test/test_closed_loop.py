@@ -79,7 +79,7 @@ SEED = 2027
 
 @pytest.fixture(scope='module')
 def paper() -> tuple[DelaysData, Scenario]:
-    """The shipped delays file and the scenario it was computed from."""
+    """Load the shipped delays file and the scenario it was computed from."""
     delays = load_delays(PAPER_DELAYS)
     scenario = load_scenario(PAPER_SCENARIO)
     assert delays.scenario_digest == scenario.digest, 'regenerate config/paper_delays.yaml'
@@ -127,7 +127,7 @@ class Crossing:
 
 @pytest.fixture(scope='module')
 def crossing(tmp_path_factory: pytest.TempPathFactory) -> Crossing:
-    """The crossing scenario, with its offline phase run once per module (~10-30 s)."""
+    """Build the crossing scenario, its offline phase run once per module (~10-30 s)."""
     return Crossing(tmp_path_factory.mktemp('crossing'))
 
 
@@ -136,6 +136,8 @@ def crossing(tmp_path_factory: pytest.TempPathFactory) -> Crossing:
 def assert_in_tube(trace: ClosedLoopTrace, delays: DelaysData) -> None:
     """Tube level <= 1 (true and measured state), true error and commands in Table I."""
     guaranteed, tracking = trace.guaranteed, trace.tracking
+    # Departure at the first period at or after the granted start.
+    assert 0.0 <= trace.departure_time - trace.start_time < delays.sampling_time
     assert tracking.sum() > 0.9 * delays.trajectories[trace.robot].duration \
         / delays.sampling_time
     assert trace.states[-1] == ARRIVED
@@ -242,7 +244,7 @@ def flatten(prefix: str, value: Any) -> Iterator[tuple[str, Any]]:
 
 
 def parameters(delays: DelaysData, **own: Any) -> list[Parameter]:
-    """The delays file as parameter overrides, plus a node's own parameters."""
+    """Return the delays file as parameter overrides, plus a node's own parameters."""
     values = dict(flatten('', delays_to_parameters(delays)))
     values.update(own)
     return [Parameter(key, value=value) for key, value in values.items()]
@@ -332,7 +334,7 @@ class Driver(Node):
             self.plan_messages[robot] = msg
 
     def reference(self, robot: str) -> tuple[TimedTrajectory, float]:
-        """The timed reference and start the robot's tracker rebuilt from its plan."""
+        """Rebuild the timed reference and start from the plan, as the tracker does."""
         msg = self.plan_messages[robot]
         start = stamp_ns(msg.header.stamp)
         positions = [(p.pose.position.x, p.pose.position.y) for p in msg.poses]
@@ -420,7 +422,7 @@ class Driver(Node):
 
 
 def pure_pose_table(run: FleetTrace, robot: str) -> np.ndarray:
-    """The pure run's true poses in the form of :meth:`Driver.pose_table`."""
+    """Return the pure run's true poses in the form of :meth:`Driver.pose_table`."""
     trace = run.traces[robot]
     theta = trace.true_poses[:, 2]
     return np.column_stack([np.round(run.times * 1e9), trace.true_poses[:, 0],
@@ -444,10 +446,9 @@ def run_in_process(crossing: Crossing, domain_id: int, end_time: float) -> dict[
 
         coordinator = add(Coordinator(context=context, parameter_overrides=parameters(
             delays, use_sim_time=True)))
-        trackers = {robot: add(TrackerNode(context=context, namespace=f'/{robot}',
-                                           parameter_overrides=parameters(
-                                               delays, use_sim_time=True)))
-                    for robot in ROBOTS}
+        for robot in ROBOTS:
+            add(TrackerNode(context=context, namespace=f'/{robot}',
+                            parameter_overrides=parameters(delays, use_sim_time=True)))
         monitor = add(MonitorNode(context=context, parameter_overrides=parameters(
             delays, use_sim_time=True)))
         driver = add(Driver(delays, REQUESTS, True, context=context))
@@ -465,8 +466,6 @@ def run_in_process(crossing: Crossing, domain_id: int, end_time: float) -> dict[
             executor.spin_once(timeout_sec=0.05)
             driver.poll(coordinator_at)
         assert sim.not_running == set()
-        for robot, tracker in trackers.items():
-            assert int(round(tracker._controller.start_time * 1e9)) == driver.plans[robot]
         grants = coordinator.book.grants()
         return {'poses': {robot: driver.pose_table(robot) for robot in ROBOTS},
                 'starts': {robot: grants[robot].start_time for robot in ROBOTS},

@@ -106,7 +106,7 @@ def test_error_rotates_back_to_the_world_offset(heading: float, dx: float, dy: f
 # ---------------------------------------------------------------- du = K xi with history
 
 def history_gain(delay_steps: int) -> np.ndarray:
-    """dv = -ex + 0.5 dv_{k-1};  dw = -ey - 0.25 dw_{k-2}."""
+    """Return the gain of dv = -ex + 0.5 dv_{k-1} and dw = -ey - 0.25 dw_{k-2}."""
     gain = np.zeros((2, 3 + 2 * delay_steps))
     gain[0, 0] = -1.0
     gain[0, 3] = 0.5
@@ -353,7 +353,7 @@ def test_trajectory_from_stamps() -> None:
 
 def unicycle_run(mu_right: float, mu_left: float, initial: tuple[float, float, float],
                  duration: float) -> tuple[list[np.ndarray], np.ndarray]:
-    """Closed loop: the controller on the nonlinear unicycle (eqs. 1, 5), Euler, no delay."""
+    """Run the controller on the nonlinear unicycle (eqs. 1, 5) in closed loop, no delay."""
     heading = math.radians(30.0)
     start = np.array([1.0, 2.0])
     goal = start + 40.0 * np.array([math.cos(heading), math.sin(heading)])

@@ -475,14 +475,17 @@ def test_parameter_callback_refuses_bad_values(harness_factory) -> None:
     for name, value in [('safety_stop', 'yes'), ('safety_stop', 1), ('stop_scope', 'all'),
                         ('stop_scope', 3), ('input_timeout', 0.0), ('input_timeout', -1.0),
                         ('input_timeout', math.nan), ('input_timeout', math.inf),
-                        ('input_timeout', 'soon'), ('cmd_vel_stamped', True),
+                        ('input_timeout', 'soon'), ('tube_level_limit', 0.5),
+                        ('tube_level_limit', math.inf), ('cmd_vel_stamped', True),
                         ('safety_distance', 0.1)]:
         assert not accepted(name, value), (name, value)
     assert accepted('stop_scope', 'component') and h.monitor._supervisor.scope == 'component'
     assert accepted('input_timeout', 2.0) and h.monitor._supervisor.input_timeout == 2.0
     assert accepted('safety_stop', False) and h.monitor._stop_enabled is False
+    assert accepted('tube_level_limit', 1.1)
+    assert h.monitor._supervisor.tube_level_limit == 1.1
     for name, value in [('input_timeout', -1.0), ('stop_scope', 'everyone'),
-                        ('safety_stop', 'no')]:
+                        ('safety_stop', 'no'), ('tube_level_limit', 0.9)]:
         with pytest.raises(InputError, match=name):
             MonitorNode(context=h.context, cli_args=['--ros-args', '--params-file',
                                                      str(h.params_file)],

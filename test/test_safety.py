@@ -152,6 +152,23 @@ def test_tube_and_lag_faults_exactly_when_departed_beyond_the_tube(
     assert 'tracker_fault' not in reasons
 
 
+def test_tube_level_limit() -> None:
+    data = fleet()
+    status = report(tube_level=1.04)
+    assert [f.reason for f in tracker_faults(data, 'robot2', status)] == ['tube_violation']
+    assert tracker_faults(data, 'robot2', status, level_limit=1.05) == []
+    [fault] = tracker_faults(data, 'robot2', report(tube_level=1.2), level_limit=1.05)
+    assert fault.limit == 1.05 and fault.describe() == 'tube_violation robot2 (level 1.2 > 1.05)'
+    supervisor = SafetySupervisor(data, tube_level_limit=1.05)
+    supervisor.update_status('robot2', status)
+    assert not supervisor.decision().alarm
+    supervisor.tube_level_limit = 1.0
+    assert supervisor.decision().reasons == ('tube_violation',)
+    for bad in (0.99, math.nan, math.inf):
+        with pytest.raises(InputError, match='tube_level_limit'):
+            supervisor.tube_level_limit = bad
+
+
 def test_distance_faults_are_strict() -> None:
     pairs = [('robot1', 'robot2'), ('robot1', 'robot3'), ('robot2', 'robot3')]
     faults = distance_faults(pairs, [0.86, 0.8601, 0.2], 0.8602)

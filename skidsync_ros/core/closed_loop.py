@@ -94,7 +94,7 @@ class ClosedLoopTrace:
 
     Attributes:
         robot: the robot's name.
-        start_time: the granted start as the tracker holds it, s.
+        start_time: the granted start as the tracker's plan holds it, s.
         times: (n,) sim times t_k, s.
         true_poses: (n, 3) true pose [x, y, theta] at t_k (what ``/<robot>/pose`` carries).
         measured_poses: (n, 3) odometry at t_k, heading as the tracker reads it.
@@ -140,6 +140,16 @@ class ClosedLoopTrace:
     def tracking(self) -> np.ndarray:
         """Periods in which the robot tracks its reference."""
         return self.mask(TRACKING)
+
+    @property
+    def departure_time(self) -> float:
+        """Sim time of the first tracking period (the actual departure), s; NaN if none.
+
+        The tracker departs at its first step at or after the granted start and times its
+        reference from there (:class:`~skidsync_ros.core.control.TrackingController`).
+        """
+        indices = np.flatnonzero(self.tracking)
+        return float(self.times[indices[0]]) if indices.size else math.nan
 
 
 @dataclass(frozen=True)

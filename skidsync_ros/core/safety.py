@@ -13,6 +13,7 @@ reason                    when
 ========================  =============================================================
 ``distance``              a pair's centre distance is below the safety distance 2 gamma
 ``tube_violation``        a departed robot's tube level ``xi' P xi / c(tau)`` is above 1
+                          (or the configured ``tube_level_limit``)
 ``progress_lag``          a departed robot lags its timed reference by more than the
                           along-track extent of the tube, ``sqrt(c(tau) Q_xy[0, 0])``
                           plus the margin
@@ -195,7 +196,7 @@ class Fault:
         if self.reason == DISTANCE:
             detail = f'{self.value:.4f} m < {self.limit:.4f} m'
         elif self.reason == TUBE_VIOLATION:
-            detail = f'level {self.value:.4g} > 1'
+            detail = f'level {self.value:.4g} > {self.limit:g}'
         elif self.reason == PROGRESS_LAG:
             detail = f'lag {self.value:.4f} m > {self.limit:.4f} m'
         elif self.reason in (TRACKER_SILENT, POSE_STALE):
@@ -227,12 +228,13 @@ def distance_faults(pairs: Sequence[tuple[str, str]], distances: Sequence[float]
 
 
 def tracker_faults(data: DelaysData, robot: str, report: TrackerReport,
-                   tube_level: float = math.nan) -> list[Fault]:
+                   tube_level: float = math.nan, level_limit: float = 1.0) -> list[Fault]:
     """Return the faults one tracker status shows (see the module docstring).
 
     ``tube_level`` is the latest tube level heard for the robot (``/<robot>/tube_level``
     or a status, whichever came last); when it is not finite the status's own value is
-    checked.
+    checked. A level above ``level_limit`` (1: the guarantee itself) is a
+    ``tube_violation``.
     """
     faults: list[Fault] = []
     if report.state == STALE_ODOM:
@@ -243,8 +245,8 @@ def tracker_faults(data: DelaysData, robot: str, report: TrackerReport,
         if not (math.isfinite(level) and math.isfinite(report.progress_lag)
                 and math.isfinite(report.tau)):
             invalid = True
-        if math.isfinite(level) and level > 1.0:
-            faults.append(Fault(TUBE_VIOLATION, robot, (robot,), level, 1.0))
+        if math.isfinite(level) and level > level_limit:
+            faults.append(Fault(TUBE_VIOLATION, robot, (robot,), level, level_limit))
         if math.isfinite(report.progress_lag) and math.isfinite(report.tau):
             extent = along_track_extent(data, robot, report.tau)
             if report.progress_lag > extent:
@@ -429,17 +431,19 @@ class SafetySupervisor:
     """
 
     def __init__(self, data: DelaysData, scope: str = NEIGHBOURS,
-                 input_timeout: float = 1.0) -> None:
+                 input_timeout: float = 1.0, tube_level_limit: float = 1.0) -> None:
         """Watch the robots of ``data`` (safety distance, windows, tube).
 
         Raises:
-            InputError: a bad scope or timeout.
+            InputError: a bad scope, timeout or tube-level limit.
 
         """
         self._data = data
         self._graph = meeting_graph(data)
         self._scope = NEIGHBOURS
         self.scope = scope
+        self._level_limit = 1.0
+        self.tube_level_limit = tube_level_limit
         self._watchdog = InputWatchdog(input_timeout)
         self._distance_faults: list[Fault] = []
         self._tube_levels: dict[str, float] = {}
@@ -461,6 +465,19 @@ class SafetySupervisor:
             raise InputError(f'expected one of {", ".join(SCOPES)}, got {value!r}',
                              key='stop_scope')
         self._scope = value
+
+    @property
+    def tube_level_limit(self) -> float:
+        """Tube level above which a departed robot is in ``tube_violation`` (>= 1)."""
+        return self._level_limit
+
+    @tube_level_limit.setter
+    def tube_level_limit(self, value: float) -> None:
+        value = float(value)
+        if not (math.isfinite(value) and value >= 1.0):
+            raise InputError(f'expected a finite number >= 1, got {value}',
+                             key='tube_level_limit')
+        self._level_limit = value
 
     @property
     def input_timeout(self) -> float:
@@ -519,7 +536,8 @@ class SafetySupervisor:
         faults = list(self._distance_faults)
         for robot, report in self._reports.items():
             faults += tracker_faults(self._data, robot, report,
-                                     self._tube_levels.get(robot, math.nan))
+                                     self._tube_levels.get(robot, math.nan),
+                                     self._level_limit)
         timeout = self._watchdog.timeout
         for key in self._watchdog.silent:
             kind, robot = key.split(':', 1)

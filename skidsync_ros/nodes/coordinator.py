@@ -40,6 +40,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from skidsync_ros.core.delays import DelaysData, parse_delays
@@ -138,6 +139,10 @@ class Coordinator(Node):
                                 self._request_callback(robot),
                                 callback_group=self._services_group)
             for robot in self.data.robots]
+        # The monitor's departure hold (docs/safety.md): held robots get no new grant.
+        self.held: set[str] = set()
+        self._hold_sub = self.create_subscription(String, '/departure_hold', self._on_hold,
+                                                  LATCHED)
         self._timer = self.create_timer(SCHEDULE_PERIOD, self.publish_schedule)
         # New grants are published right after the service callback has returned, so the
         # answer (already durable) is not held back by message construction.
@@ -224,9 +229,27 @@ class Coordinator(Node):
             return self.handle_request(robot, response)
         return callback
 
+    def _on_hold(self, msg: String) -> None:
+        held = {name.strip() for name in msg.data.split(',') if name.strip()}
+        if held != self.held:
+            self.get_logger().warning(f'departure hold: {", ".join(sorted(held)) or "none"}')
+        self.held = held
+
     def handle_request(self, robot: str, response: Trigger.Response) -> Trigger.Response:
-        """Answer one ``/<robot>/request_start`` call (success=False with a reason on error)."""
+        """Answer one ``/<robot>/request_start`` call (success=False with a reason on error).
+
+        A robot on the monitor's ``/departure_hold`` gets no new grant (``error=
+        departure_held``); asking again for a grant that stands still returns it.
+        """
         now = self.now()
+        standing = self.book.grant_of(robot)
+        if robot in self.held and (standing is None or not self.book.counts(standing, now)):
+            response.success = False
+            response.message = format_failure_message(
+                'departure_held', f'{robot} is on the departure hold of the safety monitor; '
+                'request again when it is lifted')
+            self.get_logger().warning(f'{robot}: request refused: departure hold')
+            return response
         try:
             outcome = self.book.request(robot, now)
         except NoFeasibleStartError as error:

@@ -16,6 +16,9 @@ Parameters (besides the delays file's; all range-checked at start-up and at run 
 - ``stop_scope`` (``neighbors`` or ``component``, default ``neighbors``): the robots that
   "could meet" a faulty robot: those sharing a forbidden window with it, or its whole
   connected component of such pairs (:mod:`skidsync_ros.core.safety`).
+- ``tube_level_limit`` (>= 1, default 1.0): the tube level above which a departed robot
+  is in ``tube_violation``. 1 is the guarantee itself; the published level is that of the
+  *measured* state, which odometry noise can push slightly above the true one.
 - ``input_timeout`` (s, > 0, default 1.0): a robot whose ``tracker_status`` (or ``pose``)
   stops for that long on the node clock, after it was heard once, is a fault.
 - ``cmd_vel_stamped`` (bool, default false, read-only): zero commands as
@@ -97,6 +100,7 @@ DEFAULTS: dict[str, Any] = {
     'safety_stop': True,
     'stop_scope': 'neighbors',
     'input_timeout': 1.0,
+    'tube_level_limit': 1.0,
     'cmd_vel_stamped': False,
 }
 #: Parameters fixed at start-up.
@@ -123,6 +127,12 @@ def check_parameter(name: str, value: Any) -> Any:
         if isinstance(value, bool) or not isinstance(value, int) or value < 2:
             raise InputError(f'expected an integer >= 2, got {value!r}', key=name)
         return int(value)
+    if name == 'tube_level_limit':
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f'expected a number, got {value!r}', key=name)
+        if not (math.isfinite(float(value)) and float(value) >= 1.0):
+            raise InputError(f'expected a finite number >= 1, got {value}', key=name)
+        return float(value)
     if name in ('safety_stop', 'cmd_vel_stamped'):
         if not isinstance(value, bool):
             raise InputError(f'expected true or false, got {value!r}', key=name)
@@ -177,7 +187,8 @@ class MonitorNode(Node):
         robots = self._data.robots
         self._pairs = [(a, b) for i, a in enumerate(robots) for b in robots[i + 1:]]
         self._supervisor = SafetySupervisor(self._data, settings['stop_scope'],
-                                            settings['input_timeout'])
+                                            settings['input_timeout'],
+                                            settings['tube_level_limit'])
         self._stop_enabled: bool = settings['safety_stop']
         self._stamped: bool = settings['cmd_vel_stamped']
         self.decision = SafetyDecision()
@@ -257,6 +268,8 @@ class MonitorNode(Node):
                 self._supervisor.scope = str(parameter.value)
             elif parameter.name == 'input_timeout':
                 self._supervisor.input_timeout = float(parameter.value)
+            elif parameter.name == 'tube_level_limit':
+                self._supervisor.tube_level_limit = float(parameter.value)
         self._refresh(before)
 
     # ------------------------------------------------------------------ inputs

@@ -64,7 +64,8 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
-from std_msgs.msg import Header
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Bool, Header
 
 from skidsync_ros.core.delays import DelaysData, parse_delays
 from skidsync_ros.core.errors import InputError
@@ -72,6 +73,8 @@ from skidsync_ros.core.physics import DELAY_MODES, FleetSimulator, SLIP_MODES
 from skidsync_ros.core.scenario import load_scenario, Scenario
 
 PACINGS = ('lockstep', 'realtime')
+_LATCHED_STOP = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 #: Parameters of ROS itself that are not part of the delays file.
 _ROS_PARAMETERS = ('use_sim_time', 'start_type_description_service')
@@ -307,6 +310,9 @@ class Simulation(Node):
         self._odom_pub: dict[str, Any] = {}
         self._pose_pub: dict[str, Any] = {}
         self._cmd_sub: dict[str, Any] = {}
+        self._stop_sub: dict[str, Any] = {}
+        #: Robots under the monitor's safety stop (zero velocity whatever cmd_vel says).
+        self.safety_stopped: set[str] = set()
         self._odom_msg: dict[str, Odometry] = {}
         self._pose_msg: dict[str, PoseStamped] = {}
         noise = config.scenario.control
@@ -331,6 +337,11 @@ class Simulation(Node):
                 cmd_type, f'/{robot}/cmd_vel',
                 lambda msg, name=robot: self._on_cmd_vel(name, msg), 10,
                 event_callbacks=quiet_sub)
+            # The monitor's safety stop (docs/safety.md): while it stands the robot's
+            # actuator takes zero velocity whatever cmd_vel says, as a driver mux would.
+            self._stop_sub[robot] = self.create_subscription(
+                Bool, f'/{robot}/safety_stop',
+                lambda msg, name=robot: self._on_safety_stop(name, msg), _LATCHED_STOP)
         self._ack_sub = self.create_subscription(Header, '/lockstep_ack', self._on_ack, 10,
                                                  event_callbacks=quiet_sub)
         # Free running (nobody to wait for): one step per tick of this timer, so that the
@@ -353,6 +364,8 @@ class Simulation(Node):
             return
         twist = msg.twist if isinstance(msg, TwistStamped) else msg
         v, w = float(twist.linear.x), float(twist.angular.z)
+        if robot in self.safety_stopped:
+            v, w = 0.0, 0.0
         if math.isfinite(v) and math.isfinite(w):
             self.simulator.command(robot, v, w)
         else:   # still an answer (the tracker runs), but not a command the robot can take
@@ -367,6 +380,15 @@ class Simulation(Node):
         if self.started and not stale:
             self._answered.add(robot)
             self._kick()
+
+    def _on_safety_stop(self, robot: str, msg: Bool) -> None:
+        if msg.data and robot not in self.safety_stopped:
+            self.safety_stopped.add(robot)
+            self.simulator.command(robot, 0.0, 0.0)
+            self.get_logger().warn(f'{robot}: safety stop: actuator held at zero velocity')
+        elif not msg.data and robot in self.safety_stopped:
+            self.safety_stopped.discard(robot)
+            self.get_logger().info(f'{robot}: safety stop released')
 
     def _on_ack(self, msg: Header) -> None:
         name = msg.frame_id
@@ -384,8 +406,10 @@ class Simulation(Node):
     # ---------------------------------------------------------------- pacing
 
     def _discovered(self, robot: str) -> bool:
-        return (self._odom_pub[robot].get_subscription_count() > 0
-                and self._cmd_sub[robot].get_publisher_count() > 0)
+        # The monitor also publishes on cmd_vel (safety stop); only a tracker counts.
+        trackers = [info for info in self.get_publishers_info_by_topic(f'/{robot}/cmd_vel')
+                    if info.node_name != 'monitor']
+        return self._odom_pub[robot].get_subscription_count() > 0 and bool(trackers)
 
     def waiting_for(self) -> list[str]:
         """Return what the current lockstep step still waits for (robots, participants)."""

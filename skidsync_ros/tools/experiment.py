@@ -63,6 +63,7 @@ from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry, Path as PathMsg
+from rcl_interfaces.srv import GetParameters
 import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -448,6 +449,11 @@ class Driver:
             DiagnosticStatus, '/safety_alarm', self._on_alarm, latched)
         self.clients = {robot: node.create_client(Trigger, f'/{robot}/request_start')
                         for robot in self.robots}
+        # The trackers' own parameter services, used as a barrier (see advance()).
+        self.barriers = {robot: node.create_client(GetParameters,
+                                                   f'/{robot}/tracker/get_parameters')
+                         for robot in self.robots}
+        self._barrier: Optional[tuple[str, Any]] = None
 
     # -------------------------------------------------------------- readiness
 
@@ -458,6 +464,8 @@ class Driver:
         """List what is missing before the simulation may be started (empty: ready)."""
         missing = [f'service /{r}/request_start' for r, c in self.clients.items()
                    if not c.service_is_ready()]
+        missing += [f'service /{r}/tracker/get_parameters' for r, c in self.barriers.items()
+                    if not c.service_is_ready()]
         for topic in ('/distances', '/min_distance', '/schedule'):
             if not self._matched(topic):
                 missing.append(f'publisher {topic}')
@@ -619,6 +627,22 @@ class Driver:
             if not any(abs(plan.t - start_ns) <= 1 for plan in self.plans[robot]):
                 return
             self._awaiting_plan = None
+            # Barrier: the coordinator wrote the plan to the tracker before the driver
+            # received its own copy, and the tracker's executor handles its events in
+            # order, so once the tracker answers a request sent now, it holds the plan,
+            # before the odometry of the next instant exists.
+            request = GetParameters.Request(names=['robot_name'])
+            self._barrier = (robot, self.barriers[robot].call_async(request))
+        if self._barrier is not None:
+            if not self._barrier[1].done():
+                return
+            robot, future = self._barrier
+            self._barrier = None
+            try:
+                future.result()
+            except Exception as error:  # noqa: B902 - any failure of the call ends the run
+                self.failure = f'{robot}: the tracker did not answer the barrier: {error}'
+                return
         if not self._instant_complete(tick):
             return
         if self._pending and self._pending[0].t_ns <= tick:
@@ -671,6 +695,8 @@ class Driver:
             return f'the grant of {self._in_flight.robot}'
         if self._awaiting_plan is not None:
             return f'the plan of {self._awaiting_plan[0]}'
+        if self._barrier is not None:
+            return f'the tracker of {self._barrier[0]} (barrier)'
         missing = [f'{kind} of {robot}' for robot in self.robots
                    for kind in ('cmd_vel', 'pose', 'odom')
                    if self._last.get((kind, robot)) != self.tick]

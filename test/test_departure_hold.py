@@ -1,0 +1,46 @@
+"""The coordinator refuses new grants to robots on the monitor's departure hold."""
+
+from pathlib import Path
+
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from fixtures import make_delays
+from skidsync_ros.core.delays import write_delays
+from skidsync_ros.core.grants import parse_message
+from test_coordinator import call, coordinator, Harness, wait_for
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def test_held_robot_gets_no_grant_until_the_hold_is_lifted(tmp_path: Path) -> None:
+    data = make_delays({'r1': [[0.0, 0.0], [20.0, 0.0]], 'r2': [[10.0, -10.0], [10.0, 10.0]]},
+                       {('r1', 'r2'): [(-9.7, 9.7)]})
+    path = tmp_path / 'delays.yaml'
+    write_delays(path, data)
+    harness = Harness(domain_id=96)
+    try:
+        node = coordinator(harness, path)
+        client_node = harness.node('hold_client')
+        hold = client_node.create_publisher(String, '/departure_hold', LATCHED)
+        r1 = client_node.create_client(Trigger, '/r1/request_start')
+        r2 = client_node.create_client(Trigger, '/r2/request_start')
+        granted = call(r1)
+        assert granted.success
+        hold.publish(String(data='r1,r2'))
+        wait_for(lambda: node.held == {'r1', 'r2'}, what='hold received')
+        refused = call(r2)
+        assert not refused.success
+        assert parse_message(refused.message)['error'] == 'departure_held'
+        # A grant that stands is still returned to the robot that holds it.
+        again = call(r1)
+        assert again.success
+        assert parse_message(again.message)['start_time'] == \
+            parse_message(granted.message)['start_time']
+        hold.publish(String(data=''))
+        wait_for(lambda: not node.held, what='hold lifted')
+        assert call(r2).success
+    finally:
+        harness.close()
