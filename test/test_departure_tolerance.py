@@ -36,3 +36,24 @@ def test_any_late_departure_within_tolerance_stays_outside_the_exact_windows() -
             for late_b in (0.0, tolerance):
                 actual = granted + late_b - late_a
                 assert not any(lo < actual < hi for lo, hi in exact), (granted, actual)
+
+
+def test_a_robot_that_missed_its_departure_gets_a_new_grant() -> None:
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).parent))
+    from fixtures import make_delays
+    from skidsync_ros.core.grants import GrantBook
+    data = make_delays({'r1': [[0.0, 0.0], [20.0, 0.0]], 'r2': [[10.0, -10.0], [10.0, 10.0]]},
+                       {('r1', 'r2'): [(-9.7, 9.7)]})
+    data.departure_tolerance = 0.5
+    book = GrantBook.from_delays(data)
+    first = book.request('r1', 10.0).grant
+    assert book.request('r1', 10.4).grant == first          # within tolerance: same grant
+    replaced = book.request('r1', 12.0)                      # missed: a new grant
+    assert replaced.new and replaced.grant.start_time == 12.0
+    assert replaced.grant.sequence > first.sequence
+    data.departure_tolerance = 0.0                           # no tolerance known: never
+    book = GrantBook.from_delays(data)
+    first = book.request('r1', 10.0).grant
+    assert book.request('r1', 12.0).grant == first

@@ -309,9 +309,13 @@ class GrantBook:
 
     def __init__(self, robots: Sequence[str], durations: Mapping[str, float],
                  windows: Mapping[str, WindowsOf], mode: str = 'exact',
-                 state: Optional[StateFile] = None) -> None:
+                 state: Optional[StateFile] = None,
+                 departure_tolerance: float = math.inf) -> None:
         """Build the book and load (or create) its state file."""
         self.robots = list(robots)
+        #: A request later than ``start + departure_tolerance`` from a robot whose grant
+        #: has not expired means that it missed its departure: it gets a new grant.
+        self.departure_tolerance = float(departure_tolerance)
         missing = [r for r in self.robots if r not in durations]
         if missing:
             raise InputError(f'missing trajectory durations for {missing}')
@@ -346,7 +350,9 @@ class GrantBook:
                               data.scenario_name)
         durations = {r: data.trajectories[r].duration for r in data.robots}
         windows = {m: windows_for_mode(data, m) for m in MODES}
-        return cls(data.robots, durations, windows, mode, state)
+        # Files without a departure tolerance (0): a standing grant is never replaced.
+        tolerance = data.departure_tolerance if data.departure_tolerance > 0 else math.inf
+        return cls(data.robots, durations, windows, mode, state, tolerance)
 
     @staticmethod
     def _check_mode(mode: Any) -> str:
@@ -420,7 +426,10 @@ class GrantBook:
     def request(self, robot: str, now: float) -> RequestOutcome:
         """Grant ``robot`` the earliest admissible departure at or after ``now``.
 
-        Returns the standing grant unchanged if it still counts (idempotency). Otherwise
+        Returns the standing grant unchanged if it still counts (idempotency), unless the
+        request comes later than ``start + departure_tolerance`` and before the robot could
+        have arrived: the robot missed its departure (a departed tracker never asks), so
+        its grant is replaced and stops constraining the others. Otherwise
         schedules against every grant that counts at ``now``, writes the book durably, and
         only then commits and returns the new grant.
 
@@ -437,7 +446,10 @@ class GrantBook:
             raise InputError(f'expected a finite time, got {now}', robot=robot)
         with self._lock:
             current = self._grants.get(robot)
-            if current is not None and self.counts(current, now):
+            missed = (current is not None
+                      and now > current.start_time + self.departure_tolerance + 1e-9
+                      and now < current.start_time + self.durations[robot])
+            if current is not None and self.counts(current, now) and not missed:
                 return RequestOutcome(current, False)
             active = self._active(now, robot)
             decision = earliest_start(now, active, robot, self._windows[self._mode])

@@ -10,10 +10,11 @@ Parameters (besides the delays file's):
   component of the node's namespace (``/robot1`` gives ``robot1``).
 - ``odom_timeout`` (s, > 0, default 1.0): without odometry for that long on the node clock,
   the tracker publishes zero commands and reports ``stale_odom``.
-- ``departure_tolerance`` (s, >= 0, default 1.0): the first control step at or after the
-  granted start may be at most this late; otherwise the robot does not depart and asks
-  for a new start (``missed_departure``). The default is provisional: the reliability work
-  will derive it from the slack of the forbidden windows around the granted start.
+- ``departure_tolerance`` (s, >= 0): the first control step at or after the granted start
+  may be at most this late; otherwise the robot does not depart and asks for a new start
+  (``missed_departure``). The delays file sets it (key ``departure_tolerance``): the
+  offline phase derives it from the slack of the windows (>= Ts) and widens every window
+  by it. Setting it above the file's value voids the guarantee; lower is safe.
 - ``cmd_vel_stamped`` (bool, default false): publish ``geometry_msgs/TwistStamped``
   instead of ``geometry_msgs/Twist``.
 

@@ -651,6 +651,8 @@ class Driver:
             self._in_flight = _InFlight(due.robot, future, tick, due.drawn)
             return
         if tick >= self.end_ns:
+            # The simulation's end_time is one instant later and it waits for this ack:
+            # it is still running, so nothing of this last instant can be lost.
             self.finished = True
             return
         self._ack_pub.publish(Header(stamp=TimeMsg(sec=tick // 1_000_000_000,
@@ -846,7 +848,8 @@ class Experiment:
             '-p', 'pacing:=lockstep', '-p', f'lockstep_participants:=[{DRIVER}]',
             '-p', f'lockstep_timeout:={timeout:.1f}',
             '-p', f'startup_wait:={args.startup_timeout:.1f}',
-            '-p', f'end_time:={plan.end_ns * 1e-9:.9f}', '-p', 'cmd_vel_stamped:=true',
+            '-p', f'end_time:={(plan.end_ns + self.period_ns) * 1e-9:.9f}',
+            '-p', 'cmd_vel_stamped:=true',
             '-p', f'slip_mode:={args.slip_mode}', '-p', f'delay_mode:={args.delay_mode}'),
             self._env(plan.domain), logs / 'simulation.log')
 
