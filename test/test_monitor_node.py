@@ -29,8 +29,8 @@ from fixtures import make_delays
 from skidsync_ros.core.delays import DelaysData, write_delays
 from skidsync_ros.core.errors import InputError
 from skidsync_ros.core.monitoring import (
-    PathDecimator, ViolationTracker, circle_points, ellipse_points, minimum_distance,
-    pair_labels, pairwise_distances, tube_ellipse)
+    PathDecimator, SameInstantRounds, ViolationTracker, circle_points, ellipse_points,
+    minimum_distance, pair_labels, pairwise_distances, tube_ellipse)
 from skidsync_ros.core.trajectory import world_shape
 from skidsync_ros.nodes.monitor import MonitorNode
 
@@ -111,6 +111,33 @@ def test_path_decimator_spacing_and_thinning() -> None:
         PathDecimator(0.0)
 
 
+def test_same_instant_rounds_pair_poses_of_one_instant() -> None:
+    rounds: SameInstantRounds[tuple[float, float]] = SameInstantRounds(['robot1', 'robot2'])
+    assert rounds.add('robot2', 0, (0.0, 3.0))       # robot1's pose of t = 0 is lost
+    assert rounds.complete() is None
+    assert rounds.add('robot1', 1_000, (0.2, 0.0))
+    assert rounds.complete() is None                 # robot2 is still at t = 0
+    assert rounds.add('robot2', 1_000, (0.2, 3.01))
+    assert rounds.complete() == 1_000 and rounds.last_round == 1_000
+    assert rounds.complete() is None                 # reported once
+    _, distances = pairwise_distances(rounds.poses(), rounds.robots)
+    assert distances == pytest.approx([3.01])        # not the 3.0 of t = 0 against t = 1
+    # Poses not newer than the last round, or older than the robot's latest, are ignored.
+    assert not rounds.add('robot1', 0, (9.0, 9.0))
+    assert not rounds.add('robot2', 1_000, (9.0, 9.0))
+    assert rounds.add('robot1', 3_000, (0.6, 0.0))
+    assert not rounds.add('robot1', 2_000, (9.0, 9.0))
+    assert rounds.add('robot2', 2_000, (9.0, 9.0))   # newer for robot2, but not a round
+    assert rounds.complete() is None
+    assert rounds.add('robot2', 3_000, (0.6, 3.03))
+    assert rounds.complete() == 3_000
+    assert rounds.poses() == {'robot1': (0.6, 0.0), 'robot2': (0.6, 3.03)}
+    with pytest.raises(InputError, match="robot 'robot3'"):
+        rounds.add('robot3', 4_000, (0.0, 0.0))
+    with pytest.raises(InputError):
+        SameInstantRounds(['robot1', 'robot1'])
+
+
 # ---------------------------------------------------------------- node
 
 def stamp(t: float) -> TimeMsg:
@@ -184,15 +211,17 @@ class Harness:
         target = int(round(t * 1e9))
         self.spin_until(lambda: self.monitor.get_clock().now().nanoseconds == target)
 
-    def pose(self, robot: str, t: float, x: float, y: float) -> None:
+    def pose(self, robot: str, t: float, x: float, y: float, wait: bool = True) -> None:
+        """Publish a pose; with ``wait``, spin until the monitor has kept it."""
         msg = PoseStamped()
         msg.header.stamp = stamp(t)
         msg.header.frame_id = 'map'
         msg.pose.position.x, msg.pose.position.y = float(x), float(y)
         msg.pose.orientation.w = 1.0
         self.pose_pubs[robot].publish(msg)
-        self.spin_until(lambda: robot in self.monitor._poses
-                        and self.monitor._poses[robot][:2] == (float(x), float(y)))
+        if wait:
+            self.spin_until(lambda: robot in self.monitor._poses
+                            and self.monitor._poses[robot][:2] == (float(x), float(y)))
 
     def round(self, t: float, positions: dict[str, tuple[float, float]]) -> Float64MultiArray:
         before = len(self.distances)
@@ -240,6 +269,34 @@ def test_distances_min_distance_and_labels(harness_factory) -> None:
         assert h.minima[-1] == pytest.approx(min(expected), abs=1e-12)
     h.drain()
     assert len(h.distances) == len(h.minima) == 6 == h.monitor.rounds
+
+
+def test_distances_pair_poses_of_the_same_instant(harness_factory) -> None:
+    h = harness_factory(121)
+    h.pose('robot2', 0.0, 0.0, 3.0)                  # robot1's pose of t = 0 is lost
+    h.pose('robot3', 0.0, 10.0, 0.0)
+    h.pose('robot1', 1.0, 0.2, 0.0)
+    h.pose('robot2', 1.0, 0.2, 3.01)
+    h.drain()
+    assert not h.minima                              # robot3 is still at t = 0
+    h.pose('robot3', 1.0, 10.0, 0.2)
+    h.spin_until(lambda: len(h.minima) == 1)
+    assert h.minima[0] == pytest.approx(3.01, abs=1e-12)
+    assert list(h.distances[0].data) == pytest.approx(
+        [3.01, math.hypot(9.8, 0.2), math.hypot(9.8, 2.81)], abs=1e-12)
+    # Stale poses (of the last round, or older) are ignored: no round, no new position.
+    h.pose('robot1', 0.0, 0.0, 2.5, wait=False)
+    h.pose('robot1', 1.0, 0.0, 2.5, wait=False)
+    h.pose('robot2', 0.5, 0.0, 0.5, wait=False)
+    h.drain()
+    assert len(h.minima) == len(h.distances) == 1 == h.monitor.rounds
+    assert h.monitor._poses['robot1'][:2] == (0.2, 0.0)
+    assert h.monitor._poses['robot2'][:2] == (0.2, 3.01)
+    message = h.round(2.0, {'robot1': (0.4, 0.0), 'robot2': (0.4, 3.02),
+                            'robot3': (10.0, 0.4)})
+    assert list(message.data)[0] == pytest.approx(3.02, abs=1e-12)
+    h.drain()
+    assert len(h.minima) == len(h.distances) == 2 == h.monitor.rounds
 
 
 def test_one_warning_per_violation(harness_factory) -> None:

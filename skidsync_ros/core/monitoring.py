@@ -3,7 +3,9 @@
 The experiment's first claim is that the distance between the centres of every pair of
 robots stays >= 2 gamma (eq. 33). :func:`pairwise_distances` computes those distances from
 the robots' true positions, labelled ``robotA-robotB`` in the order of the delays file;
-:class:`ViolationTracker` reports each violation once, when it begins and when it ends.
+:class:`ViolationTracker` reports each violation once, when it begins and when it ends;
+:class:`SameInstantRounds` decides when the latest poses of all robots are of one instant,
+so that a distance is never taken between poses of different instants.
 
 The marker helpers draw what Fig. 6 shows: the footprint circle of radius gamma, the tube
 ellipse around the current reference point, whose world-frame shape is
@@ -16,12 +18,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
-from typing import Mapping, Optional, Sequence
+from typing import Generic, Mapping, Optional, Sequence, TypeVar
 
 import numpy as np
 
 from skidsync_ros.core.errors import InputError
 from skidsync_ros.core.trajectory import world_shape
+
+#: A pose as the caller keeps it (e.g. ``(x, y, yaw)``).
+PoseT = TypeVar('PoseT')
 
 
 def pair_labels(robots: Sequence[str]) -> list[str]:
@@ -55,6 +60,66 @@ def minimum_distance(distances: Sequence[float]) -> float:
     """Return the smallest pair distance; +inf for a fleet of one robot (no pair)."""
     values = np.asarray(distances, dtype=float)
     return float(values.min()) if values.size else math.inf
+
+
+class SameInstantRounds(Generic[PoseT]):
+    """Distance rounds of poses of one instant: the latest pose and stamp of every robot.
+
+    :meth:`add` keeps a robot's pose unless its stamp is older than the robot's latest one
+    or not newer than the last round (both are ignored; a pose with the robot's latest
+    stamp replaces it). :meth:`complete` reports a round, once, when every robot's latest
+    stamp is the same and newer than the last round. A robot whose pose of an instant is
+    lost makes that instant incomplete; the next instant all robots reach is a round.
+    """
+
+    def __init__(self, robots: Sequence[str]) -> None:
+        """Pair the poses of ``robots`` (at least one).
+
+        Raises:
+            InputError: no robots, or a robot named twice.
+
+        """
+        if not robots or len(set(robots)) != len(robots):
+            raise InputError(f'expected distinct robot names, got {list(robots)!r}')
+        self.robots = tuple(robots)
+        self._latest: dict[str, tuple[int, PoseT]] = {}
+        #: Stamp (ns) of the last complete round; None before the first.
+        self.last_round: Optional[int] = None
+
+    def add(self, robot: str, stamp: int, pose: PoseT) -> bool:
+        """Offer ``robot``'s pose stamped ``stamp`` (ns); return True when it was kept.
+
+        Raises:
+            InputError: a robot not among ``robots``.
+
+        """
+        if robot not in self.robots:
+            raise InputError('unknown robot', robot=robot)
+        stamp = int(stamp)
+        held = self._latest.get(robot)
+        if held is not None and stamp < held[0]:
+            return False
+        if self.last_round is not None and stamp <= self.last_round:
+            return False
+        self._latest[robot] = (stamp, pose)
+        return True
+
+    def complete(self) -> Optional[int]:
+        """Return the stamp (ns) of a new complete round, once; None when there is none."""
+        if len(self._latest) < len(self.robots):
+            return None
+        stamps = {stamp for stamp, _ in self._latest.values()}
+        if len(stamps) != 1:
+            return None
+        stamp = stamps.pop()
+        if self.last_round is not None and stamp <= self.last_round:
+            return None
+        self.last_round = stamp
+        return stamp
+
+    def poses(self) -> dict[str, PoseT]:
+        """Return the latest kept pose of every robot heard so far."""
+        return {robot: pose for robot, (_, pose) in self._latest.items()}
 
 
 @dataclass(frozen=True)

@@ -31,10 +31,14 @@ Topics (absolute names):
   (std_msgs/Float64) and ``/<robot>/tracker_status`` (diagnostic_msgs/DiagnosticStatus)
   for every robot of the delays file;
 - publishes ``/distances`` (std_msgs/Float64MultiArray) and ``/min_distance``
-  (std_msgs/Float64) once per pose round. A round is complete when every robot has
-  published a pose since the previous round; in the simulation all robots publish one
-  pose per control period with the same stamp, so there is one round per period and the
-  distances are between poses of the same instant. ``/distances`` has one entry per
+  (std_msgs/Float64) once per pose round. The monitor keeps every robot's latest pose
+  and its header stamp; a round is complete when every robot's latest stamp is the same
+  and newer than the last round's, so the distances are always between poses of the same
+  instant (:class:`skidsync_ros.core.monitoring.SameInstantRounds`). A pose older than the
+  robot's latest one, or not newer than the last round, is ignored (also for the markers,
+  the driven path and the ``pose_stale`` watchdog); an instant of which some robot's pose
+  is lost has no round. In the simulation all robots publish one pose per control period
+  with the same stamp, so there is one round per period. ``/distances`` has one entry per
   unordered pair, in the order of the delays file's ``robots`` list (robot1-robot2,
   robot1-robot3, robot2-robot3, ...). ``layout.dim[0].label`` lists the pair labels
   ``robotA-robotB`` joined by ``,``; ``layout.dim[0].size`` and ``stride`` are the number
@@ -86,8 +90,8 @@ from skidsync_ros.core.control import trajectory_from_stamps
 from skidsync_ros.core.delays import DelaysData, parse_delays
 from skidsync_ros.core.errors import InputError
 from skidsync_ros.core.monitoring import (
-    PathDecimator, ViolationTracker, footprint_radius, minimum_distance, pairwise_distances,
-    tube_ellipse)
+    PathDecimator, SameInstantRounds, ViolationTracker, footprint_radius, minimum_distance,
+    pairwise_distances, tube_ellipse)
 from skidsync_ros.core.safety import (
     alarm_message, alarm_values, parse_tracker_status, SafetyDecision, SafetySupervisor, SCOPES)
 from skidsync_ros.core.trajectory import TimedTrajectory
@@ -158,7 +162,7 @@ class _Plan:
 class MonitorNode(Node):
     """Distances between the robots' true positions, the safety stop, the hold, markers.
 
-    Attributes read by tests and tools: ``rounds`` (complete pose rounds) and
+    Attributes read by tests and tools: ``rounds`` (number of complete pose rounds) and
     ``decision`` (the current :class:`~skidsync_ros.core.safety.SafetyDecision`).
     """
 
@@ -194,7 +198,7 @@ class MonitorNode(Node):
         self.decision = SafetyDecision()
         self._published_key: Optional[tuple[object, ...]] = None
         self._poses: dict[str, tuple[float, float, float]] = {}
-        self._fresh: set[str] = set()
+        self._rounds: SameInstantRounds[tuple[float, float, float]] = SameInstantRounds(robots)
         self._plans: dict[str, Optional[_Plan]] = {robot: None for robot in robots}
         self._paths = {robot: PathDecimator(settings['path_spacing'],
                                             settings['path_max_points']) for robot in robots}
@@ -297,13 +301,14 @@ class MonitorNode(Node):
             self.get_logger().error(f'non-finite pose of {robot} ignored',
                                     throttle_duration_sec=5.0)
             return
+        if not self._rounds.add(robot, stamp_nanoseconds(msg.header.stamp), (x, y, yaw)):
+            return                      # older than the robot's latest pose or the last round
         self._poses[robot] = (x, y, yaw)
         self._supervisor.note_pose(robot)
         self._paths[robot].add((x, y))
-        self._fresh.add(robot)
-        if len(self._fresh) == len(self._data.robots):
-            self._fresh.clear()
-            self._evaluate(stamp_nanoseconds(msg.header.stamp) * 1e-9)
+        instant = self._rounds.complete()
+        if instant is not None:
+            self._evaluate(instant * 1e-9)
 
     def _on_tube_level(self, robot: str, msg: Float64) -> None:
         self._supervisor.update_tube_level(robot, float(msg.data))
@@ -318,7 +323,8 @@ class MonitorNode(Node):
     # ------------------------------------------------------------------ distances
 
     def _evaluate(self, t: float) -> None:
-        labels, distances = pairwise_distances(self._poses, self._data.robots)
+        """Publish and check the distances of the round of instant ``t`` (s)."""
+        labels, distances = pairwise_distances(self._rounds.poses(), self._data.robots)
         message = Float64MultiArray(data=[float(d) for d in distances])
         message.layout.dim = [MultiArrayDimension(label=','.join(labels), size=len(labels),
                                                   stride=len(labels))]

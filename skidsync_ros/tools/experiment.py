@@ -63,7 +63,7 @@ from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry, Path as PathMsg
-from rcl_interfaces.srv import GetParameters
+from rcl_interfaces.msg import Log
 import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -102,6 +102,8 @@ SETTLE_SECONDS = 1.0
 #: Wall seconds the driver waits for the monitor's distances of one instant before it
 #: counts the round as lost (the run itself does not depend on the monitor).
 MONITOR_WAIT = 10.0
+#: Wall seconds the driver waits for a tracker to confirm a new plan (then it notes it).
+CONFIRM_WAIT = 10.0
 #: Wall seconds to collect the last tracker messages after the final instant.
 DRAIN_SECONDS = 5.0
 PROGRESS_PERIOD = 2.0
@@ -449,11 +451,12 @@ class Driver:
             DiagnosticStatus, '/safety_alarm', self._on_alarm, latched)
         self.clients = {robot: node.create_client(Trigger, f'/{robot}/request_start')
                         for robot in self.robots}
-        # The trackers' own parameter services, used as a barrier (see advance()).
-        self.barriers = {robot: node.create_client(GetParameters,
-                                                   f'/{robot}/tracker/get_parameters')
-                         for robot in self.robots}
-        self._barrier: Optional[tuple[str, Any]] = None
+        # The trackers' log lines: 'plan received' confirms a tracker holds its plan.
+        rosout = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
+                            reliability=ReliabilityPolicy.RELIABLE)
+        self._subs['/rosout'] = node.create_subscription(Log, '/rosout', self._on_log, rosout)
+        self.confirmed: dict[str, list[float]] = {robot: [] for robot in self.robots}
+        self._confirm: Optional[tuple[str, float, float]] = None
 
     # -------------------------------------------------------------- readiness
 
@@ -464,8 +467,8 @@ class Driver:
         """List what is missing before the simulation may be started (empty: ready)."""
         missing = [f'service /{r}/request_start' for r, c in self.clients.items()
                    if not c.service_is_ready()]
-        missing += [f'service /{r}/tracker/get_parameters' for r, c in self.barriers.items()
-                    if not c.service_is_ready()]
+        if self._subs['/rosout'].get_publisher_count() < len(self.robots):
+            missing.append('the trackers\' /rosout')
         for topic in ('/distances', '/min_distance', '/schedule'):
             if not self._matched(topic):
                 missing.append(f'publisher {topic}')
@@ -559,6 +562,18 @@ class Driver:
         self.plans[robot].append(PlanSample(_ns(msg.header.stamp), poses, stamps))
         self.advance()
 
+    def _on_log(self, msg: Log) -> None:
+        robot, _, node = msg.name.partition('.')
+        if node != 'tracker' or robot not in self.confirmed:
+            return
+        head = 'plan received: start '
+        if msg.msg.startswith(head):
+            try:
+                self.confirmed[robot].append(float(msg.msg[len(head):].split(' ', 1)[0]))
+            except ValueError:
+                return
+            self.advance()
+
     def _on_distances(self, msg: Float64MultiArray) -> None:
         if msg.layout.dim:
             self.labels = [label for label in msg.layout.dim[0].label.split(',') if label]
@@ -627,22 +642,18 @@ class Driver:
             if not any(abs(plan.t - start_ns) <= 1 for plan in self.plans[robot]):
                 return
             self._awaiting_plan = None
-            # Barrier: the coordinator wrote the plan to the tracker before the driver
-            # received its own copy, and the tracker's executor handles its events in
-            # order, so once the tracker answers a request sent now, it holds the plan,
-            # before the odometry of the next instant exists.
-            request = GetParameters.Request(names=['robot_name'])
-            self._barrier = (robot, self.barriers[robot].call_async(request))
-        if self._barrier is not None:
-            if not self._barrier[1].done():
-                return
-            robot, future = self._barrier
-            self._barrier = None
-            try:
-                future.result()
-            except Exception as error:  # noqa: B902 - any failure of the call ends the run
-                self.failure = f'{robot}: the tracker did not answer the barrier: {error}'
-                return
+            self._confirm = (robot, start_ns * 1e-9, time.monotonic())
+        if self._confirm is not None:
+            # The tracker logs 'plan received' once it holds the plan: acknowledging only
+            # after that line makes it follow the plan from the next instant on.
+            robot, start, since = self._confirm
+            if not any(abs(value - start) < 1e-3 for value in self.confirmed[robot]):
+                if time.monotonic() - since < CONFIRM_WAIT:
+                    return
+                self.state.notes.append(
+                    f'{robot}: its tracker did not confirm the plan within {CONFIRM_WAIT:g} s '
+                    f'(t = {tick * 1e-9:.1f} s); the run may not be reproducible')
+            self._confirm = None
         if not self._instant_complete(tick):
             return
         if self._pending and self._pending[0].t_ns <= tick:
@@ -697,8 +708,8 @@ class Driver:
             return f'the grant of {self._in_flight.robot}'
         if self._awaiting_plan is not None:
             return f'the plan of {self._awaiting_plan[0]}'
-        if self._barrier is not None:
-            return f'the tracker of {self._barrier[0]} (barrier)'
+        if self._confirm is not None:
+            return f'the tracker of {self._confirm[0]} to confirm its plan'
         missing = [f'{kind} of {robot}' for robot in self.robots
                    for kind in ('cmd_vel', 'pose', 'odom')
                    if self._last.get((kind, robot)) != self.tick]
