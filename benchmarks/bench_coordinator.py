@@ -1,4 +1,5 @@
-"""Benchmark of the coordinator: solve time, service latency, exact-vs-hull makespan.
+"""
+Benchmark of the coordinator: solve time, service latency, exact-vs-hull makespan.
 
 Run from the repository root::
 

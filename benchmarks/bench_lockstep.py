@@ -1,4 +1,5 @@
-"""Benchmark of the fleet simulator: physics alone and the lockstep real-time factor.
+"""
+Benchmark of the fleet simulator: physics alone and the lockstep real-time factor.
 
 Usage::
 

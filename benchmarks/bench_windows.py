@@ -1,4 +1,5 @@
-"""Benchmark of the offline windows stage: exact SOCP method vs the paper's alpha grid.
+"""
+Benchmark of the offline windows stage: exact SOCP method vs the paper's alpha grid.
 
 Usage::
 

@@ -1,4 +1,5 @@
-"""Test fixtures: small, hand-made delays data for node and scheduler tests.
+"""
+Test fixtures: small, hand-made delays data for node and scheduler tests.
 
 The gain here is a plain proportional tracking law (not a synthesised one) so that node
 tests do not depend on the LMI synthesis; the real gain is tested in test_tube.py.
@@ -16,7 +17,7 @@ from skidsync_ros.core.trajectory import TimedTrajectory
 
 def proportional_gain(delay_steps: int, k_x: float = 0.5, k_y: float = 0.4,
                       k_theta: float = 1.0) -> np.ndarray:
-    """du = K xi with K acting on the error only: dv = -k_x ex, dw = -k_y ey - k_th eth."""
+    """Return K acting on the error only: dv = -k_x ex, dw = -k_y ey - k_th eth."""
     gain = np.zeros((2, 3 + 2 * delay_steps))
     gain[0, 0] = -k_x
     gain[1, 1] = -k_y

@@ -1,4 +1,5 @@
-"""Closed-loop tests: the tube on the nonlinear model, and the fleet kept 2 gamma apart.
+"""
+Closed-loop tests: the tube on the nonlinear model, and the fleet kept 2 gamma apart.
 
 Pure part (:mod:`skidsync_ros.core.closed_loop`, no ROS):
 
@@ -87,7 +88,8 @@ def paper() -> tuple[DelaysData, Scenario]:
 
 
 def crossing_document() -> dict[str, Any]:
-    """Two robots crossing at (2.5, 2.5) at right angles; robot2 turns after the crossing.
+    """
+    Two robots crossing at (2.5, 2.5) at right angles; robot2 turns after the crossing.
 
     The controller, slip and noise settings are the paper scenario's (one lambda only, to
     keep the synthesis short); two slip areas with different coefficients.
@@ -267,7 +269,8 @@ def expected_run(crossing: Crossing) -> tuple[dict[str, float], float]:
 
 
 class Driver(Node):
-    """The experiment driver: a lockstep participant that makes the requests.
+    """
+    The experiment driver: a lockstep participant that makes the requests.
 
     Call :meth:`poll` after every spin; it acknowledges the current sim time once
     everything of that period has been observed (see the module docstring).
@@ -275,7 +278,8 @@ class Driver(Node):
 
     def __init__(self, delays: DelaysData, requests: dict[str, float], exact_rounds: bool,
                  **kwargs: Any) -> None:
-        """Subscribe to /clock, poses, plans and /min_distance; one client per robot.
+        """
+        Subscribe to /clock, poses, plans and /min_distance; one client per robot.
 
         With ``exact_rounds`` every period t_k, from the first, is complete when a
         ``/min_distance`` equal to the distance of the poses of t_k has arrived (the
@@ -388,7 +392,8 @@ class Driver(Node):
         self.acked.append(t)
 
     def _check_pairing(self, expected: float) -> None:
-        """Fail at once if the monitor's newest distance pairs poses of different periods.
+        """
+        Fail at once if the monitor's newest distance pairs poses of different periods.
 
         The contract (docs/design.md, monitor) is the distance between the poses of the
         same instant; a round that pairs one robot's pose of t_k with the other's of

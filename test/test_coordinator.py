@@ -1,4 +1,5 @@
-"""Tests of the coordinator node over real rclpy services and topics.
+"""
+Tests of the coordinator node over real rclpy services and topics.
 
 In-process tests put the coordinator and a client node in one rclpy Context (own domain id)
 spun by a Single- or MultiThreadedExecutor in a background thread; sim time through /clock

@@ -1,4 +1,5 @@
-"""Reliability of the coordinator: durable grants across kill -9, refused state files, load.
+"""
+Reliability of the coordinator: durable grants across kill -9, refused state files, load.
 
 Every grant is written to the state file before the service answers, so a grant that a
 client received is never lost, whatever the moment the coordinator dies. Pure tests of the

@@ -1,4 +1,5 @@
-"""The delays file (core/delays.py, docs/delays-file.md): round trip, atomicity, bad input.
+"""
+The delays file (core/delays.py, docs/delays-file.md): round trip, atomicity, bad input.
 
 A delays file that is silently misread can make robots collide, so every bad file must
 raise InputError naming the file and the key; the fuzz test checks that parse_delays never
@@ -41,17 +42,17 @@ DOC = Path(__file__).resolve().parents[1] / 'docs' / 'delays-file.md'
 
 
 def fleet(**kwargs: Any) -> DelaysData:
-    """The test fleet (three robots, finite and half-infinite windows)."""
+    """Build the test fleet: three robots, finite and half-infinite windows."""
     return make_delays(WAYPOINTS, windows=WINDOWS, **kwargs)
 
 
 def nested_parameters() -> dict[str, Any]:
-    """A valid ros__parameters mapping, as a fresh structure."""
+    """Return A valid ros__parameters mapping, as a fresh structure."""
     return copy.deepcopy(delays_to_parameters(fleet()))
 
 
 def flatten(parameters: dict[str, Any], prefix: str = '') -> dict[str, Any]:
-    """The rclpy form: one dotted name per leaf (``tube.K``, ``windows.r1.r2``)."""
+    """Return the rclpy form: one dotted name per leaf (``tube.K``, ``windows.r1.r2``)."""
     flat: dict[str, Any] = {}
     for key, value in parameters.items():
         if isinstance(value, dict) and value:
@@ -170,7 +171,7 @@ def test_names_that_rcl_would_retype_are_quoted(tmp_path: Path) -> None:
 
 
 def rclpy_parameters(path: Path, domain_id: int) -> dict[str, Any]:
-    """The parameters a node started with ``--params-file path`` sees (rclpy's dotted names)."""
+    """Return the parameters a node started with ``--params-file path`` sees (dotted)."""
     rclpy = pytest.importorskip('rclpy')
     from rclpy.node import Node
     context = rclpy.Context()
@@ -276,7 +277,7 @@ class _FailingHandle:
 
 
 def old_file(tmp_path: Path) -> tuple[Path, bytes]:
-    """A valid delays file already in place."""
+    """Return A valid delays file already in place."""
     path = tmp_path / 'delays.yaml'
     write_delays(path, make_delays({'r1': [[0.0, 0.0], [20.0, 0.0]]}))
     return path, path.read_bytes()
@@ -431,7 +432,7 @@ def test_one_direction_of_windows_is_enough() -> None:
 
 
 def setter(dotted: str, value: Any) -> Callable[[dict[str, Any]], None]:
-    """A change that sets a dotted key."""
+    """Return A change that sets a dotted key."""
     def change(parameters: dict[str, Any]) -> None:
         *parents, last = dotted.split('.')
         node = parameters
@@ -442,7 +443,7 @@ def setter(dotted: str, value: Any) -> Callable[[dict[str, Any]], None]:
 
 
 def scaled(dotted: str, index: int, value: float) -> Callable[[dict[str, Any]], None]:
-    """A change that sets one entry of a list given by its dotted name."""
+    """Return A change that sets one entry of a list given by its dotted name."""
     def change(parameters: dict[str, Any]) -> None:
         node = parameters
         for part in dotted.split('.'):
@@ -628,7 +629,7 @@ def leaf_paths(node: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]
 
 
 def parent_of(document: Any, path: tuple[Any, ...]) -> Any:
-    """The container holding the last step of ``path``."""
+    """Return the container holding the last step of ``path``."""
     node = document
     for step in path[:-1]:
         node = node[step]
@@ -667,13 +668,13 @@ def mutate(data: st.DataObject, parameters: dict[str, Any]) -> None:
 
 
 def at_most(x: float, y: float) -> bool:
-    """x <= y, to the 1e-6 relative tolerance of the loader (exact when infinite)."""
+    """Compare x <= y to the 1e-6 relative tolerance of the loader (exact when infinite)."""
     return x <= y or (math.isfinite(x) and math.isfinite(y)
                       and x - y <= 1e-6 * max(1.0, abs(x), abs(y)))
 
 
 def assert_consistent(data: DelaysData) -> None:
-    """What the docs promise about every delays file that loads."""
+    """Return what the docs promise about every delays file that loads."""
     n = len(data.robots)
     assert n >= 1 and len(set(data.robots)) == n
     assert all(valid_robot_name(robot) for robot in data.robots)
@@ -707,7 +708,7 @@ def assert_consistent(data: DelaysData) -> None:
 
 
 def parse_or_input_error(parameters: Any) -> None:
-    """InputError is the only admissible failure; what loads is consistent."""
+    """Check that InputError is the only failure and that what loads is consistent."""
     try:
         data = parse_delays(parameters, file='<fuzz>')
     except InputError as error:

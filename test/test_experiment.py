@@ -197,16 +197,22 @@ def test_summary_agrees_with_the_bag(setup: dict[str, Any]) -> None:
     assert distances.min() >= data.safety_distance
     assert np.all(np.abs(errors) <= np.asarray(data.error_box))
     assert levels.max() <= 1.0
-    # makespan and grants from the coordinator's last /schedule
+    # grants from the coordinator's last /schedule; departures and arrivals of the trackers
     final = {status.name: status.values for status in rec.schedule[-1].statuses}
     starts = {r: float(final[r]['start_time']) for r in ('r1', 'r2')}
-    requests = {r: float(final[r]['request_time']) for r in ('r1', 'r2')}
-    finish = max(starts[r] + data.trajectories[r].duration for r in starts)
-    assert run['makespan'] == pytest.approx(finish - min(requests.values()), abs=1e-6)
     assert all(final[r]['state'] == 'done' for r in ('r1', 'r2'))
+    period = data.sampling_time
     for grant in run['grants']:
-        assert grant['start_time'] == pytest.approx(starts[grant['robot']], abs=1e-9)
-        assert grant['arrival_time'] is not None
+        robot, duration = grant['robot'], data.trajectories[grant['robot']].duration
+        assert grant['start_time'] == pytest.approx(starts[robot], abs=1e-9)
+        # departure: the first instant after the request instant, at or after the start
+        assert starts[robot] - 1e-9 <= grant['departure_time'] <= starts[robot] + period + 1e-9
+        assert grant['departure_time'] > grant['request_time']
+        assert starts[robot] + duration - 1e-9 <= grant['arrival_time']
+        assert grant['arrival_time'] <= grant['departure_time'] + duration + period + 1e-9
+    last = max(g['arrival_time'] for g in run['grants'])
+    first = min(g['request_time'] for g in run['grants'])
+    assert run['makespan'] == pytest.approx(last - first, abs=1e-9)
 
 
 def test_table_matches_the_scheduler(setup: dict[str, Any]) -> None:

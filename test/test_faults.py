@@ -1,4 +1,5 @@
-"""Fault injection against the real monitor: the safety alarm, the stop and the hold.
+"""
+Fault injection against the real monitor: the safety alarm, the stop and the hold.
 
 Each test has its own rclpy Context and DDS domain (ids 105-113). The monitor runs on sim
 time; the tester publishes ``/clock``, so every timeout here is in sim time and the tests
@@ -57,7 +58,7 @@ def stamp(t: float) -> TimeMsg:
 
 
 def fleet() -> DelaysData:
-    """The fixture fleet; robot1's tube allows the pre-departure history at departure."""
+    """Return the fixture fleet; robot1's tube allows the pre-departure history at departure."""
     data = make_delays(WAYPOINTS, windows=WINDOWS, sampling_time=TS)
     data.tube.corner_level_max = 5.0
     data.tube_levels['robot1'] = np.array([[0.0, 5.0], [1.0, 1.0]])

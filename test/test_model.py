@@ -1,4 +1,5 @@
-"""Tests of the uncertain tracking-error model (paper eqs. 1-11, paper-notes 1).
+"""
+Tests of the uncertain tracking-error model (paper eqs. 1-11, paper-notes 1).
 
 Each test compares core/model.py with an independent computation: finite differences of
 the nonlinear error dynamics, eq. 5 multiplied out numerically, matrix exponentials,
@@ -125,7 +126,8 @@ def test_delay_block_representation_is_exact() -> None:
 
 def euler_step(xi: np.ndarray, command: np.ndarray, arrival: np.ndarray, mu_left: float,
                mu_right: float, nbar: int, substeps: int) -> tuple[np.ndarray, float]:
-    """Brute-force Euler integration of eq. 8 over one period (independent reference).
+    """
+    Brute-force Euler integration of eq. 8 over one period (independent reference).
 
     The actuator applies the newest command that has arrived (largest sequence number);
     a command overtaken by a newer one is never applied afterwards. Returns the error at
@@ -249,7 +251,8 @@ def test_nominal_model_is_wrong_without_the_blocks() -> None:
 
 
 def test_uncertain_model_contains_exact_step_on_an_arc() -> None:
-    """With the reference yaw rate at its bound the exact step is inside the model.
+    """
+    With the reference yaw rate at its bound the exact step is inside the model.
 
     The exact step along a circular reference (:func:`exact_step`, matrix exponential in
     the rotating frame) differs from the blocks' realisation only in the (ex, ey) rows;

@@ -1,4 +1,5 @@
-"""Tests of the offline phase (paper Sect. III.A, paper-notes 2-3) and the ``offline`` tool.
+"""
+Tests of the offline phase (paper Sect. III.A, paper-notes 2-3) and the ``offline`` tool.
 
 The shipped scenario is regenerated once per module (module fixture, about 35 s on an idle
 machine) and reused: the shipped delays file must equal it, the forbidden windows must be
@@ -86,7 +87,8 @@ def parameters(path: Path) -> dict[str, Any]:
 
 
 def assert_same(shipped: Any, fresh: Any, key: str) -> None:
-    """Recursive comparison; floats to 1e-6 relative.
+    """
+    Recursive comparison; floats to 1e-6 relative.
 
     A list of numbers is compared element by element with tolerance 1e-6 times the larger
     of the element and (for entries that are numerical zeros, such as 1e-7 in K) the
@@ -172,7 +174,8 @@ def test_union_lies_inside_the_hull(shipped_run: tuple[OfflineResult, Path]) -> 
 
 def test_exact_method_equals_the_paper_method_within_its_grid(
         shipped_run: tuple[OfflineResult, Path]) -> None:
-    """The alpha-grid method (eqs. 20-31) reaches the exact union within one grid step.
+    """
+    The alpha-grid method (eqs. 20-31) reaches the exact union within one grid step.
 
     On robot1 -> robot2 of the shipped scenario (a few seconds): every paper interval lies
     inside the exact union, and the exact union lies inside the paper union widened by
@@ -208,7 +211,8 @@ def test_exact_method_equals_the_paper_method_within_its_grid(
 
 
 def ground_speeds(scenario: Scenario, count: int, seed: int) -> np.ndarray:
-    """Return |applied speed| (eq. 5) at the vertices and random points of the boxes.
+    """
+    Return |applied speed| (eq. 5) at the vertices and random points of the boxes.
 
     The boxes are the Table I command box and the slip band.
     """
@@ -226,7 +230,8 @@ def ground_speeds(scenario: Scenario, count: int, seed: int) -> np.ndarray:
 
 
 def test_margins_bound_the_ground_speed() -> None:
-    """Regression: the margins bound the speed that a yaw-rate command adds under slip.
+    """
+    Regression: the margins bound the speed that a yaw-rate command adds under slip.
 
     Eq. 5 gives ``v = (mu_r + mu_l)/2 v_hat + G (mu_r - mu_l)/4 w_hat``. The margins used
     ``(1 + beta) v_max``, which is the maximum only while ``v_max >= G w_max / 2``; a
@@ -313,7 +318,8 @@ def test_corner_that_does_not_fit_names_robot_waypoint_and_angles() -> None:
 
 
 def test_corner_at_the_start_uses_the_whole_first_segment() -> None:
-    """Regression: the room left on a segment is its length minus the OTHER end's fillet.
+    """
+    Regression: the room left on a segment is its length minus the OTHER end's fillet.
 
     A 2 m first segment holds the 1.92 m tangent of a 90 deg fillet (the start is not
     filleted); the check used to subtract the corner's own tangent twice.
@@ -337,7 +343,8 @@ def test_two_fillets_sharing_a_segment_must_both_fit() -> None:
 
 
 def test_straight_piece_too_short_between_arcs_is_rejected() -> None:
-    """Regression: a few millimetres left between two arcs would make w_D exceed its bound.
+    """
+    Regression: a few millimetres left between two arcs would make w_D exceed its bound.
 
     The heading blends over half the shorter neighbouring segment, so a 2 mm straight
     piece between two fillets turns the reference at about 30 deg/s; the tube holds only

@@ -64,13 +64,13 @@ def make_scenario(tmp_path: Path, changes: Optional[dict[str, Any]] = None) -> S
 
 
 def trajectories_of(scenario: Scenario) -> dict[str, TimedTrajectory]:
-    """The scenario's waypoints timed at its nominal speed."""
+    """Return the scenario's waypoints timed at its nominal speed."""
     return {robot.name: TimedTrajectory.from_waypoints(robot.waypoints, scenario.nominal_speed)
             for robot in scenario.robots}
 
 
 def uniform_floor(mu_right: float, mu_left: float) -> dict[str, Any]:
-    """Changes that make the whole floor one area with constant coefficients."""
+    """Change that make the whole floor one area with constant coefficients."""
     floor = [[-10, -10], [30, -10], [30, 10], [-10, 10]]
     return {'environment.areas': [{'name': 'all', 'polygon_m': floor, 'mu_left': mu_left,
                                    'mu_right': mu_right, 'variation': 0.0}]}
@@ -287,7 +287,7 @@ def test_no_motion_before_any_command(tmp_path: Path) -> None:
 
 
 def test_delays_are_bounded_and_max_mode_is_exact(tmp_path: Path) -> None:
-    """tau ~ U[0, max_delay] in 'random' mode; exactly max_delay in 'max' mode."""
+    """Delays are U[0, max_delay] in 'random' mode and exactly max_delay in 'max' mode."""
     scenario = make_scenario(tmp_path)
     sim = FleetSimulator(scenario, trajectories_of(scenario), 6)
     taus = np.array([sim.command('robot1', 0.1, 0.0, 0.0) for _ in range(500)])

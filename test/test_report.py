@@ -43,7 +43,8 @@ def grants_for(start2: float = 9.5) -> list[report.GrantRecord]:
     """robot1 departs at 0, robot2 asks at 1.3 s and waits for the window's right end."""
     return [report.GrantRecord('robot1', 0.0, 0.0, 0.0, 0.0, sequence=1, arrival_time=30.0),
             report.GrantRecord('robot2', 1.25, 1.3, start2, start2 - 1.3, binding='robot1',
-                               edge='upper', sequence=2, arrival_time=start2 + 30.0)]
+                               edge='upper', sequence=2, arrival_time=start2 + 30.1,
+                               departure_time=start2 + 0.05)]
 
 
 def make_recording(start2: float = 9.5) -> Recording:
@@ -112,8 +113,7 @@ def test_metrics_of_a_synthetic_run(delays) -> None:
     assert metrics.max_v == pytest.approx(0.39)
     assert metrics.min_v == pytest.approx(0.2)
     assert metrics.max_abs_w == pytest.approx(0.5)
-    duration = delays.trajectories['robot2'].duration
-    assert metrics.makespan == pytest.approx(9.5 + duration)
+    assert metrics.makespan == pytest.approx(9.5 + 30.1)       # last arrival - first request
     assert metrics.all_arrived
     assert metrics.samples == STEPS
     assert metrics.per_robot['robot1']['max_abs_ex'] == pytest.approx(0.30)

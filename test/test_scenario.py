@@ -1,4 +1,5 @@
-"""Bad-input guarantees of the scenario loader (core/scenario.py, docs/scenario.md).
+"""
+Bad-input guarantees of the scenario loader (core/scenario.py, docs/scenario.md).
 
 Every class of bad input must raise InputError whose one-line message names the file,
 the key, the robot and the waypoint (where they apply) and says what was expected. The
@@ -34,12 +35,12 @@ Path_ = tuple[Any, ...]
 
 
 def example() -> dict[str, Any]:
-    """The worked example as a fresh Python structure."""
+    """Return the worked example as a fresh Python structure."""
     return yaml.safe_load(EXAMPLE.read_text(encoding='utf-8'))
 
 
 def example_text() -> str:
-    """The worked example's text."""
+    """Return the worked example's text."""
     return EXAMPLE.read_text(encoding='utf-8')
 
 
@@ -694,7 +695,7 @@ FUZZ = settings(max_examples=200, deadline=None, database=None,
 
 
 def assert_no_unknown_keys(document: dict[str, Any]) -> None:
-    """An accepted document has no key its section does not know (no ignored typo)."""
+    """Return an accepted document has no key its section does not know (no ignored typo)."""
     schema = scenario_module._SCHEMA
     for section in ('robot', 'control', 'limits', 'initial_error', 'tube', 'environment'):
         assert set(document.get(section, {})) <= set(schema[section]), section

@@ -1,4 +1,5 @@
-"""Tests of the online start-time scheduler (eqs. 37-41), pure Python, no ROS.
+"""
+Tests of the online start-time scheduler (eqs. 37-41), pure Python, no ROS.
 
 The property tests compare the MILP with the exact 1-D rule, and check both against an
 independent brute-force oracle written here from the definition: a start is admissible
@@ -34,7 +35,7 @@ PROPERTY = settings(max_examples=250, deadline=None, derandomize=True,
 
 
 def table(windows: Mapping[tuple[str, str], Sequence[Interval]]):
-    """A windows_of function over a plain dict keyed (other, robot)."""
+    """Return A windows_of function over a plain dict keyed (other, robot)."""
     return lambda other, robot: list(windows.get((other, robot), []))
 
 
@@ -320,7 +321,7 @@ def test_offsets_outside_windows_at_wall_clock_times(case, base: float) -> None:
 
 @st.composite
 def fleets(draw):
-    """A fixture fleet with random finite windows, a granted set and a requester."""
+    """Return A fixture fleet with random finite windows, a granted set and a requester."""
     count = draw(st.integers(2, 5))
     robots = [f'r{k}' for k in range(count)]
     times = grid_time(-150, 150)
@@ -444,8 +445,12 @@ def test_book_infeasible_request_is_not_granted() -> None:
 @settings(max_examples=60, deadline=None, derandomize=True)
 @given(st.integers(0, 2 ** 32 - 1))
 def test_book_random_sequences_keep_every_counting_pair_outside_windows(seed: int) -> None:
-    """Random requests over time (with expiry): a new grant is outside every window of
-    every grant that counted when it was given, in both modes."""
+    """
+    Check random requests over time (with expiry).
+
+    A new grant is outside every window of every grant that counted when it was given,
+    in both modes.
+    """
     rng = np.random.default_rng(seed)
     robots = ['a', 'b', 'c']
     windows = {}

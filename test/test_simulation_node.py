@@ -1,4 +1,5 @@
-"""Tests of the simulation node (nodes/simulation.py) on rclpy executors.
+"""
+Tests of the simulation node (nodes/simulation.py) on rclpy executors.
 
 Each test has its own rclpy Context and DDS domain (ids 40-59). The "tracker" here is a
 test node that answers every odom with one constant cmd_vel, which is all the lockstep
@@ -62,7 +63,7 @@ needs_events = pytest.mark.skipif(EventsExecutor is None,
 
 @pytest.fixture
 def files(tmp_path: Path) -> tuple[Path, Path, DelaysData]:
-    """A scenario file, a matching delays file and its data."""
+    """Return A scenario file, a matching delays file and its data."""
     scenario = tmp_path / 'scenario.yaml'
     scenario.write_text(yaml.safe_dump(SCENARIO), encoding='utf-8')
     # No pair conflicts: write_delays leaves 'windows' out, which rcl can parse.
@@ -385,7 +386,7 @@ def test_parameters_are_validated(files: tuple[Path, Path, DelaysData],
 
 
 def subprocess_env(domain_id: int) -> dict[str, str]:
-    """The environment of a node process: loopback DDS on its own domain."""
+    """Return the environment of a node process: loopback DDS on its own domain."""
     return {**os.environ, 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
             'ROS_DOMAIN_ID': str(domain_id), 'PYTHONUNBUFFERED': '1'}
 

@@ -1,4 +1,5 @@
-"""Tests of the tracker node (nodes/tracker.py), in-process with fake odometry and plans.
+"""
+Tests of the tracker node (nodes/tracker.py), in-process with fake odometry and plans.
 
 The tester plays the simulation's part of the lockstep protocol: it publishes ``/clock`` and
 then one odometry message stamped with the same time, and waits for the tracker's answer.

@@ -1,4 +1,5 @@
-"""Tests of the robust tube (paper eqs. 9-15, paper-notes 2) on a small, fast scenario.
+"""
+Tests of the robust tube (paper eqs. 9-15, paper-notes 2) on a small, fast scenario.
 
 The scenario (two robots, one corner, Nbar = 2, slip +-10 %, two lambdas) synthesises in a
 few seconds. The tube is checked against its own claims without trusting the solver: the
@@ -242,7 +243,8 @@ def test_boxes_hold_on_the_largest_level(tube: Tube, scenario: Scenario) -> None
 
 def test_saturated_noisy_command_stays_in_the_noise_box(
         tube: Tube, scenario: Scenario) -> None:
-    """Saturating ``K xi + nu`` with ``K xi`` in the box gives ``K xi + theta nu``.
+    """
+    Saturating ``K xi + nu`` with ``K xi`` in the box gives ``K xi + theta nu``.
 
     This is why the input box bounds K xi of the true state and not the noisy command
     (synthesize_tube docstring): the tracker's saturation keeps the applied command inside
@@ -315,7 +317,8 @@ def test_departure_states_lie_within_the_level_cap(tube: Tube, scenario: Scenari
 
 def test_level_profile_contracts_and_bounds_the_closed_loop(
         tube: Tube, scenario: Scenario) -> None:
-    """On a straight reference the level bound falls from departure towards 1.
+    """
+    On a straight reference the level bound falls from departure towards 1.
 
     It also bounds the exact closed loop started at the worst departure vertex.
     """
@@ -371,7 +374,8 @@ def test_level_profile_rises_after_a_corner_and_contracts_back(
 # --------------------------------------------------------------------------- corners
 
 def test_curvature_injection_bounds_the_stale_feed_forward() -> None:
-    """Regression: the stale feed-forward's speed term is ``beta G / 2 |dw_D|``.
+    """
+    Regression: the stale feed-forward's speed term is ``beta G / 2 |dw_D|``.
 
     Commands in the channel carry the old w_D for tau_max; with eq. 5 the mismatch
     ``S [0, -dw]`` moves the error by ``int expm(A s) B S [0, -dw] ds``. Its P-norm must be

@@ -1,4 +1,5 @@
-"""Tests of the forbidden departure windows (paper eqs. 16-36, paper-notes 3).
+"""
+Tests of the forbidden departure windows (paper eqs. 16-36, paper-notes 3).
 
 Three independent references check :mod:`skidsync_ros.core.windows`:
 
@@ -38,7 +39,8 @@ def make_pieces(waypoints: list[tuple[float, float]], speed: float = SPEED,
                 margin: float = 0.0, dwell: bool = False,
                 segment_shape: np.ndarray = Q_XY,
                 heading_sign: float = 1.0) -> list[TubePiece]:
-    """One tube piece per segment (constant shape), optionally with the two dwell pieces.
+    """
+    One tube piece per segment (constant shape), optionally with the two dwell pieces.
 
     ``heading_sign = -1`` deliberately uses the wrong (transposed) rotation.
     """
@@ -148,7 +150,8 @@ def _centres(t: np.ndarray, t0: float, t1: float, p0: np.ndarray,
 
 
 def _conflict_at_offset(first: BruteRobot, second: BruteRobot, offset: float) -> bool:
-    """Tell whether the two position sets come within SAFETY at some sampled common time.
+    """
+    Tell whether the two position sets come within SAFETY at some sampled common time.
 
     Distance between ``c + E_i`` and ``E_j`` via support functions: the sets are within r
     iff ``max_n (n.c - sqrt(n' W_i n) - sqrt(n' W_j n)) <= r``. The maximand is smooth in
@@ -245,7 +248,8 @@ def test_brute_force_detects_a_transposed_rotation() -> None:
 # --------------------------------------------------------------------------- dwell pieces
 
 def test_robot_parked_at_goal_on_a_path_gives_half_infinite_window() -> None:
-    """Robot j ends at (4, 0) on robot i's path (at t_j = 20 s) and stays there forever.
+    """
+    Robot j ends at (4, 0) on robot i's path (at t_j = 20 s) and stays there forever.
 
     The parked piece alone: after a +y segment its tube has x semi-axis 0.3 m, robot i's
     0.2 m, so i is clear of it once ``x_i - 0.2 > 4 + 0.3 + SAFETY``, at
@@ -388,7 +392,8 @@ def test_candidate_piece_pairs_match_the_pairwise_check() -> None:
 
 @pytest.mark.parametrize('gap, conflict', [(-1e-3, True), (1e-3, False)])
 def test_nearly_tangent_parallel_tubes(gap: float, conflict: bool) -> None:
-    """Same-direction tubes whose sets (0.3 m across each) almost touch, or almost not.
+    """
+    Same-direction tubes whose sets (0.3 m across each) almost touch, or almost not.
 
     Conflicting positions must be nearly aligned, so the window is a tiny interval around
     0 when the sets overlap by 1 mm, and empty when they are 1 mm apart.

@@ -1,4 +1,5 @@
-"""Pure algorithms of skidsync_ros.
+"""
+Pure algorithms of skidsync_ros.
 
 Nothing in this subpackage imports rclpy: the model, the tube synthesis, the forbidden
 windows, the scheduler, the simulation physics and the control law are all tested without

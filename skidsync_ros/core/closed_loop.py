@@ -1,4 +1,5 @@
-"""Closed-loop runs without ROS: the fleet physics and the tracking law, period by period.
+"""
+Closed-loop runs without ROS: the fleet physics and the tracking law, period by period.
 
 This is the closed-loop check of the tube on the nonlinear model (eqs. 1-5) with
 time-varying slip, a random control-channel delay and odometry noise (paper-notes 2,
@@ -62,17 +63,21 @@ def seconds_to_nanoseconds(seconds: float) -> int:
 def granted_trajectory(trajectory: TimedTrajectory, start_time: float,
                        nominal_speed: Optional[float] = None
                        ) -> tuple[TimedTrajectory, float]:
-    """Rebuild the timed reference and start of a granted plan, as the tracker does.
+    """
+    Rebuild the timed reference and start of a granted plan, as the tracker does.
 
     The coordinator stamps the plan with ``start`` and waypoint k with ``start + t_k``,
     each rounded to the nanosecond; the tracker takes ``start_ns * 1e-9`` as the start and
     the stamp differences as the waypoint times.
 
-    Returns:
+    Returns
+    -------
         The timed reference and the start time (s).
 
-    Raises:
-        InputError: a plan the tracker would refuse (see ``trajectory_from_stamps``).
+    Raises
+    ------
+    InputError
+        a plan the tracker would refuse (see ``trajectory_from_stamps``).
 
     """
     start_ns = seconds_to_nanoseconds(start_time)
@@ -90,26 +95,41 @@ def odometry_yaw(theta: float) -> float:
 
 @dataclass(frozen=True)
 class ClosedLoopTrace:
-    """One robot's closed-loop run, one row per control period ``t_k``.
+    """
+    One robot's closed-loop run, one row per control period ``t_k``.
 
-    Attributes:
-        robot: the robot's name.
-        start_time: the granted start as the tracker's plan holds it, s.
-        times: (n,) sim times t_k, s.
-        true_poses: (n, 3) true pose [x, y, theta] at t_k (what ``/<robot>/pose`` carries).
-        measured_poses: (n, 3) odometry at t_k, heading as the tracker reads it.
-        true_errors: (n, 3) error of the true pose in the reference frame; NaN without a
+    Attributes
+    ----------
+    robot
+        the robot's name.
+    start_time
+        the granted start as the tracker's plan holds it, s.
+    times
+        (n,) sim times t_k, s.
+    true_poses
+        (n, 3) true pose [x, y, theta] at t_k (what ``/<robot>/pose`` carries).
+    measured_poses
+        (n, 3) odometry at t_k, heading as the tracker reads it.
+    true_errors
+        (n, 3) error of the true pose in the reference frame; NaN without a
             plan.
-        measured_errors: (n, 3) the controller's error (of the odometry); zeros without a
+    measured_errors
+        (n, 3) the controller's error (of the odometry); zeros without a
             plan.
-        true_levels: (n,) ``xi' P xi / c(tau)`` of the true augmented state; NaN without a
+    true_levels
+        (n,) ``xi' P xi / c(tau)`` of the true augmented state; NaN without a
             plan.
-        tube_levels: (n,) the level the tracker publishes (measured state); NaN without a
+    tube_levels
+        (n,) the level the tracker publishes (measured state); NaN without a
             plan.
-        commands: (n, 2) the command [v, w] sent at t_k (saturated to Table I).
-        applied: (n, 2) the robot's actual [v, w] at t_k (delayed command through eq. 5).
-        taus: (n,) time since the start, s; NaN without a plan.
-        states: the controller state of each period.
+    commands
+        (n, 2) the command [v, w] sent at t_k (saturated to Table I).
+    applied
+        (n, 2) the robot's actual [v, w] at t_k (delayed command through eq. 5).
+    taus
+        (n,) time since the start, s; NaN without a plan.
+    states
+        the controller state of each period.
 
     """
 
@@ -143,7 +163,8 @@ class ClosedLoopTrace:
 
     @property
     def departure_time(self) -> float:
-        """Sim time of the first tracking period (the actual departure), s; NaN if none.
+        """
+        Sim time of the first tracking period (the actual departure), s; NaN if none.
 
         The tracker departs at its first step at or after the granted start and times its
         reference from there (:class:`~skidsync_ros.core.control.TrackingController`).
@@ -154,14 +175,21 @@ class ClosedLoopTrace:
 
 @dataclass(frozen=True)
 class FleetTrace:
-    """A closed-loop run of several robots on one time axis.
+    """
+    A closed-loop run of several robots on one time axis.
 
-    Attributes:
-        times: (n,) sim times t_k, s.
-        robots: the simulated robots, in the order of the delays file.
-        traces: robot -> its :class:`ClosedLoopTrace`.
-        labels: pair labels ``robotA-robotB`` (the monitor's ``/distances`` layout).
-        distances: (n, pairs) centre distances of the true positions at t_k.
+    Attributes
+    ----------
+    times
+        (n,) sim times t_k, s.
+    robots
+        the simulated robots, in the order of the delays file.
+    traces
+        robot -> its :class:`ClosedLoopTrace`.
+    labels
+        pair labels ``robotA-robotB`` (the monitor's ``/distances`` layout).
+    distances
+        (n, pairs) centre distances of the true positions at t_k.
 
     """
 
@@ -228,29 +256,44 @@ def simulate_fleet(delays: DelaysData, scenario: Scenario, starts: Mapping[str, 
                    plan_times: Optional[Mapping[str, float]] = None,
                    references: Optional[Mapping[str, tuple[TimedTrajectory, float]]] = None
                    ) -> FleetTrace:
-    """Run the robots of ``starts`` in closed loop from sim time 0 (see module docstring).
+    """
+    Run the robots of ``starts`` in closed loop from sim time 0 (see module docstring).
 
-    Args:
-        delays: the offline phase's output (gain, P, level schedules, references).
-        scenario: the scenario of the physics (geometry, delay, noise, slip areas).
-        starts: robot -> granted start, s of sim time (>= 0); only these are simulated.
-        seed: the simulation seed (:class:`~skidsync_ros.core.physics.FleetSimulator`).
-        slip_mode: ``'random'`` or ``'extreme'``.
-        delay_mode: ``'random'`` or ``'max'``.
-        duration: sim time of the last period, s; default: the last arrival plus
+    Parameters
+    ----------
+    delays
+        the offline phase's output (gain, P, level schedules, references).
+    scenario
+        the scenario of the physics (geometry, delay, noise, slip areas).
+    starts
+        robot -> granted start, s of sim time (>= 0); only these are simulated.
+    seed
+        the simulation seed (:class:`~skidsync_ros.core.physics.FleetSimulator`).
+    slip_mode
+        ``'random'`` or ``'extreme'``.
+    delay_mode
+        ``'random'`` or ``'max'``.
+    duration
+        sim time of the last period, s; default: the last arrival plus
             :data:`DEFAULT_TAIL`.
-        physics_step: the simulator's slip sampling step, s.
-        departure_tolerance: the trackers' departure tolerance, s; default: the delays
+    physics_step
+        the simulator's slip sampling step, s.
+    departure_tolerance
+        the trackers' departure tolerance, s; default: the delays
             file's (the tracker node's parameter of that name comes from the file too).
-        plan_times: robot -> sim time from which its tracker holds the plan (a grant
+    plan_times
+        robot -> sim time from which its tracker holds the plan (a grant
             during the run); default: from the beginning. Before it the tracker has no
             plan and answers zero commands.
-        references: robot -> (timed reference, start) exactly as its tracker rebuilt them
+    references : optional
+        robot -> (timed reference, start) exactly as its tracker rebuilt them
             from the plan message (replaying a ROS run); default:
             :func:`granted_trajectory` of the delays file's reference and ``starts``.
 
-    Raises:
-        InputError: an unknown robot, a bad time, mode or seed.
+    Raises
+    ------
+    InputError
+        an unknown robot, a bad time, mode or seed.
 
     """
     _check_times('starts', starts, delays)
@@ -327,7 +370,8 @@ def simulate_fleet(delays: DelaysData, scenario: Scenario, starts: Mapping[str, 
 def simulate_robot(delays: DelaysData, scenario: Scenario, robot: str, start_time: float,
                    seed: int, slip_mode: str = 'random', delay_mode: str = 'random',
                    duration: Optional[float] = None, **options: Any) -> ClosedLoopTrace:
-    """Run one robot in closed loop departing at ``start_time`` (see :func:`simulate_fleet`).
+    """
+    Run one robot in closed loop departing at ``start_time`` (see :func:`simulate_fleet`).
 
     The robot's random streams depend only on the seed and its name, so its run is the same
     as in a fleet run with the same seed and start.

@@ -1,4 +1,5 @@
-"""The tracker's control law: error, augmented state, du = K xi, saturation, motor speeds.
+"""
+The tracker's control law: error, augmented state, du = K xi, saturation, motor speeds.
 
 One :class:`TrackingController` runs on each robot. Given the timed reference granted by
 the coordinator (a :class:`~skidsync_ros.core.trajectory.TimedTrajectory` and a start
@@ -77,13 +78,16 @@ def saturate(v: float, w: float, speed_min: float, speed_max: float,
 
 
 def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
-    """Yaw (rad, CCW about z, REP 103) of a quaternion; scale-invariant.
+    """
+    Yaw (rad, CCW about z, REP 103) of a quaternion; scale-invariant.
 
     The tracker node reads the odometry heading with it; the pure closed loop
     (:mod:`skidsync_ros.core.closed_loop`) passes its poses through the same conversion.
 
-    Raises:
-        InputError: a zero or non-finite quaternion.
+    Raises
+    ------
+    InputError
+        a zero or non-finite quaternion.
 
     """
     norm = x * x + y * y + z * z + w * w
@@ -95,7 +99,8 @@ def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
 
 def tracking_error(trajectory: TimedTrajectory, tau: float,
                    pose: Sequence[float]) -> tuple[np.ndarray, int]:
-    """Error ``e = [ex, ey, eth]`` in the reference frame L at time tau after departure.
+    """
+    Error ``e = [ex, ey, eth]`` in the reference frame L at time tau after departure.
 
     Eqs. 6-7: ``[ex, ey] = R_E^L(theta_D) (p - p_ref)``, where ``R_E^L`` is the transpose of
     :func:`~skidsync_ros.core.trajectory.rotation`, and ``eth = wrap(theta - theta_D)``,
@@ -104,7 +109,8 @@ def tracking_error(trajectory: TimedTrajectory, tau: float,
     heading on straight stretches. Before departure the reference is the start, after
     arrival the goal.
 
-    Returns:
+    Returns
+    -------
         The error (3,) and the index of the active segment.
 
     """
@@ -117,7 +123,8 @@ def tracking_error(trajectory: TimedTrajectory, tau: float,
 def trajectory_from_stamps(positions: Sequence[Sequence[float]],
                            times: Sequence[float],
                            nominal_speed: Optional[float] = None) -> TimedTrajectory:
-    """Build the timed reference of a plan from its pose positions and stamp times.
+    """
+    Build the timed reference of a plan from its pose positions and stamp times.
 
     ``times`` are the pose stamps minus the granted start (seconds); the first must be 0
     (to within a nanosecond) and they must increase strictly. Segments of zero length are
@@ -125,8 +132,10 @@ def trajectory_from_stamps(positions: Sequence[Sequence[float]],
     timed for travel at vD (relative tolerance 1e-3): the tube and the windows hold only
     for that speed.
 
-    Raises:
-        InputError: a precise message naming the offending pose.
+    Raises
+    ------
+    InputError
+        a precise message naming the offending pose.
 
     """
     points = np.asarray(positions, dtype=float)
@@ -163,17 +172,27 @@ def trajectory_from_stamps(positions: Sequence[Sequence[float]],
 
 @dataclass(frozen=True)
 class ControlOutput:
-    """The result of one control step.
+    """
+    The result of one control step.
 
-    Attributes:
-        v: forward speed command u_hat[0], m/s (saturated).
-        w: yaw-rate command u_hat[1], rad/s (saturated).
-        error: ``(ex, ey, eth)`` in the reference frame (m, m, rad); zeros without a plan.
-        segment: active segment index; -1 without a plan.
-        tube_level: ``xi' P xi / c(tau)``; NaN without a plan.
-        motor_speeds: ``(rho_r, rho_l)`` of eq. 3, rad/s.
-        state: one of waiting, tracking, arrived, missed_departure.
-        tau: time since the granted start, s; NaN without a plan.
+    Attributes
+    ----------
+    v
+        forward speed command u_hat[0], m/s (saturated).
+    w
+        yaw-rate command u_hat[1], rad/s (saturated).
+    error
+        ``(ex, ey, eth)`` in the reference frame (m, m, rad); zeros without a plan.
+    segment
+        active segment index; -1 without a plan.
+    tube_level
+        ``xi' P xi / c(tau)``; NaN without a plan.
+    motor_speeds
+        ``(rho_r, rho_l)`` of eq. 3, rad/s.
+    state
+        one of waiting, tracking, arrived, missed_departure.
+    tau
+        time since the granted start, s; NaN without a plan.
 
     """
 
@@ -193,22 +212,26 @@ class ControlOutput:
 
     @property
     def has_reference(self) -> bool:
-        """True when the step was computed against a plan."""
+        """Return True when the step was computed against a plan."""
         return self.segment >= 0
 
 
 class TrackingController:
-    """The per-robot tracking law of eqs. 3, 6-8 with the synthesised gain K.
+    """
+    The per-robot tracking law of eqs. 3, 6-8 with the synthesised gain K.
 
     Build it from the delays data, give it a timed reference with :meth:`set_reference`,
     then call :meth:`step` once per control period with the measurement time and pose.
     """
 
     def __init__(self, data: DelaysData, robot: str, departure_tolerance: float = 1.0) -> None:
-        """Take K, P, vD, the limits, R and G from the delays data.
+        """
+        Take K, P, vD, the limits, R and G from the delays data.
 
-        Raises:
-            InputError: unknown robot, or a departure tolerance that is not >= 0.
+        Raises
+        ------
+        InputError
+            unknown robot, or a departure tolerance that is not >= 0.
 
         """
         if robot not in data.robots:
@@ -232,7 +255,7 @@ class TrackingController:
 
     @property
     def robot(self) -> str:
-        """The robot this controller drives."""
+        """Return the robot this controller drives."""
         return self._robot
 
     @property
@@ -250,12 +273,12 @@ class TrackingController:
 
     @property
     def trajectory(self) -> Optional[TimedTrajectory]:
-        """The current timed reference, None before a plan."""
+        """Return the current timed reference, None before a plan."""
         return self._trajectory
 
     @property
     def start_time(self) -> float:
-        """The granted start (s, same clock as the step times); NaN before a plan."""
+        """Return the granted start (s, same clock as the step times); NaN before a plan."""
         return self._start
 
     @property
@@ -264,10 +287,13 @@ class TrackingController:
         return self._history.copy()
 
     def set_reference(self, trajectory: TimedTrajectory, start_time: float) -> None:
-        """Follow ``trajectory`` departing at ``start_time``; resets history and state.
+        """
+        Follow ``trajectory`` departing at ``start_time``; resets history and state.
 
-        Raises:
-            InputError: a non-finite start time.
+        Raises
+        ------
+        InputError
+            a non-finite start time.
 
         """
         if not math.isfinite(start_time):
@@ -307,10 +333,13 @@ class TrackingController:
         return float(xi @ self._shape @ xi) / self._data.level_at(self._robot, tau)
 
     def step(self, t: float, pose: Sequence[float]) -> ControlOutput:
-        """One control period at measurement time t (s) with pose ``(x, y, theta)``.
+        """
+        One control period at measurement time t (s) with pose ``(x, y, theta)``.
 
-        Raises:
-            InputError: a non-finite time or pose.
+        Raises
+        ------
+        InputError
+            a non-finite time or pose.
 
         """
         if not math.isfinite(t):

@@ -1,4 +1,5 @@
-"""The delays file: the offline phase's output, a ROS 2 parameter file.
+"""
+The delays file: the offline phase's output, a ROS 2 parameter file.
 
 Layout (documented in ``docs/delays-file.md``)::
 
@@ -218,15 +219,18 @@ def _prune_empty(value: Any) -> Any:
 
 
 def write_delays(path: str | Path, data: DelaysData, header: str = '') -> None:
-    """Validate ``data`` and write it atomically, as a ROS 2 parameter file for every node.
+    """
+    Validate ``data`` and write it atomically, as a ROS 2 parameter file for every node.
 
     The file holds exactly what :func:`parse_delays` accepts back: the data are checked
     with it before anything is written, so a bad file is never produced. Empty mappings
     and lists (``windows`` when no pair conflicts) are left out, because rcl's
     parameter-file parser rejects them.
 
-    Raises:
-        InputError: ``data`` would not load back (naming the key, with ``path`` as file).
+    Raises
+    ------
+    InputError
+        ``data`` would not load back (naming the key, with ``path`` as file).
 
     """
     parameters = delays_to_parameters(data)
@@ -389,7 +393,8 @@ def _insert(check: _Checker, nested: dict[str, Any], parts: list[str], value: An
 
 
 def _nest(flat: Mapping[str, Any], check: Optional[_Checker] = None) -> dict[str, Any]:
-    """Turn rclpy's dotted parameter names (``tube.K``) into nested mappings.
+    """
+    Turn rclpy's dotted parameter names (``tube.K``) into nested mappings.
 
     Nested and dotted forms may be mixed. For the delays file's own keys a name given
     twice, or both as a value and as a prefix, is an error. Other parameters (a node's
@@ -505,10 +510,13 @@ def _check_matrices(check: _Checker, robots: list[str], lower: np.ndarray, upper
 
 
 def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> DelaysData:
-    """Validate a delays ``ros__parameters`` mapping (nested, or rclpy's dotted names).
+    """
+    Validate a delays ``ros__parameters`` mapping (nested, or rclpy's dotted names).
 
-    Raises:
-        InputError: naming the file, key and robot of the first mistake.
+    Raises
+    ------
+    InputError
+        naming the file, key and robot of the first mistake.
 
     """
     check = _Checker(file)
@@ -642,7 +650,7 @@ def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> Delay
 
 
 def _departure_tolerance(check: Any, params: Mapping[str, Any]) -> float:
-    """Optional ``departure_tolerance`` (s, >= 0): the windows are widened by it."""
+    """Return optional ``departure_tolerance`` (s, >= 0): the windows are widened by it."""
     if 'departure_tolerance' not in params:
         return 0.0
     value = check.number(params, 'departure_tolerance')
@@ -652,10 +660,13 @@ def _departure_tolerance(check: Any, params: Mapping[str, Any]) -> float:
 
 
 def load_delays(path: str | Path) -> DelaysData:
-    """Read and validate a delays file written by ``offline``.
+    """
+    Read and validate a delays file written by ``offline``.
 
-    Raises:
-        InputError: unreadable file, malformed YAML, or a missing or bad key.
+    Raises
+    ------
+    InputError
+        unreadable file, malformed YAML, or a missing or bad key.
 
     """
     file = str(path)

@@ -6,7 +6,8 @@ from typing import Optional
 
 
 class InputError(ValueError):
-    """A user mistake in a scenario, delays or state file, or in a parameter.
+    """
+    A user mistake in a scenario, delays or state file, or in a parameter.
 
     The message names where the mistake is (file, key, robot, waypoint) and what was
     expected, on one line, so that command-line tools can print it and exit with status 2.

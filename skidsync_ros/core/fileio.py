@@ -8,7 +8,8 @@ import tempfile
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
-    """Write ``text`` to ``path`` atomically and durably.
+    """
+    Write ``text`` to ``path`` atomically and durably.
 
     The text goes to a temporary file in the same directory, which is flushed, fsynced
     and renamed over the target; the directory is fsynced too. A crash at any moment

@@ -1,4 +1,5 @@
-"""The coordinator's grant book: one departure grant per robot, expiry, durable state.
+"""
+The coordinator's grant book: one departure grant per robot, expiry, durable state.
 
 A grant is the answer of the online phase (eqs. 37-41, :mod:`skidsync_ros.core.scheduler`)
 to one robot's request: request time, granted start, delay and the binding window edge.
@@ -51,16 +52,25 @@ class StateWriteError(RuntimeError):
 
 @dataclass(frozen=True)
 class Grant:
-    """One departure grant (the solution of eqs. 37-41 for one request).
+    """
+    One departure grant (the solution of eqs. 37-41 for one request).
 
-    Attributes:
-        robot: the robot that asked.
-        sequence: 1, 2, ... in the order grants were given (across restarts).
-        request_time: ``t_req`` on the coordinator's clock, seconds.
-        start_time: granted departure ``t_req + Delta_t``, seconds.
-        delay: ``Delta_t = start_time - request_time`` >= 0 (eq. 38).
-        binding: the window edge that forced the wait, or None (no wait).
-        mode: ``'exact'`` (union of windows) or ``'hull'`` (paper's eq. 36 hull).
+    Attributes
+    ----------
+    robot
+        the robot that asked.
+    sequence
+        1, 2, ... in the order grants were given (across restarts).
+    request_time
+        ``t_req`` on the coordinator's clock, seconds.
+    start_time
+        granted departure ``t_req + Delta_t``, seconds.
+    delay
+        ``Delta_t = start_time - request_time`` >= 0 (eq. 38).
+    binding
+        the window edge that forced the wait, or None (no wait).
+    mode
+        ``'exact'`` (union of windows) or ``'hull'`` (paper's eq. 36 hull).
 
     """
 
@@ -97,7 +107,8 @@ def _fmt(value: float) -> str:
 
 
 def format_grant_message(grant: Grant, new: bool) -> str:
-    """Format the Trigger response message of a grant (see docs/coordinator.md).
+    """
+    Format the Trigger response message of a grant (see docs/coordinator.md).
 
     Machine-readable ``key=value`` fields separated by single spaces, then ``'; '`` and a
     human-readable sentence. Times have 9 decimals (the resolution of ROS time).
@@ -166,10 +177,13 @@ class StateFile:
         return json.dumps(document, indent=1) + '\n'
 
     def save(self, grants: Mapping[str, Grant], next_sequence: int) -> None:
-        """Write the book durably (atomic rename, fsyncs).
+        """
+        Write the book durably (atomic rename, fsyncs).
 
-        Raises:
-            StateWriteError: the file or its directory cannot be written.
+        Raises
+        ------
+        StateWriteError
+            the file or its directory cannot be written.
 
         """
         try:
@@ -183,10 +197,13 @@ class StateFile:
         return InputError(message, file=str(self.path), key=key, robot=robot)
 
     def load(self) -> Optional[tuple[dict[str, Grant], int]]:
-        """Read and validate the book; None if the file does not exist.
+        """
+        Read and validate the book; None if the file does not exist.
 
-        Raises:
-            InputError: unreadable or corrupt file, another format or version, another
+        Raises
+        ------
+        InputError
+            unreadable or corrupt file, another format or version, another
                 scenario (digest) or another robot list.
 
         """
@@ -290,19 +307,28 @@ class StateFile:
 
 
 class GrantBook:
-    """Thread-safe book of the latest grant of each robot, optionally persisted.
+    """
+    Thread-safe book of the latest grant of each robot, optionally persisted.
 
-    Args:
-        robots: robot names (the delays file's order).
-        durations: each robot's trajectory duration (departure to arrival), seconds.
-        windows: one ``windows_of`` function per mode (see
+    Parameters
+    ----------
+    robots
+        robot names (the delays file's order).
+    durations
+        each robot's trajectory duration (departure to arrival), seconds.
+    windows
+        one ``windows_of`` function per mode (see
             :func:`skidsync_ros.core.scheduler.windows_for_mode`).
-        mode: the mode used for new grants.
-        state: the state file, or None for an in-memory book. An existing file is loaded;
+    mode
+        the mode used for new grants.
+    state
+        the state file, or None for an in-memory book. An existing file is loaded;
             a missing one is created at once, so an unwritable path fails at start-up.
 
-    Raises:
-        InputError: bad mode, or the state file is unreadable, corrupt, for another
+    Raises
+    ------
+    InputError
+        bad mode, or the state file is unreadable, corrupt, for another
             scenario, or cannot be created.
 
     """
@@ -380,7 +406,8 @@ class GrantBook:
         return grant.start_time + max(self.durations[grant.robot], self._horizon[grant.robot])
 
     def counts(self, grant: Grant, now: float) -> bool:
-        """Whether ``grant`` can still constrain a request made at ``now`` or later.
+        """
+        Whether ``grant`` can still constrain a request made at ``now`` or later.
 
         It stops counting when ``now > start + duration`` and ``now >= start + hi`` for
         every window of every pair it belongs to (see module docstring).
@@ -424,7 +451,8 @@ class GrantBook:
         return 'done'
 
     def request(self, robot: str, now: float) -> RequestOutcome:
-        """Grant ``robot`` the earliest admissible departure at or after ``now``.
+        """
+        Grant ``robot`` the earliest admissible departure at or after ``now``.
 
         Returns the standing grant unchanged if it still counts (idempotency), unless the
         request comes later than ``start + departure_tolerance`` and before the robot could
@@ -433,11 +461,16 @@ class GrantBook:
         schedules against every grant that counts at ``now``, writes the book durably, and
         only then commits and returns the new grant.
 
-        Raises:
-            InputError: unknown robot or non-finite time.
-            NoFeasibleStartError: no admissible departure exists.
-            SchedulerError: internal LP/rule disagreement.
-            StateWriteError: the state file could not be written (nothing is granted).
+        Raises
+        ------
+        InputError
+            unknown robot or non-finite time.
+        NoFeasibleStartError
+            no admissible departure exists.
+        SchedulerError
+            internal LP/rule disagreement.
+        StateWriteError
+            the state file could not be written (nothing is granted).
 
         """
         if robot not in self.robots:

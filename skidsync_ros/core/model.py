@@ -1,4 +1,5 @@
-"""Skid-steer tracking-error model (paper eqs. 1-11, paper-notes section 1).
+"""
+Skid-steer tracking-error model (paper eqs. 1-11, paper-notes section 1).
 
 Continuous error dynamics in the segment frame L, linearised at e = 0, u_hat = [vD, 0],
 mu_r = mu_l = 1 (eq. 8):
@@ -47,7 +48,7 @@ def slip_velocity_matrix(mu_right: float, mu_left: float, track_gauge: float) ->
 
 def continuous_error_model(speed: float,
                            track_gauge: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A, B and B_a of the linearised error dynamics, eq. 8 (paper-notes 1)."""
+    """Return A, B and B_a of the linearised error dynamics, eq. 8 (paper-notes 1)."""
     a = np.zeros((3, 3))
     a[1, 2] = speed
     b = np.array([[1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])
@@ -63,7 +64,8 @@ def held_input_matrix(a: np.ndarray, b: np.ndarray, hold: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class UncertaintyBlock:
-    """One norm-bounded block ``p = Delta q``, ``||Delta|| <= 1`` (eqs. 9-11).
+    """
+    One norm-bounded block ``p = Delta q``, ``||Delta|| <= 1`` (eqs. 9-11).
 
     ``p`` enters the next measured state as ``B_p p``; ``q = C_xi xi + C_u u`` with
     ``u = K xi`` the current command.
@@ -77,7 +79,8 @@ class UncertaintyBlock:
 
 @dataclass(frozen=True)
 class DisturbanceGroup:
-    """A bounded disturbance ``w`` with ``w' M w <= 1`` entering as ``H w`` (eq. 14).
+    """
+    A bounded disturbance ``w`` with ``w' M w <= 1`` entering as ``H w`` (eq. 14).
 
     ``input_channel >= 0`` marks a disturbance added to that component of the command,
     which therefore also enters every uncertainty block's q through its ``c_u``.
@@ -91,7 +94,8 @@ class DisturbanceGroup:
 
 @dataclass(frozen=True)
 class AugmentedErrorModel:
-    """The uncertain discrete model of eqs. 9-11 for the measured augmented state.
+    """
+    The uncertain discrete model of eqs. 9-11 for the measured augmented state.
 
     ``xi_hat+ = Phi_xi xi_hat + B_xi u + sum_g H_g w_g + sum_b B_p,b p_b``, with
     ``u = K xi_hat`` and the blocks and groups described in the module docstring.
@@ -125,7 +129,8 @@ def build_error_model(sampling_time: float, speed: float, track_gauge: float,
                       input_noise: tuple[float, float] = (0.0, 0.0),
                       turn_rate: float = 0.0,
                       input_bound_v: float = 0.0) -> AugmentedErrorModel:
-    """Assemble the augmented uncertain model (eqs. 8-11, paper-notes 1).
+    """
+    Assemble the augmented uncertain model (eqs. 8-11, paper-notes 1).
 
     ``input_noise`` bounds ``|K N n|`` per command component: the part of the command
     caused by odometry noise (see :func:`skidsync_ros.core.tube.noise_input_bound`).
@@ -275,20 +280,31 @@ def build_error_model(sampling_time: float, speed: float, track_gauge: float,
 
 def exact_linear_step(model: AugmentedErrorModel, xi: np.ndarray, command: np.ndarray,
                       arrival: np.ndarray, mu_left: float, mu_right: float) -> np.ndarray:
-    """One period of the linear error dynamics, integrated exactly (no noise).
+    """
+    One period of the linear error dynamics, integrated exactly (no noise).
 
-    Args:
-        model: the augmented model (its Ts, vD, G and Nbar are used).
-        xi: true augmented state ``[e_k; u_{k-1}; ...; u_{k-Nbar}]``.
-        command: ``u_k``.
-        arrival: (Nbar + 1,) arrival time, relative to t_k, of ``u_k, u_{k-1}, ...,
+    Parameters
+    ----------
+    model
+        the augmented model (its Ts, vD, G and Nbar are used).
+    xi
+        true augmented state ``[e_k; u_{k-1}; ...; u_{k-Nbar}]``.
+    command
+        ``u_k``.
+    arrival
+        (Nbar + 1,) arrival time, relative to t_k, of ``u_k, u_{k-1}, ...,
             u_{k-Nbar}``; ``u_{k-j}`` arrives at ``tau_{k-j} - j Ts``.
-        mu_left: left sliding coefficient during the period.
-        mu_right: right sliding coefficient during the period.
+    mu_left
+        left sliding coefficient during the period.
+    mu_right
+        right sliding coefficient during the period.
 
+    Notes
+    -----
     The actuator applies the newest command that has arrived (``u_{k-Nbar}`` at the
     latest from the period's start). Slip multiplies the applied input (eq. 5). This is
     the reference against which the norm-bounded model is verified.
+
     """
     a, b, _ = continuous_error_model(model.speed, model.track_gauge)
     ts = model.sampling_time

@@ -1,4 +1,5 @@
-"""Distance monitoring and marker geometry for the fleet (paper Sect. IV, Fig. 3 and 6).
+"""
+Distance monitoring and marker geometry for the fleet (paper Sect. IV, Fig. 3 and 6).
 
 The experiment's first claim is that the distance between the centres of every pair of
 robots stays >= 2 gamma (eq. 33). :func:`pairwise_distances` computes those distances from
@@ -36,10 +37,13 @@ def pair_labels(robots: Sequence[str]) -> list[str]:
 
 def pairwise_distances(positions: Mapping[str, Sequence[float]],
                        robots: Sequence[str]) -> tuple[list[str], np.ndarray]:
-    """Centre distances of every pair, in the order of :func:`pair_labels`.
+    """
+    Centre distances of every pair, in the order of :func:`pair_labels`.
 
-    Raises:
-        InputError: a robot without a position, or a position that is not finite (x, y).
+    Raises
+    ------
+    InputError
+        a robot without a position, or a position that is not finite (x, y).
 
     """
     points = []
@@ -63,7 +67,8 @@ def minimum_distance(distances: Sequence[float]) -> float:
 
 
 class SameInstantRounds(Generic[PoseT]):
-    """Distance rounds of poses of one instant: the latest pose and stamp of every robot.
+    """
+    Distance rounds of poses of one instant: the latest pose and stamp of every robot.
 
     :meth:`add` keeps a robot's pose unless its stamp is older than the robot's latest one
     or not newer than the last round (both are ignored; a pose with the robot's latest
@@ -73,10 +78,13 @@ class SameInstantRounds(Generic[PoseT]):
     """
 
     def __init__(self, robots: Sequence[str]) -> None:
-        """Pair the poses of ``robots`` (at least one).
+        """
+        Pair the poses of ``robots`` (at least one).
 
-        Raises:
-            InputError: no robots, or a robot named twice.
+        Raises
+        ------
+        InputError
+            no robots, or a robot named twice.
 
         """
         if not robots or len(set(robots)) != len(robots):
@@ -87,10 +95,13 @@ class SameInstantRounds(Generic[PoseT]):
         self.last_round: Optional[int] = None
 
     def add(self, robot: str, stamp: int, pose: PoseT) -> bool:
-        """Offer ``robot``'s pose stamped ``stamp`` (ns); return True when it was kept.
+        """
+        Offer ``robot``'s pose stamped ``stamp`` (ns); return True when it was kept.
 
-        Raises:
-            InputError: a robot not among ``robots``.
+        Raises
+        ------
+        InputError
+            a robot not among ``robots``.
 
         """
         if robot not in self.robots:
@@ -133,7 +144,8 @@ class ViolationEvent:
 
 
 class ViolationTracker:
-    """Report each violation of the safety distance once.
+    """
+    Report each violation of the safety distance once.
 
     A violation of a pair begins when its distance drops below ``safety_distance`` and
     ends when the distance is back at or above it. Within a violation the tracker keeps
@@ -141,10 +153,13 @@ class ViolationTracker:
     """
 
     def __init__(self, safety_distance: float) -> None:
-        """Watch for distances below ``safety_distance`` (2 gamma, metres).
+        """
+        Watch for distances below ``safety_distance`` (2 gamma, metres).
 
-        Raises:
-            InputError: a safety distance that is not a finite positive number.
+        Raises
+        ------
+        InputError
+            a safety distance that is not a finite positive number.
 
         """
         if not (math.isfinite(safety_distance) and safety_distance > 0):
@@ -182,13 +197,16 @@ class ViolationTracker:
 
 
 def ellipse_points(shape: np.ndarray, centre: Sequence[float], count: int = 48) -> np.ndarray:
-    """Sample the boundary of ``{c + z : z' shape^-1 z <= 1}``: ``count + 1`` points (x, y).
+    """
+    Sample the boundary of ``{c + z : z' shape^-1 z <= 1}``: ``count + 1`` points (x, y).
 
     ``shape`` is a symmetric positive semidefinite 2x2 matrix (m^2); its square root maps
     the unit circle onto the boundary. The first point is repeated at the end.
 
-    Raises:
-        InputError: a shape that is not 2x2, symmetric and positive semidefinite.
+    Raises
+    ------
+    InputError
+        a shape that is not 2x2, symmetric and positive semidefinite.
 
     """
     matrix = np.asarray(shape, dtype=float)
@@ -209,14 +227,17 @@ def ellipse_points(shape: np.ndarray, centre: Sequence[float], count: int = 48) 
 
 def tube_ellipse(xy_shape: np.ndarray, level: float, heading: float,
                  centre: Sequence[float], count: int = 48) -> np.ndarray:
-    """Sample the tube's xy shadow at a reference point: ``world_shape(level * Q_xy, heading)``.
+    """
+    Sample the tube's xy shadow at a reference point: ``world_shape(level * Q_xy, heading)``.
 
     ``xy_shape`` is the segment-frame projection ``E P^-1 E'`` of the delays file, ``level``
     the guaranteed level c(t) of ``xi' P xi`` (the set ``{xi' P xi <= c}`` projects onto
     ``c E P^-1 E'``), ``heading`` the segment heading.
 
-    Raises:
-        InputError: a level that is not a finite positive number, or a bad shape.
+    Raises
+    ------
+    InputError
+        a level that is not a finite positive number, or a bad shape.
 
     """
     if not (math.isfinite(level) and level > 0):
@@ -240,17 +261,21 @@ def footprint_radius(gamma: float) -> float:
 
 
 class PathDecimator:
-    """Keep a driven path short: a point is kept once it is ``spacing`` from the last one.
+    """
+    Keep a driven path short: a point is kept once it is ``spacing`` from the last one.
 
     At most ``max_points`` points are kept; beyond that every other point of the older
     half is dropped, so the whole path stays visible at a coarser resolution.
     """
 
     def __init__(self, spacing: float, max_points: int = 5000) -> None:
-        """Keep points at least ``spacing`` metres apart, at most ``max_points`` of them.
+        """
+        Keep points at least ``spacing`` metres apart, at most ``max_points`` of them.
 
-        Raises:
-            InputError: spacing not > 0 or max_points < 2.
+        Raises
+        ------
+        InputError
+            spacing not > 0 or max_points < 2.
 
         """
         if not (math.isfinite(spacing) and spacing > 0):
@@ -284,5 +309,5 @@ class PathDecimator:
 
     @property
     def points(self) -> list[tuple[float, float]]:
-        """The kept points, oldest first."""
+        """Return the kept points, oldest first."""
         return list(self._points)

@@ -1,4 +1,5 @@
-"""Monte Carlo of the paper's experiment without ROS (reliability figures).
+"""
+Monte Carlo of the paper's experiment without ROS (reliability figures).
 
 Each run draws the activation requests as the paper does (robot 1 at t = 0, the others
 from a Gaussian clipped to [0, 60] s, Sect. IV), grants starts with the production
@@ -63,7 +64,7 @@ def request_times(robots: list[str], rng: np.random.Generator) -> dict[str, floa
 
 def grant_starts(delays: DelaysData, requests: dict[str, float],
                  mode: str = 'exact') -> dict[str, float]:
-    """Starts granted in request order by the production scheduler (eqs. 37-41)."""
+    """Start granted in request order by the production scheduler (eqs. 37-41)."""
     windows_of = windows_for_mode(delays, mode)
     granted: dict[str, float] = {}
     for robot in sorted(requests, key=lambda name: (requests[name], name)):
@@ -108,7 +109,7 @@ def run_campaign(delays: DelaysData, scenario: Scenario, runs: int, seed: int,
                  worst_case_share: float = 0.25,
                  progress: Optional[Callable[[int, int, RunResult], None]] = None
                  ) -> list[RunResult]:
-    """``runs`` runs; every ``1 / worst_case_share``-th one is the worst case."""
+    """``Run`` runs; every ``1 / worst_case_share``-th one is the worst case."""
     period = max(1, int(round(1.0 / worst_case_share))) if worst_case_share > 0 else 0
     results = []
     for run in range(runs):

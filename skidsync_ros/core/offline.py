@@ -1,4 +1,5 @@
-"""The offline phase (paper Sect. III.A): tube, timed references, tube pieces, windows.
+"""
+The offline phase (paper Sect. III.A): tube, timed references, tube pieces, windows.
 
 Pipeline for a scenario:
 
@@ -48,7 +49,8 @@ def corner_turn_step(scenario: Scenario) -> float:
 
 def fillet_corner(corner: np.ndarray, heading_in: float, turn: float, chord: float,
                   step: float) -> tuple[np.ndarray, float]:
-    """Chords of an arc replacing a corner; returns (points T1 .. T2, tangent distance).
+    """
+    Chords of an arc replacing a corner; returns (points T1 .. T2, tangent distance).
 
     The arc turns by ``turn`` in ``n = ceil(|turn| / step)`` equal steps, each chord of
     length ``chord``: the inscribed polygon of a circle of radius
@@ -68,14 +70,17 @@ def fillet_corner(corner: np.ndarray, heading_in: float, turn: float, chord: flo
 
 
 def filleted_waypoints(scenario: Scenario, robot: str, waypoints: np.ndarray) -> np.ndarray:
-    """The reference polyline with every sharp corner replaced by an arc of chords.
+    """
+    Return the reference polyline with every sharp corner replaced by an arc of chords.
 
     A corner whose turn is at most one period's admissible heading change is kept as it
     is. Larger turns become arcs whose chords take one control period each, so the
     blended heading turns at most at ``tube.max_turn_rate``.
 
-    Raises:
-        InputError: a corner whose arc does not fit on its segments, or a near U-turn.
+    Raises
+    ------
+    InputError
+        a corner whose arc does not fit on its segments, or a near U-turn.
 
     """
     step = corner_turn_step(scenario)
@@ -141,7 +146,8 @@ def filleted_waypoints(scenario: Scenario, robot: str, waypoints: np.ndarray) ->
 
 def _check_blend_rates(scenario: Scenario, robot: str, key: str, dense: np.ndarray,
                        origin: list[int]) -> None:
-    """Reject a reference whose blended heading turns faster than the tube admits.
+    """
+    Reject a reference whose blended heading turns faster than the tube admits.
 
     The tube (model.py, curvature blocks) holds for ``|w_D| <= tube.max_turn_rate``. The
     heading blends over half the shorter adjacent segment
@@ -149,8 +155,10 @@ def _check_blend_rates(scenario: Scenario, robot: str, key: str, dense: np.ndarr
     straight piece much shorter than one period of travel, left between two arcs or next
     to a small unfilleted corner, would make w_D exceed it.
 
-    Raises:
-        InputError: naming the robot and the (original) waypoint.
+    Raises
+    ------
+    InputError
+        naming the robot and the (original) waypoint.
 
     """
     trajectory = TimedTrajectory.from_waypoints(dense, scenario.nominal_speed)
@@ -172,7 +180,8 @@ def _check_blend_rates(scenario: Scenario, robot: str, key: str, dense: np.ndarr
 
 
 def _admissible_turn(room: float, chord: float, step: float) -> float:
-    """Largest turn whose fillet's tangent distance fits in ``room`` metres.
+    """
+    Largest turn whose fillet's tangent distance fits in ``room`` metres.
 
     The tangent distance grows with the turn (within a chord count the radius shrinks
     more slowly than ``tan(turn / 2)`` grows, and one more chord enlarges the radius), so
@@ -194,7 +203,8 @@ def _admissible_turn(room: float, chord: float, step: float) -> float:
 
 
 def max_ground_speed(scenario: Scenario) -> float:
-    """Largest speed of the robot for commands inside the Table I box (m/s).
+    """
+    Largest speed of the robot for commands inside the Table I box (m/s).
 
     By eq. 5 the applied speed is ``(mu_r + mu_l)/2 v_hat + G (mu_r - mu_l)/4 w_hat``; with
     ``|mu - 1| <= beta``, ``|v_hat| <= v_max`` and ``|w_hat| <= w_max`` it is at most
@@ -210,7 +220,8 @@ def max_ground_speed(scenario: Scenario) -> float:
 
 
 def intersample_margin(scenario: Scenario) -> float:
-    """Motion between a time and its nearest sampling instant (m).
+    """
+    Motion between a time and its nearest sampling instant (m).
 
     The tube holds at sampling instants (paper-notes 2). Within half a period of the
     nearest sample the robot moves at most ``max_ground_speed Ts / 2``
@@ -236,7 +247,8 @@ def _contain_factor(base: np.ndarray, others: list[np.ndarray]) -> float:
 
 def robot_pieces(trajectory: TimedTrajectory, tube: Tube, levels: np.ndarray,
                  margin: float, stop: float) -> list[TubePiece]:
-    """Cut a timed reference into tube pieces of constant level (eqs. 21, 24-25).
+    """
+    Cut a timed reference into tube pieces of constant level (eqs. 21, 24-25).
 
     Segments are split at the level rows, then consecutive atoms with the same level and
     a heading spread within :data:`CHORD_GROUP_SPREAD` become one piece along the chord
@@ -313,7 +325,8 @@ def robot_pieces(trajectory: TimedTrajectory, tube: Tube, levels: np.ndarray,
 
 def default_departure_tolerance(windows: dict[tuple[str, str], list[tuple[float, float]]],
                                 sampling_time: float) -> float:
-    """The departure tolerance derived from the slack the windows leave (s).
+    """
+    Return the departure tolerance derived from the slack the windows leave (s).
 
     A tracker departs at its first control step at or after its granted start, so up to
     one period late: the tolerance is at least Ts. Beyond that it is a quarter of the
@@ -328,7 +341,8 @@ def default_departure_tolerance(windows: dict[tuple[str, str], list[tuple[float,
 
 def widen_windows(windows: dict[tuple[str, str], list[tuple[float, float]]],
                   tolerance: float) -> dict[tuple[str, str], list[tuple[float, float]]]:
-    """Widen every forbidden interval by the departure tolerance on both sides.
+    """
+    Widen every forbidden interval by the departure tolerance on both sides.
 
     If each robot departs within ``[s, s + tolerance]`` of its grant, every pair's actual
     offset is within ``tolerance`` of the granted one; a granted offset outside the
@@ -356,7 +370,7 @@ class OfflineResult:
     exact_windows: dict[tuple[str, str], list[tuple[float, float]]]
 
     def delays_data(self) -> DelaysData:
-        """The delays-file content (eq. 36 matrices, windows, tube, references)."""
+        """Return the delays-file content (eq. 36 matrices, windows, tube, references)."""
         scenario = self.scenario
         robots = scenario.robot_names
         lower, upper = windows_matrices(robots, self.windows)
@@ -404,7 +418,8 @@ def prepare_references(scenario: Scenario, tube: Tube
 def run_offline(scenario: Scenario, method: str = 'exact', jobs: int = 1,
                 progress: Optional[Progress] = None,
                 departure_tolerance: Optional[float] = None) -> OfflineResult:
-    """The whole offline phase for a scenario (see the module docstring).
+    """
+    Return the whole offline phase for a scenario (see the module docstring).
 
     The windows written to the delays file are the exact ones widened by the departure
     tolerance (:func:`default_departure_tolerance` unless given).

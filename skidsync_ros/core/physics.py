@@ -1,4 +1,5 @@
-"""Fleet simulation physics: skid-steer kinematics with slip, delayed commands, odometry noise.
+"""
+Fleet simulation physics: skid-steer kinematics with slip, delayed commands, odometry noise.
 
 Pure Python and numpy: this module never imports rclpy or message types. The simulation
 node (``nodes/simulation.py``) only converts its inputs and outputs to messages.
@@ -78,7 +79,8 @@ def track_matrix(gear_radius: float, track_gauge: float) -> np.ndarray:
 
 def motor_speeds(u_hat: Sequence[float], gear_radius: float,
                  track_gauge: float) -> np.ndarray:
-    """Return the motor speeds ``rho = T^-1 u_hat = [rho_r, rho_l]`` in rad/s (eq. 3).
+    """
+    Return the motor speeds ``rho = T^-1 u_hat = [rho_r, rho_l]`` in rad/s (eq. 3).
 
     Closed form: ``rho_r = (v + G w / 2) / R`` and ``rho_l = (v - G w / 2) / R``.
     """
@@ -90,7 +92,8 @@ def motor_speeds(u_hat: Sequence[float], gear_radius: float,
 
 
 def slip_matrix(mu_right: float, mu_left: float, track_gauge: float) -> np.ndarray:
-    """Return ``T diag(mu_r, mu_l) T^-1`` of eq. 5, multiplied out (paper-notes 1).
+    """
+    Return ``T diag(mu_r, mu_l) T^-1`` of eq. 5, multiplied out (paper-notes 1).
 
     ``[[(mu_r+mu_l)/2, G(mu_r-mu_l)/4], [(mu_r-mu_l)/G, (mu_r+mu_l)/2]]``: R cancels.
     """
@@ -111,7 +114,8 @@ def applied_velocity(v_hat: float, w_hat: float, mu_right: float, mu_left: float
 
 def integrate_arc(x: float, y: float, theta: float, v: float, w: float,
                   h: float) -> tuple[float, float, float]:
-    """Integrate eq. 1 exactly over ``h`` seconds for constant [v, w] (a circular arc).
+    """
+    Integrate eq. 1 exactly over ``h`` seconds for constant [v, w] (a circular arc).
 
     ``x(h) = x + v h sinc(w h / 2) cos(theta + w h / 2)`` and the same with sin for y;
     the form is exact for every w, including w = 0 (a straight line).
@@ -140,7 +144,8 @@ def stream(seed: int, *labels: str) -> np.random.Generator:
 # --------------------------------------------------------------------------------------------
 
 class SlipProcess:
-    """One track's sliding coefficient on one area, a seeded function of time.
+    """
+    One track's sliding coefficient on one area, a seeded function of time.
 
     ``'random'``: linear between knots at ``t = k * period``, knot values uniform in
     ``[nominal - variation, nominal + variation]``. ``'extreme'``: the band edges, starting
@@ -213,7 +218,8 @@ class _AreaModel:
 
 
 class SlipField:
-    """The floor of the scenario: slip areas with time-varying coefficients (Sect. IV).
+    """
+    The floor of the scenario: slip areas with time-varying coefficients (Sect. IV).
 
     A point belongs to the first area (scenario order) whose polygon contains it; a point in
     no area gets the default coefficients. The mu of area ``a``, track ``s`` comes from the
@@ -292,22 +298,34 @@ class _Robot:
 
 
 class FleetSimulator:
-    """All robots of a run, integrated together on one time axis.
+    """
+    All robots of a run, integrated together on one time axis.
 
-    Args:
-        scenario: geometry (track gauge G), control (max_delay, noise) and environment.
-        trajectories: robot -> its timed reference; only the first waypoint and segment
+    Parameters
+    ----------
+    scenario
+        geometry (track gauge G), control (max_delay, noise) and environment.
+    trajectories
+        robot -> its timed reference; only the first waypoint and segment
             heading are used (initial pose). May have more waypoints than the scenario.
-        seed: integer >= 0; the same seed gives identical trajectories.
-        slip_mode: ``'random'`` (piecewise linear) or ``'extreme'`` (bang-bang at the band
+    seed
+        integer >= 0; the same seed gives identical trajectories.
+    slip_mode
+        ``'random'`` (piecewise linear) or ``'extreme'`` (bang-bang at the band
             edges).
-        delay_mode: ``'random'`` (tau ~ U[0, max_delay]) or ``'max'`` (tau = max_delay).
-        physics_step: sampling step of the sliding coefficients, seconds.
-        robots: the robots to simulate (default: every robot of ``trajectories``).
-        initial_error: False starts every robot exactly on its first waypoint and heading.
+    delay_mode
+        ``'random'`` (tau ~ U[0, max_delay]) or ``'max'`` (tau = max_delay).
+    physics_step
+        sampling step of the sliding coefficients, seconds.
+    robots
+        the robots to simulate (default: every robot of ``trajectories``).
+    initial_error
+        False starts every robot exactly on its first waypoint and heading.
 
-    Raises:
-        InputError: unknown mode or robot, bad step or seed.
+    Raises
+    ------
+    InputError
+        unknown mode or robot, bad step or seed.
 
     """
 
@@ -383,7 +401,8 @@ class FleetSimulator:
         return np.array(self._robot(robot).pose, dtype=float)
 
     def measured_pose(self, robot: str) -> np.ndarray:
-        """Return the odometry: true pose plus bounded uniform noise, drawn once per time.
+        """
+        Return the odometry: true pose plus bounded uniform noise, drawn once per time.
 
         Repeated calls at the same simulation time return the same measurement; each new
         time draws the next noise sample from the robot's own stream.
@@ -419,12 +438,15 @@ class FleetSimulator:
     # ---------------------------------------------------------------- inputs
 
     def command(self, robot: str, v: float, w: float, t: Optional[float] = None) -> float:
-        """Receive a command [v_hat, w_hat] at time t (default: now); return its arrival.
+        """
+        Receive a command [v_hat, w_hat] at time t (default: now); return its arrival.
 
         The arrival time is ``t + tau`` with the delay of the robot's delay stream.
 
-        Raises:
-            InputError: unknown robot, non-finite velocity, or t earlier than now.
+        Raises
+        ------
+        InputError
+            unknown robot, non-finite velocity, or t earlier than now.
 
         """
         state = self._robot(robot)
@@ -467,10 +489,13 @@ class FleetSimulator:
             state.cell, state.mu, state.area = cell, (mu_r, mu_l), area
 
     def step_to(self, t: float) -> None:
-        """Integrate every robot from the current time to ``t`` (seconds).
+        """
+        Integrate every robot from the current time to ``t`` (seconds).
 
-        Raises:
-            InputError: t earlier than the current time.
+        Raises
+        ------
+        InputError
+            t earlier than the current time.
 
         """
         target = float(t)

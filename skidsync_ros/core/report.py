@@ -78,6 +78,8 @@ class GrantRecord:
         sequence: grant number in the run.
         mode: ``'exact'`` or ``'hull'``.
         arrival_time: sim time at which the tracker reported ``arrived``, or None.
+        departure_time: sim time of the tracker's first ``tracking`` step (the first
+            control instant after the grant at or after the start), or None.
 
     """
 
@@ -91,6 +93,7 @@ class GrantRecord:
     sequence: int = 0
     mode: str = 'exact'
     arrival_time: Optional[float] = None
+    departure_time: Optional[float] = None
 
 
 @dataclass
@@ -218,6 +221,8 @@ def compute_metrics(run: int, recording: Recording, delays: DelaysData,
             'max_applied_abs_w': _max_abs(odom[:, 4]),
             'finish_time': (grant.start_time + delays.trajectories[robot].duration
                             if grant is not None else math.nan),
+            'arrival_time': (grant.arrival_time if grant is not None
+                             and grant.arrival_time is not None else math.nan),
             'arrived': bool(grant is not None and grant.arrival_time is not None),
         }
 
@@ -230,10 +235,10 @@ def compute_metrics(run: int, recording: Recording, delays: DelaysData,
     levels = {robot: v['max_tube_level'] for robot, v in per_robot.items()}
     level_robot = max(levels, key=lambda r: -math.inf if math.isnan(levels[r]) else levels[r],
                       default='')
-    finishes = [v['finish_time'] for v in per_robot.values()]
+    arrivals = [v['arrival_time'] for v in per_robot.values()]
     requests = [grant.request_time for grant in grants]
-    makespan = (max(finishes) - min(requests)
-                if requests and not any(math.isnan(f) for f in finishes) else math.nan)
+    makespan = (max(arrivals) - min(requests)
+                if requests and not any(math.isnan(a) for a in arrivals) else math.nan)
     return RunMetrics(
         run=run, samples=int(recording.clock.shape[0]), min_distance=distance,
         min_distance_pair=pair, min_distance_time=t_ns * 1e-9 if t_ns >= 0 else math.nan,
@@ -373,8 +378,8 @@ def timing_table_markdown(runs: Sequence[tuple[int, Sequence[GrantRecord]]],
 
 
 TIMING_COLUMNS = ('run', 'robot', 'drawn_request_time', 'request_time', 'start_time',
-                  'delay', 'binding', 'edge', 'sequence', 'mode', 'finish_time',
-                  'arrival_time')
+                  'delay', 'binding', 'edge', 'sequence', 'mode', 'departure_time',
+                  'finish_time', 'arrival_time')
 
 
 def timing_table_csv(runs: Sequence[tuple[int, Sequence[GrantRecord]]],
@@ -389,9 +394,13 @@ def timing_table_csv(runs: Sequence[tuple[int, Sequence[GrantRecord]]],
             writer.writerow([run, grant.robot, repr(grant.drawn_request_time),
                              repr(grant.request_time), repr(grant.start_time),
                              repr(grant.delay), grant.binding, grant.edge, grant.sequence,
-                             grant.mode, repr(finish),
-                             '' if grant.arrival_time is None else repr(grant.arrival_time)])
+                             grant.mode, _optional(grant.departure_time), repr(finish),
+                             _optional(grant.arrival_time)])
     return buffer.getvalue()
+
+
+def _optional(value: Optional[float]) -> str:
+    return '' if value is None else repr(value)
 
 
 def _matrix_markdown(robots: Sequence[str], matrix: np.ndarray) -> list[str]:
@@ -689,12 +698,14 @@ def plot_snapshot(run: int, recording: Recording, delays: DelaysData,
 
     Planned paths dashed, driven paths solid up to t, start squares and goal triangles,
     each robot's tube ellipse ``world_shape(c(tau) Q_xy, theta)`` around its reference at
-    ``tau = t - start`` (eq. 15 with the level of the contracting tube), the footprint
-    circles of radius gamma (dashed black) and the closest-approach segment.
+    ``tau = t - departure`` (eq. 15 with the level of the contracting tube; the tracker
+    follows its reference from its actual departure, the granted start if unknown), the
+    footprint circles of radius gamma (dashed black) and the closest-approach segment.
     """
     figure = Figure(figsize=(9, 7))
     axes = figure.add_subplot(1, 1, 1)
-    starts = {grant.robot: grant.start_time for grant in grants}
+    starts = {grant.robot: (grant.start_time if grant.departure_time is None
+                            else grant.departure_time) for grant in grants}
     positions: dict[str, np.ndarray] = {}
     t = t_ns * 1e-9
     for index, robot in enumerate(delays.robots):

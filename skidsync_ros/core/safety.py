@@ -1,4 +1,5 @@
-"""The monitor's safety decisions: faults, the robots to stop and the departure hold.
+"""
+The monitor's safety decisions: faults, the robots to stop and the departure hold.
 
 Pure (no rclpy). The monitor node (:mod:`skidsync_ros.nodes.monitor`) feeds a
 :class:`SafetySupervisor` with what it hears and publishes its :class:`SafetyDecision`;
@@ -75,7 +76,8 @@ OK_LEVEL, WARN_LEVEL, ERROR_LEVEL, STALE_LEVEL = 0, 1, 2, 3
 
 
 def meeting_graph(data: DelaysData) -> dict[str, tuple[str, ...]]:
-    """For every robot, the robots it could meet (a forbidden window of the pair).
+    """
+    For every robot, the robots it could meet (a forbidden window of the pair).
 
     The relation is symmetric (the windows of a pair are antisymmetric); every robot of
     the delays file is a key, and each tuple follows the delays file's robot order.
@@ -90,13 +92,16 @@ def meeting_graph(data: DelaysData) -> dict[str, tuple[str, ...]]:
 
 def could_meet(graph: Mapping[str, Sequence[str]], robots: Iterable[str],
                scope: str = NEIGHBOURS) -> set[str]:
-    """Return the robots that could meet one of ``robots`` (the robots themselves excluded).
+    """
+    Return the robots that could meet one of ``robots`` (the robots themselves excluded).
 
     ``scope='neighbors'``: the direct neighbours in ``graph``; ``scope='component'``: every
     robot connected to one of them through a chain of pairs with windows.
 
-    Raises:
-        InputError: an unknown scope or robot.
+    Raises
+    ------
+    InputError
+        an unknown scope or robot.
 
     """
     if scope not in SCOPES:
@@ -119,7 +124,8 @@ def could_meet(graph: Mapping[str, Sequence[str]], robots: Iterable[str],
 
 
 def along_track_extent(data: DelaysData, robot: str, tau: float) -> float:
-    """Largest progress lag the tube allows at tau: ``sqrt(c(tau) Q_xy[0, 0]) + margin``, m.
+    """
+    Largest progress lag the tube allows at tau: ``sqrt(c(tau) Q_xy[0, 0]) + margin``, m.
 
     ``Q_xy = E P^-1 E'`` is the tube's xy shadow in the reference frame (x along the
     track), ``c(tau)`` the guaranteed level of ``xi' P xi`` and the margin the
@@ -131,14 +137,21 @@ def along_track_extent(data: DelaysData, robot: str, tau: float) -> float:
 
 @dataclass(frozen=True)
 class TrackerReport:
-    """One ``/<robot>/tracker_status`` message, parsed.
+    """
+    One ``/<robot>/tracker_status`` message, parsed.
 
-    Attributes:
-        state: the ``state`` value ('' when missing).
-        level: the DiagnosticStatus level (0 OK, 1 WARN, 2 ERROR, 3 STALE).
-        tube_level: ``xi' P xi / c(tau)``; NaN when missing or not a number.
-        progress_lag: ``-ex``, m; NaN when missing or not a number.
-        tau: time since the granted start, s; NaN when missing or not a number.
+    Attributes
+    ----------
+    state
+        the ``state`` value ('' when missing).
+    level
+        the DiagnosticStatus level (0 OK, 1 WARN, 2 ERROR, 3 STALE).
+    tube_level
+        ``xi' P xi / c(tau)``; NaN when missing or not a number.
+    progress_lag
+        ``-ex``, m; NaN when missing or not a number.
+    tau
+        time since the granted start, s; NaN when missing or not a number.
 
     """
 
@@ -150,7 +163,7 @@ class TrackerReport:
 
     @property
     def departed(self) -> bool:
-        """True in the states tracking and arrived."""
+        """Return True in the states tracking and arrived."""
         return self.state in DEPARTED_STATES
 
 
@@ -173,15 +186,22 @@ def parse_tracker_status(level: int, values: Mapping[str, str]) -> TrackerReport
 
 @dataclass(frozen=True)
 class Fault:
-    """One reason to stop.
+    """
+    One reason to stop.
 
-    Attributes:
-        reason: one of :data:`REASONS`.
-        subject: the robot, or the pair label ``robotA-robotB`` for ``distance``.
-        robots: the faulty robots (the pair for ``distance``).
-        value: the measured quantity: distance (m), tube level, progress lag (m), or the
+    Attributes
+    ----------
+    reason
+        one of :data:`REASONS`.
+    subject
+        the robot, or the pair label ``robotA-robotB`` for ``distance``.
+    robots
+        the faulty robots (the pair for ``distance``).
+    value
+        the measured quantity: distance (m), tube level, progress lag (m), or the
             silence (s); NaN when there is none (``stale_odom``, ``tracker_fault``).
-        limit: the bound it broke (2 gamma, 1, the along-track extent, the timeout).
+    limit
+        the bound it broke (2 gamma, 1, the along-track extent, the timeout).
 
     """
 
@@ -208,14 +228,17 @@ class Fault:
 
 def distance_faults(pairs: Sequence[tuple[str, str]], distances: Sequence[float],
                     safety_distance: float) -> list[Fault]:
-    """One ``distance`` fault per pair strictly closer than ``safety_distance``.
+    """
+    One ``distance`` fault per pair strictly closer than ``safety_distance``.
 
     ``pairs`` are (robotA, robotB) in the order of
     :func:`skidsync_ros.core.monitoring.pair_labels`; a fault's subject is the label
     ``robotA-robotB`` and its robots are the two names.
 
-    Raises:
-        InputError: pairs and distances of different lengths.
+    Raises
+    ------
+    InputError
+        pairs and distances of different lengths.
 
     """
     if len(pairs) != len(distances):
@@ -229,7 +252,8 @@ def distance_faults(pairs: Sequence[tuple[str, str]], distances: Sequence[float]
 
 def tracker_faults(data: DelaysData, robot: str, report: TrackerReport,
                    tube_level: float = math.nan, level_limit: float = 1.0) -> list[Fault]:
-    """Return the faults one tracker status shows (see the module docstring).
+    """
+    Return the faults one tracker status shows (see the module docstring).
 
     ``tube_level`` is the latest tube level heard for the robot (``/<robot>/tube_level``
     or a status, whichever came last); when it is not finite the status's own value is
@@ -259,13 +283,18 @@ def tracker_faults(data: DelaysData, robot: str, report: TrackerReport,
 
 @dataclass(frozen=True)
 class SafetyDecision:
-    """What the monitor does about the current faults.
+    """
+    What the monitor does about the current faults.
 
-    Attributes:
-        faults: every current fault, sorted by reason (order of :data:`REASONS`), then
+    Attributes
+    ----------
+    faults
+        every current fault, sorted by reason (order of :data:`REASONS`), then
             subject.
-        stop: robots that get zero commands (delays-file order).
-        hold: robots that must not depart (delays-file order).
+    stop
+        robots that get zero commands (delays-file order).
+    hold
+        robots that must not depart (delays-file order).
 
     """
 
@@ -275,18 +304,18 @@ class SafetyDecision:
 
     @property
     def alarm(self) -> bool:
-        """True while there is a fault."""
+        """Return True while there is a fault."""
         return bool(self.faults)
 
     @property
     def reasons(self) -> tuple[str, ...]:
-        """The distinct reasons, in the order of :data:`REASONS`."""
+        """Return the distinct reasons, in the order of :data:`REASONS`."""
         present = {fault.reason for fault in self.faults}
         return tuple(reason for reason in REASONS if reason in present)
 
     @property
     def faulty(self) -> tuple[str, ...]:
-        """The faulty robots, in order of first appearance in :attr:`faults`."""
+        """Return the faulty robots, in order of first appearance in :attr:`faults`."""
         seen: dict[str, None] = {}
         for fault in self.faults:
             for robot in fault.robots:
@@ -295,16 +324,19 @@ class SafetyDecision:
 
     @property
     def key(self) -> tuple[object, ...]:
-        """What identifies the decision, without the measured values (change detection)."""
+        """Return what identifies the decision, without the measured values (change detection)."""
         return (tuple((f.reason, f.subject) for f in self.faults), self.stop, self.hold)
 
 
 def decide(robots: Sequence[str], graph: Mapping[str, Sequence[str]],
            faults: Iterable[Fault], scope: str = NEIGHBOURS) -> SafetyDecision:
-    """Turn faults into the stop and hold sets (see the module docstring).
+    """
+    Turn faults into the stop and hold sets (see the module docstring).
 
-    Raises:
-        InputError: an unknown scope, or a fault naming a robot that is not in ``robots``.
+    Raises
+    ------
+    InputError
+        an unknown scope, or a fault naming a robot that is not in ``robots``.
 
     """
     order = {robot: index for index, robot in enumerate(robots)}
@@ -329,7 +361,8 @@ def decide(robots: Sequence[str], graph: Mapping[str, Sequence[str]],
 
 
 def alarm_values(decision: SafetyDecision, safety_stop: bool) -> list[tuple[str, str]]:
-    """Return the key/value pairs of ``/safety_alarm`` (docs/safety.md lists them).
+    """
+    Return the key/value pairs of ``/safety_alarm`` (docs/safety.md lists them).
 
     ``reason``, ``robots`` (the stopped robots), ``faulty``, ``hold``, ``safety_stop``
     (``true`` when zero commands are sent), ``distance`` (smallest distance of the pairs
@@ -363,7 +396,8 @@ def alarm_message(decision: SafetyDecision) -> str:
 
 
 class InputWatchdog:
-    """Detect inputs that fell silent, measured on the caller's clock at its own ticks.
+    """
+    Detect inputs that fell silent, measured on the caller's clock at its own ticks.
 
     :meth:`seen` only raises a flag; :meth:`tick` stamps the flags with the current time.
     Silence is therefore measured between ticks and never compares a receipt with a clock
@@ -373,10 +407,13 @@ class InputWatchdog:
     """
 
     def __init__(self, timeout: float) -> None:
-        """Report keys silent for more than ``timeout`` (s, > 0).
+        """
+        Report keys silent for more than ``timeout`` (s, > 0).
 
-        Raises:
-            InputError: a timeout that is not a finite number > 0.
+        Raises
+        ------
+        InputError
+            a timeout that is not a finite number > 0.
 
         """
         self._timeout = 0.0
@@ -387,7 +424,7 @@ class InputWatchdog:
 
     @property
     def timeout(self) -> float:
-        """The silence (s) after which a key is reported."""
+        """Return the silence (s) after which a key is reported."""
         return self._timeout
 
     @timeout.setter
@@ -417,12 +454,13 @@ class InputWatchdog:
 
     @property
     def silent(self) -> set[str]:
-        """The keys reported silent at the last tick and not seen since."""
+        """Return the keys reported silent at the last tick and not seen since."""
         return set(self._silent)
 
 
 class SafetySupervisor:
-    """The monitor's safety state: latest inputs in, :class:`SafetyDecision` out.
+    """
+    The monitor's safety state: latest inputs in, :class:`SafetyDecision` out.
 
     Feed it with :meth:`update_distances` (every complete pose round),
     :meth:`update_tube_level`, :meth:`update_status` and :meth:`note_pose`, and call
@@ -432,10 +470,13 @@ class SafetySupervisor:
 
     def __init__(self, data: DelaysData, scope: str = NEIGHBOURS,
                  input_timeout: float = 1.0, tube_level_limit: float = 1.0) -> None:
-        """Watch the robots of ``data`` (safety distance, windows, tube).
+        """
+        Watch the robots of ``data`` (safety distance, windows, tube).
 
-        Raises:
-            InputError: a bad scope, timeout or tube-level limit.
+        Raises
+        ------
+        InputError
+            a bad scope, timeout or tube-level limit.
 
         """
         self._data = data
@@ -494,10 +535,13 @@ class SafetySupervisor:
 
     def update_distances(self, pairs: Sequence[tuple[str, str]],
                          distances: Sequence[float]) -> None:
-        """Take one round of pair distances (the pairs as (robotA, robotB)).
+        """
+        Take one round of pair distances (the pairs as (robotA, robotB)).
 
-        Raises:
-            InputError: lengths that differ, or an unknown robot.
+        Raises
+        ------
+        InputError
+            lengths that differ, or an unknown robot.
 
         """
         for first, second in pairs:

@@ -1,4 +1,5 @@
-"""Fleet scenario: schema, loading and validation.
+"""
+Fleet scenario: schema, loading and validation.
 
 A scenario file describes the robots (footprint, track gauge, gear radius), the nominal
 speed, the control loop (sampling time, maximum control-channel delay, slip band, odometry
@@ -169,7 +170,8 @@ _MERGE_TAG = 'tag:yaml.org,2002:merge'
 
 
 def valid_robot_name(name: Any) -> bool:
-    """Check the ROS 2 name-token rules for a robot name.
+    """
+    Check the ROS 2 name-token rules for a robot name.
 
     An ASCII letter first, then ASCII letters, digits or underscores, and no repeated
     underscores: the name becomes a namespace (``/<robot>/odom``), a frame prefix
@@ -207,7 +209,8 @@ class _Reader:
 
     def known(self, data: Mapping[Any, Any], section: str, prefix: str,
               robot: Optional[str] = None, strict: bool = True) -> None:
-        """Reject keys the schema does not know (a typo must not fall back to a default).
+        """
+        Reject keys the schema does not know (a typo must not fall back to a default).
 
         With ``strict=False`` (the top level) only keys that look like a misspelt known
         key are rejected; other sections are left to other tools (``Scenario.raw``).
@@ -299,7 +302,8 @@ class _Reader:
 
     def points(self, value: Any, key: str, robot: Optional[str] = None,
                minimum: int = 1) -> np.ndarray:
-        """Read a list of [x, y]; a bad point is named as a waypoint of ``robot``.
+        """
+        Read a list of [x, y]; a bad point is named as a waypoint of ``robot``.
 
         Without a robot (bounds, polygons) the point's index goes into the key instead.
         """
@@ -371,10 +375,13 @@ def _self_intersection(polygon: np.ndarray) -> Optional[tuple[int, int]]:
 
 
 def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Scenario:
-    """Validate a parsed YAML document and build a :class:`Scenario`.
+    """
+    Validate a parsed YAML document and build a :class:`Scenario`.
 
-    Raises:
-        InputError: for any mistake, naming file, key, robot and waypoint.
+    Raises
+    ------
+    InputError
+        for any mistake, naming file, key, robot and waypoint.
 
     """
     reader = _Reader(file)
@@ -590,7 +597,8 @@ def _parse_robots(reader: _Reader, root: Mapping[str, Any], environment: Environ
 
 
 def _check_ends(reader: _Reader, robots: Sequence[RobotPlan], gamma: float) -> None:
-    """Reject starts (and goals) closer than 2 gamma: the footprints would overlap.
+    """
+    Reject starts (and goals) closer than 2 gamma: the footprints would overlap.
 
     Every robot waits at its start before departure and stays at its goal after arrival,
     so two starts (or two goals) closer than the safety distance 2 gamma collide whatever
@@ -637,12 +645,15 @@ def _first_duplicate_key(root: Optional[yaml.Node]) -> Optional[tuple[Any, Any, 
 
 
 def read_yaml(path: str | Path, what: str = 'scenario') -> tuple[Any, bytes]:
-    """Read a UTF-8 YAML file strictly: its parsed document and its raw bytes.
+    """
+    Read a UTF-8 YAML file strictly: its parsed document and its raw bytes.
 
     Duplicate mapping keys are rejected (PyYAML keeps the last one silently).
 
-    Raises:
-        InputError: the file is missing or unreadable, is not UTF-8, is not valid YAML,
+    Raises
+    ------
+    InputError
+        the file is missing or unreadable, is not UTF-8, is not valid YAML,
             nests too deeply, or repeats a key; the message names the file and the line.
 
     """
@@ -689,10 +700,13 @@ def read_yaml(path: str | Path, what: str = 'scenario') -> tuple[Any, bytes]:
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario YAML file.
+    """
+    Read and validate a scenario YAML file.
 
-    Raises:
-        InputError: the file is missing, is not valid YAML, or fails validation.
+    Raises
+    ------
+    InputError
+        the file is missing, is not valid YAML, or fails validation.
 
     """
     data, raw = read_yaml(path, 'scenario')

@@ -1,4 +1,5 @@
-"""Online departure scheduling: the start-time LP of eqs. 37-41, with the disjunction exact.
+"""
+Online departure scheduling: the start-time LP of eqs. 37-41, with the disjunction exact.
 
 A robot ``robot`` asks to depart at ``request_time``. Every robot ``g`` that already holds a
 grant which still counts departs (or departed) at ``s_g``. The offline phase gives, for the
@@ -61,7 +62,8 @@ _FAST_OPTIONS = {'mip_heuristic_run_feasibility_jump': False}
 
 
 class NoFeasibleStartError(Exception):
-    """No departure time at or after the request is outside every window.
+    """
+    No departure time at or after the request is outside every window.
 
     This happens only with infinite window ends: a robot parked at its start or goal in
     another robot's way forbids every offset beyond some point.
@@ -82,14 +84,20 @@ class SchedulerError(RuntimeError):
 
 @dataclass(frozen=True)
 class Binding:
-    """The constraint that forced a robot to wait: the right end of one forbidden window.
+    """
+    The constraint that forced a robot to wait: the right end of one forbidden window.
 
-    Attributes:
-        robot: the already granted robot whose window binds.
-        window: the forbidden open interval ``(lo, hi)`` of ``start_new - start_robot``
+    Attributes
+    ----------
+    robot
+        the already granted robot whose window binds.
+    window
+        the forbidden open interval ``(lo, hi)`` of ``start_new - start_robot``
             (eq. 36 convention); in hull mode it is ``(lower, upper)`` of eq. 36.
-        offset: the granted ``start_new - start_robot``, seconds (equal to ``hi``).
-        edge: which edge of the window binds; minimising ``t`` (eq. 37) only ever pushes
+    offset
+        the granted ``start_new - start_robot``, seconds (equal to ``hi``).
+    edge
+        which edge of the window binds; minimising ``t`` (eq. 37) only ever pushes
             ``t`` up against a right end (eq. 41), so this is always ``'upper'``.
 
     """
@@ -140,7 +148,8 @@ class _Window:
 
 
 def _rounded_out(start: float, offset: float, direction: float) -> float:
-    """Return ``start + offset`` in floating point, moved outwards until exact as an offset.
+    """
+    Return ``start + offset`` in floating point, moved outwards until exact as an offset.
 
     With large clock values (ROS wall time is about 1.8e9 s, one ulp is 2.4e-7 s) the
     rounded sum can leave ``end - start`` a hair inside the window. The end is moved by
@@ -159,7 +168,8 @@ def _rounded_out(start: float, offset: float, direction: float) -> float:
 
 
 def windows_for_mode(data: DelaysData, mode: str) -> WindowsOf:
-    """Return the ``windows_of`` function of a delays file in ``'exact'`` or ``'hull'`` mode.
+    """
+    Return the ``windows_of`` function of a delays file in ``'exact'`` or ``'hull'`` mode.
 
     ``exact`` returns the merged union of forbidden intervals (``DelaysData.pair_windows``);
     ``hull`` returns the paper's single interval ``(lower, upper)`` of eq. 36
@@ -176,13 +186,16 @@ def windows_for_mode(data: DelaysData, mode: str) -> WindowsOf:
 
 
 def merge_intervals(intervals: Sequence[Interval], what: str = 'windows') -> list[Interval]:
-    """Sort and merge open intervals; empty ones (lo >= hi) are dropped.
+    """
+    Sort and merge open intervals; empty ones (lo >= hi) are dropped.
 
     Two open intervals are merged only when they overlap: ``(a, b)`` and ``(b, c)`` stay
     apart because the point ``b`` belongs to neither.
 
-    Raises:
-        InputError: an end point is not a number or is NaN.
+    Raises
+    ------
+    InputError
+        an end point is not a number or is NaN.
 
     """
     cleaned = []
@@ -236,13 +249,16 @@ def first_conflict(t: float, granted: Mapping[str, float], robot: str,
 
 def earliest_start_rule(request_time: float, granted: Mapping[str, float], robot: str,
                         windows_of: WindowsOf) -> StartDecision:
-    """Exact 1-D rule of paper-notes 4: the least ``t >= t_req`` outside every window.
+    """
+    Exact 1-D rule of paper-notes 4: the least ``t >= t_req`` outside every window.
 
     The feasible set is closed on the left of every gap, so the minimum is attained at
     ``t_req`` or at a window's right end ``s_g + hi``: we test those candidates in order.
 
-    Raises:
-        NoFeasibleStartError: every candidate lies inside some window.
+    Raises
+    ------
+    NoFeasibleStartError
+        every candidate lies inside some window.
 
     """
     request_time = float(request_time)
@@ -262,7 +278,8 @@ def earliest_start_rule(request_time: float, granted: Mapping[str, float], robot
 
 def earliest_start_lp(request_time: float, granted: Mapping[str, float], robot: str,
                       windows_of: WindowsOf) -> StartDecision:
-    """Eqs. 37-41 as a mixed-integer LP solved by HiGHS, with the disjunction exact.
+    """
+    Eqs. 37-41 as a mixed-integer LP solved by HiGHS, with the disjunction exact.
 
     Every forbidden window ``(s_g + lo, s_g + hi)`` of every active robot g is one
     disjunction of the paper: before it, ``t - s_g <= lo`` (eq. 39), or after it,
@@ -287,9 +304,12 @@ def earliest_start_lp(request_time: float, granted: Mapping[str, float], robot: 
     ``(s_g + lo, s_g + hi)``, no point of ``[start, s_g + hi)`` is admissible, the valid
     cut ``t >= s_g + hi`` is added and the MILP is solved again.
 
-    Raises:
-        NoFeasibleStartError: the MILP is infeasible.
-        SchedulerError: HiGHS failed, or its optimum is no vertex.
+    Raises
+    ------
+    NoFeasibleStartError
+        the MILP is infeasible.
+    SchedulerError
+        HiGHS failed, or its optimum is no vertex.
 
     """
     request_time = float(request_time)
@@ -424,22 +444,32 @@ def _highs_options() -> dict[str, Any]:
 
 def earliest_start(request_time: float, granted: Mapping[str, float], robot: str,
                    windows_of: WindowsOf) -> StartDecision:
-    """Production scheduler: the LP of eqs. 37-41, cross-checked against the exact rule.
+    """
+    Production scheduler: the LP of eqs. 37-41, cross-checked against the exact rule.
 
-    Args:
-        request_time: ``t_req,N`` of eq. 39, seconds on the coordinator's clock.
-        granted: start times ``t_act,i`` of the robots whose grants still count; an entry
+    Parameters
+    ----------
+    request_time
+        ``t_req,N`` of eq. 39, seconds on the coordinator's clock.
+    granted
+        start times ``t_act,i`` of the robots whose grants still count; an entry
             for ``robot`` itself is ignored.
-        robot: the robot being scheduled.
-        windows_of: ``windows_of(other, robot)`` gives the forbidden open intervals of
+    robot
+        the robot being scheduled.
+    windows_of
+        ``windows_of(other, robot)`` gives the forbidden open intervals of
             ``start_robot - start_other`` (eq. 36 convention, see module docstring).
 
-    Returns:
+    Returns
+    -------
         The LP's decision; its start lies outside every window of every granted robot.
 
-    Raises:
-        NoFeasibleStartError: no admissible start exists (both methods agree).
-        SchedulerError: the LP and the rule disagree (an internal error).
+    Raises
+    ------
+    NoFeasibleStartError
+        no admissible start exists (both methods agree).
+    SchedulerError
+        the LP and the rule disagree (an internal error).
 
     """
     try:
@@ -463,7 +493,8 @@ def earliest_start(request_time: float, granted: Mapping[str, float], robot: str
 
 
 def horizon(robot: str, others: Sequence[str], windows_of: WindowsOf) -> float:
-    """Latest offset ``start_other - start_robot`` that robot's windows forbid.
+    """
+    Latest offset ``start_other - start_robot`` that robot's windows forbid.
 
     A grant of ``robot`` at ``s`` can constrain a request at ``t`` only if ``t`` lies in a
     window ``(s + lo, s + hi)`` of some pair ``(robot, other)``, so after ``s + horizon``

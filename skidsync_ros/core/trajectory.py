@@ -1,4 +1,5 @@
-"""Timed references and tube pieces (paper eqs. 16-21, 32, 34).
+"""
+Timed references and tube pieces (paper eqs. 16-21, 32, 34).
 
 A planned trajectory (eq. 16) is a polyline of waypoints travelled at the constant speed
 vD. :class:`TimedTrajectory` attaches to every waypoint its time relative to departure.
@@ -20,7 +21,8 @@ import numpy as np
 
 
 def rotation(theta: float) -> np.ndarray:
-    """The 2-D rotation from the segment frame L to the world frame E.
+    """
+    Return the 2-D rotation from the segment frame L to the world frame E.
 
     This is ``R_E^L(theta)'`` restricted to x and y (eq. 7 transposed).
     """
@@ -35,12 +37,17 @@ def wrap_angle(angle: float) -> float:
 
 @dataclass(frozen=True)
 class TimedTrajectory:
-    """A polyline reference travelled at constant speed (eqs. 16, 19-21).
+    """
+    A polyline reference travelled at constant speed (eqs. 16, 19-21).
 
-    Attributes:
-        waypoints: (n, 2) positions in metres, world frame.
-        times: (n,) time of each waypoint relative to departure, seconds; times[0] == 0.
-        headings: (n - 1,) heading of each segment, radians, CCW from world x (REP 103).
+    Attributes
+    ----------
+    waypoints
+        (n, 2) positions in metres, world frame.
+    times
+        (n,) time of each waypoint relative to departure, seconds; times[0] == 0.
+    headings
+        (n - 1,) heading of each segment, radians, CCW from world x (REP 103).
 
     """
 
@@ -65,13 +72,13 @@ class TimedTrajectory:
 
     @property
     def segment_count(self) -> int:
-        """Number of straight segments."""
+        """Return number of straight segments."""
         return int(len(self.waypoints) - 1)
 
     def turn_angles(self) -> np.ndarray:
         """Signed heading change at each interior waypoint, radians, in [-pi, pi)."""
-        return np.array([wrap_angle(b - a) for a, b in zip(self.headings[:-1],
-                                                            self.headings[1:])])
+        return np.array([wrap_angle(b - a)
+                         for a, b in zip(self.headings[:-1], self.headings[1:])])
 
     def segment_at(self, t: float) -> int:
         """Index of the segment active at time t (clamped to the first and last)."""
@@ -84,7 +91,8 @@ class TimedTrajectory:
         return 0.5 * float(min(durations[vertex - 1], durations[vertex]))
 
     def heading_and_rate_at(self, t: float) -> tuple[float, float]:
-        """Reference heading (rad) and yaw rate w_D (rad/s) at time t after departure.
+        """
+        Return reference heading (rad) and yaw rate w_D (rad/s) at time t after departure.
 
         The heading is continuous: around each interior waypoint it turns at a constant
         rate from the incoming to the outgoing segment heading, over a window of half a
@@ -108,7 +116,8 @@ class TimedTrajectory:
         return float(self.headings[segment]), 0.0
 
     def reference_at(self, t: float) -> tuple[np.ndarray, float, int]:
-        """Desired position, heading and segment index at time t after departure.
+        """
+        Desired position, heading and segment index at time t after departure.
 
         The position moves along the polyline at vD; the heading is the blended one of
         :meth:`heading_and_rate_at`. Before departure the reference is the start; after
@@ -142,7 +151,8 @@ class TimedTrajectory:
 
 @dataclass(frozen=True)
 class TubePiece:
-    """A stretch of a robot's timeline on which its position set is a fixed ellipsoid.
+    """
+    A stretch of a robot's timeline on which its position set is a fixed ellipsoid.
 
     At time t in [t_start, t_end] (relative to the robot's departure) the robot's true
     position p satisfies ``p = c(t) + z + m`` with ``z' shape^-1 z <= 1`` and
@@ -150,14 +160,22 @@ class TubePiece:
     A dwell piece (before departure at the start, after arrival at the goal) has
     ``start == end`` and may have an infinite ``t_start`` or ``t_end``.
 
-    Attributes:
-        start: (2,) reference position at t_start, metres.
-        end: (2,) reference position at t_end, metres.
-        t_start: seconds after departure (may be -inf for the pre-departure dwell).
-        t_end: seconds after departure (may be +inf for the post-arrival dwell).
-        shape: (2, 2) world-frame shape matrix, m^2 (eqs. 24-25 with the exact projection).
-        margin: extra radius in metres (inter-sample motion, odometry noise).
-        segment: waypoint segment index; -1 before departure, n-1 after arrival.
+    Attributes
+    ----------
+    start
+        (2,) reference position at t_start, metres.
+    end
+        (2,) reference position at t_end, metres.
+    t_start
+        seconds after departure (may be -inf for the pre-departure dwell).
+    t_end
+        seconds after departure (may be +inf for the post-arrival dwell).
+    shape
+        (2, 2) world-frame shape matrix, m^2 (eqs. 24-25 with the exact projection).
+    margin
+        extra radius in metres (inter-sample motion, odometry noise).
+    segment
+        waypoint segment index; -1 before departure, n-1 after arrival.
 
     """
 
@@ -171,11 +189,11 @@ class TubePiece:
 
     @property
     def is_dwell(self) -> bool:
-        """True for a stationary piece (before departure or after arrival)."""
+        """Return True for a stationary piece (before departure or after arrival)."""
         return bool(np.allclose(self.start, self.end))
 
     def centre_at(self, t: float) -> np.ndarray:
-        """Reference position at time t inside the piece."""
+        """Return reference position at time t inside the piece."""
         if self.is_dwell or not math.isfinite(self.t_end - self.t_start):
             return self.start.copy()
         fraction = (t - self.t_start) / (self.t_end - self.t_start)
@@ -190,7 +208,8 @@ class TubePiece:
 
 
 def world_shape(segment_shape: np.ndarray, heading: float) -> np.ndarray:
-    """Rotate a segment-frame xy shape into the world frame (paper-notes 3, eqs. 24-25).
+    """
+    Rotate a segment-frame xy shape into the world frame (paper-notes 3, eqs. 24-25).
 
     The printed (24)-(25) use ``R(theta)^T`` on the offset; with the error defined in L the
     world-frame shape is ``R_E^L(theta)' Q_xy R_E^L(theta)``, which is what we return.

@@ -1,4 +1,5 @@
-"""Robust tube: LMI co-design of the gain K and the invariant ellipsoid (eqs. 9-15).
+"""
+Robust tube: LMI co-design of the gain K and the invariant ellipsoid (eqs. 9-15).
 
 We look for ``Q = P^-1 > 0`` and ``Y = K Q`` such that the ellipsoid
 ``Gamma_0 = {xi : xi' P xi <= 1}`` (eq. 15) of the measured augmented state is robustly
@@ -45,16 +46,24 @@ from skidsync_ros.core.trajectory import TimedTrajectory
 
 @dataclass(frozen=True)
 class Certificate:
-    """The S-procedure multipliers of a solved tube LMI (module docstring).
+    """
+    The S-procedure multipliers of a solved tube LMI (module docstring).
 
-    Attributes:
-        disturbance_multipliers: mu_g, one per disturbance group of the model.
-        block_scalings: the PSD D-scaling of each norm-bounded block (Petersen's lemma
+    Attributes
+    ----------
+    disturbance_multipliers
+        mu_g, one per disturbance group of the model.
+    block_scalings
+        the PSD D-scaling of each norm-bounded block (Petersen's lemma
             with repeated scalars).
-        status: the solver status (``optimal`` or ``optimal_inaccurate``).
+    status
+        the solver status (``optimal`` or ``optimal_inaccurate``).
 
+    Notes
+    -----
     With the tube's Q, Y = K Q and lambda they make the LMI matrix checkable without the
     solver (:func:`skidsync_ros.core.verification.lmi_certificate`).
+
     """
 
     disturbance_multipliers: tuple[float, ...]
@@ -64,16 +73,25 @@ class Certificate:
 
 @dataclass(frozen=True)
 class Tube:
-    """A synthesised controller and its robust invariant ellipsoid.
+    """
+    A synthesised controller and its robust invariant ellipsoid.
 
-    Attributes:
-        model: the uncertain model it was designed for.
-        gain: K, (2, n): ``du_k = K xi_hat_k``.
-        shape_matrix: P, (n, n): ``Gamma_0 = {xi' P xi <= 1}``.
-        contraction: lambda: ``V+ <= lam V + (1 - lam)`` under all admissible uncertainty.
-        level_max: the largest level on which the state and input boxes still hold.
-        objective: trace of the projected xy block (m^2), the synthesis objective.
-        certificate: the multipliers of the LMI solution, when synthesised here.
+    Attributes
+    ----------
+    model
+        the uncertain model it was designed for.
+    gain
+        K, (2, n): ``du_k = K xi_hat_k``.
+    shape_matrix
+        P, (n, n): ``Gamma_0 = {xi' P xi <= 1}``.
+    contraction
+        lambda: ``V+ <= lam V + (1 - lam)`` under all admissible uncertainty.
+    level_max
+        the largest level on which the state and input boxes still hold.
+    objective
+        trace of the projected xy block (m^2), the synthesis objective.
+    certificate
+        the multipliers of the LMI solution, when synthesised here.
 
     """
 
@@ -211,7 +229,8 @@ CERTIFICATE_TOLERANCE = 1e-7
 
 
 def _certificate_holds(tube: Tube) -> bool:
-    """Check an inaccurate solution's LMI numerically, without the solver.
+    """
+    Check an inaccurate solution's LMI numerically, without the solver.
 
     Clarabel sometimes stops at ``optimal_inaccurate``; such a solution is kept only if
     the LMI matrix assembled in numpy from the returned K, P and multipliers
@@ -237,7 +256,8 @@ def initial_corner_states(model: AugmentedErrorModel,
 
 def departure_states(model: AugmentedErrorModel,
                      initial_error: Sequence[float]) -> list[np.ndarray]:
-    """Vertices of the set of augmented states at departure.
+    """
+    Vertices of the set of augmented states at departure.
 
     Before its start a robot is commanded to stand still, ``u_hat = 0``, i.e.
     ``du = [-vD, 0]``; those commands may still be in the channel for tau_max after the
@@ -262,7 +282,8 @@ def departure_level(tube: Tube, initial_error: Sequence[float]) -> float:
 
 def noise_input_bound(gain: np.ndarray, noise_xy: float,
                       noise_theta: float) -> tuple[float, float]:
-    """Bound of ``|K N n|`` per command component for the odometry noise box.
+    """
+    Bound of ``|K N n|`` per command component for the odometry noise box.
 
     The world-axis box ``|n_x|, |n_y| <= noise_xy`` lies in the disc of radius
     ``sqrt(2) noise_xy`` in any segment frame.
@@ -273,7 +294,8 @@ def noise_input_bound(gain: np.ndarray, noise_xy: float,
 
 
 def _input_box(scenario: Scenario) -> list[float]:
-    """Admissible |dv| and |dw| around ``[vD, w_D]`` (Table I input box, eq. 13).
+    """
+    Admissible |dv| and |dw| around ``[vD, w_D]`` (Table I input box, eq. 13).
 
     The feed-forward yaw rate of filleted corners uses up to ``tube.max_turn_rate`` of
     the yaw-rate limit; the feedback keeps the rest.
@@ -291,7 +313,7 @@ def _input_box(scenario: Scenario) -> list[float]:
 def scenario_model(scenario: Scenario,
                    input_noise: tuple[float, float] = (0.0, 0.0),
                    **overrides: float) -> AugmentedErrorModel:
-    """The uncertain error model of a scenario (overrides: max_delay, slip_band)."""
+    """Return the uncertain error model of a scenario (overrides: max_delay, slip_band)."""
     control = scenario.control
     return build_error_model(control.sampling_time, scenario.nominal_speed,
                              scenario.geometry.track_gauge,
@@ -305,7 +327,8 @@ def synthesize_tube(scenario: Scenario,
                     accept: Optional[Callable[[Tube], bool]] = None,
                     progress: Optional[Callable[[str], None]] = None,
                     max_noise_rounds: int = 6) -> Tube:
-    """Co-design K and P for a scenario (eqs. 9-15), scanning lambda.
+    """
+    Co-design K and P for a scenario (eqs. 9-15), scanning lambda.
 
     Every lambda of ``scenario.tube.lambda_grid`` is tried; feasible tubes are ranked by
     their objective and the best one that ``accept`` approves (for example: every corner
@@ -319,8 +342,10 @@ def synthesize_tube(scenario: Scenario,
     command is ``K xi + theta nu`` with ``0 <= theta_j <= 1``, inside the same noise box
     ``|nu_j| <= bound_j``, so saturation inside the tube is covered by the LMIs.
 
-    Raises:
-        SynthesisError: no lambda is feasible (naming the bound most likely too tight), or
+    Raises
+    ------
+    SynthesisError
+        no lambda is feasible (naming the bound most likely too tight), or
             none is accepted.
 
     """
@@ -371,7 +396,8 @@ STRONG_RELAXATION = 100.0
 
 
 def _diagnose_infeasible(scenario: Scenario) -> tuple[Optional[str], str]:
-    """Find which bound, relaxed alone, restores feasibility (most likely too tight).
+    """
+    Find which bound, relaxed alone, restores feasibility (most likely too tight).
 
     Two passes, each in the order below, stopping at the first bound whose relaxation
     alone makes some lambda of the grid feasible: first mild relaxations (twice the
@@ -380,7 +406,8 @@ def _diagnose_infeasible(scenario: Scenario) -> tuple[Optional[str], str]:
     :data:`STRONG_RELAXATION` times wider, no slip). A bound far too tight (a yaw-rate
     limit barely above the feed-forward turn rate) is only found by the second pass.
 
-    Returns:
+    Returns
+    -------
         ``(key, message)``; key is None when no single bound is found.
 
     """
@@ -428,7 +455,8 @@ def _diagnose_infeasible(scenario: Scenario) -> tuple[Optional[str], str]:
 
 
 def curvature_injection(tube: Tube, rate_change: float) -> float:
-    """Bound of ``sqrt(V)`` injected when the reference yaw rate w_D jumps by ``rate_change``.
+    """
+    Bound of ``sqrt(V)`` injected when the reference yaw rate w_D jumps by ``rate_change``.
 
     The commands already in the channel carry the old feed-forward for up to tau_max:
     the applied yaw rate differs by at most ``(1 + beta) |dw_D|`` (and the speed by
@@ -447,7 +475,8 @@ def curvature_injection(tube: Tube, rate_change: float) -> float:
 
 def level_profile(tube: Tube, trajectory: TimedTrajectory, initial_error: Sequence[float],
                   excess_ratio: float, tolerance: float = 1e-3) -> np.ndarray:
-    """Guaranteed bound ``c(t)`` of ``xi' P xi`` after departure, rows ``(t, c)``.
+    """
+    Guaranteed bound ``c(t)`` of ``xi' P xi`` after departure, rows ``(t, c)``.
 
     At departure ``V_0 <= c_0`` (:func:`departure_level`, at most ``level_max`` by the
     synthesis), and ``V_k <= 1 + lam^k (c_0 - 1)``. By linearity, for any realisation of

@@ -1,4 +1,5 @@
-"""Numerical verification of a synthesised tube (paper eq. 15, paper-notes 2).
+"""
+Numerical verification of a synthesised tube (paper eq. 15, paper-notes 2).
 
 The LMIs of :mod:`skidsync_ros.core.tube` certify, for the uncertain model of
 :mod:`skidsync_ros.core.model`, the S-procedure inequality
@@ -52,14 +53,16 @@ from skidsync_ros.core.tube import Tube
 
 def ellipsoid_surface_samples(shape_matrix: np.ndarray, level: float, count: int,
                               rng: np.random.Generator) -> np.ndarray:
-    """Points distributed uniformly (by surface area) on ``{x : x' P x = level}``.
+    """
+    Points distributed uniformly (by surface area) on ``{x : x' P x = level}``.
 
     The map ``x = sqrt(level) P^-1/2 z`` sends the unit sphere onto the ellipsoid and
     scales the surface element at z by ``|det| ||P^1/2 z|| / sqrt(level)``, so points
     uniform on the sphere are accepted with probability ``||P^1/2 z|| / sqrt(lambda_max)``
     (rejection sampling).
 
-    Returns:
+    Returns
+    -------
         (count, n) array.
 
     """
@@ -83,7 +86,8 @@ def ellipsoid_surface_samples(shape_matrix: np.ndarray, level: float, count: int
 
 def random_arrivals(model: AugmentedErrorModel, rng: np.random.Generator,
                     max_delay: Optional[float] = None, extreme: bool = False) -> np.ndarray:
-    """Arrival times, relative to t_k, of ``u_k, u_{k-1}, ..., u_{k-Nbar}``.
+    """
+    Arrival times, relative to t_k, of ``u_k, u_{k-1}, ..., u_{k-Nbar}``.
 
     Each command has its own delay ``tau in [0, max_delay]`` (default ``Nbar Ts``, the
     largest the model admits) and ``u_{k-j}`` arrives at ``tau_{k-j} - j Ts``. With
@@ -102,7 +106,8 @@ def random_arrivals(model: AugmentedErrorModel, rng: np.random.Generator,
 
 
 def hold_times(model: AugmentedErrorModel, arrival: np.ndarray) -> np.ndarray:
-    """``h_j`` of each switched step ``u_{k-j} - u_{k-j-1}``, j = 0..Nbar-1 (model.py).
+    """
+    ``h_j`` of each switched step ``u_{k-j} - u_{k-j-1}``, j = 0..Nbar-1 (model.py).
 
     The newest arrived command is applied, so the step j is on from the first arrival of
     any of ``u_k .. u_{k-j}``, clipped to the period: ``h_j = Ts - clip(min_i<=j a_i)``.
@@ -115,7 +120,8 @@ def hold_times(model: AugmentedErrorModel, arrival: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- propagation
 
 def expm(matrix: np.ndarray) -> np.ndarray:
-    """Matrix exponential by scaling and squaring of a Taylor series.
+    """
+    Matrix exponential by scaling and squaring of a Taylor series.
 
     The matrix is scaled by ``2^-s`` until its 1-norm is at most 1/4; the Taylor series to
     order 13 then has a remainder below ``0.25^14 / 14! e^0.25 < 1e-19`` (relative), and
@@ -140,7 +146,8 @@ def expm(matrix: np.ndarray) -> np.ndarray:
 def exact_step(model: AugmentedErrorModel, xi: np.ndarray, command: np.ndarray,
                arrival: np.ndarray, mu_left: float, mu_right: float,
                turn_rate: float = 0.0) -> np.ndarray:
-    """One period of the linear error dynamics, integrated exactly, with curvature.
+    """
+    One period of the linear error dynamics, integrated exactly, with curvature.
 
     Along a reference of constant yaw rate w_D (a filleted corner, followed with the
     feed-forward ``u_D = [vD, w_D]``), the error in the reference's rotating frame obeys
@@ -179,7 +186,8 @@ def exact_step(model: AugmentedErrorModel, xi: np.ndarray, command: np.ndarray,
 
 
 def noise_map(noise: np.ndarray, heading: float, state_dim: int) -> np.ndarray:
-    """``N n``: world-frame odometry noise ``[n_x, n_y, n_theta]`` in the segment frame.
+    """
+    ``N n``: world-frame odometry noise ``[n_x, n_y, n_theta]`` in the segment frame.
 
     The measured error is ``R(theta)' (p + n_xy - p_ref)`` and ``eth + n_theta`` (eqs. 6-7);
     the stored inputs are known exactly.
@@ -195,14 +203,16 @@ def noise_map(noise: np.ndarray, heading: float, state_dim: int) -> np.ndarray:
 def step_map(model: AugmentedErrorModel, gain: np.ndarray, arrival: np.ndarray,
              mu_left: float, mu_right: float,
              turn_rate: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return the exact one-period closed loop as an affine map ``xi+ = M xi + g + G nu``.
+    """
+    Return the exact one-period closed loop as an affine map ``xi+ = M xi + g + G nu``.
 
     ``nu`` is the command disturbance (``u_k = K xi + nu``, ``nu = K N n`` for odometry
     noise). The dynamics are those of :func:`exact_step`; here the whole vector
     ``[e; u_k; u_{k-1}..u_{k-Nbar}; 1]`` is carried through the matrix exponential of
     each piece, so M, g and G come out of one product of exponentials.
 
-    Returns:
+    Returns
+    -------
         ``(M, g, G)`` with shapes (n, n), (n,) and (n, 2).
 
     """
@@ -239,7 +249,8 @@ def step_map(model: AugmentedErrorModel, gain: np.ndarray, arrival: np.ndarray,
 
 
 def quadratic_max_on_ball(a: np.ndarray, b: np.ndarray) -> float:
-    """Upper bound, tight to about 1e-12 relative, of ``max ||A z + b||^2`` over ``||z|| <= 1``.
+    """
+    Upper bound, tight to about 1e-12 relative, of ``max ||A z + b||^2`` over ``||z|| <= 1``.
 
     The S-lemma is exact for one quadratic constraint: with ``H = A' A`` and ``f = A' b``
     the maximum equals ``min over mu >= lambda_max(H)`` of
@@ -277,18 +288,27 @@ def quadratic_max_on_ball(a: np.ndarray, b: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class WorstCaseReport:
-    """Result of :func:`worst_case_invariance_check`.
+    """
+    Result of :func:`worst_case_invariance_check`.
 
-    Attributes:
-        realisations: number of sampled (arrival times, yaw rate) realisations.
-        level: c.
-        promise: ``lam c + (1 - lam)``.
-        max_next_level: largest upper bound of ``max xi+' P xi+`` over the level set, the
+    Attributes
+    ----------
+    realisations
+        number of sampled (arrival times, yaw rate) realisations.
+    level
+        c.
+    promise
+        ``lam c + (1 - lam)``.
+    max_next_level
+        largest upper bound of ``max xi+' P xi+`` over the level set, the
             slip vertices and the command-noise vertices.
-        max_linear_gain: largest ``lambda_max`` of the linear part ``P^-1/2 M' P M P^-1/2``
+    max_linear_gain
+        largest ``lambda_max`` of the linear part ``P^-1/2 M' P M P^-1/2``
             (the contraction without disturbances; below lambda when the LMI holds).
-        worst_arrival: arrival times of the worst realisation.
-        worst_turn_rate: its w_D.
+    worst_arrival
+        arrival times of the worst realisation.
+    worst_turn_rate
+        its w_D.
 
     """
 
@@ -309,7 +329,8 @@ class WorstCaseReport:
 def worst_case_invariance_check(tube: Tube, realisations: int, seed: int, level: float = 1.0,
                                 *, turn_rate: float = 0.0, max_delay: Optional[float] = None,
                                 noise: bool = True) -> WorstCaseReport:
-    """Exact worst case over the level set, the slip box and the noise box; delays sampled.
+    """
+    Exact worst case over the level set, the slip box and the noise box; delays sampled.
 
     For fixed arrival times and yaw rate the next state is affine in xi, in the slip
     ``d = mu - 1`` and in the command noise nu (:func:`step_map`), so ``xi+' P xi+`` is
@@ -357,7 +378,8 @@ def worst_case_invariance_check(tube: Tube, realisations: int, seed: int, level:
 def uncertainty_realisation(model: AugmentedErrorModel, arrival: np.ndarray, mu_left: float,
                             mu_right: float, turn_rate: float = 0.0
                             ) -> tuple[dict[str, float], dict[str, np.ndarray]]:
-    """Return the Delta and w of the norm-bounded model that reproduce an exact period.
+    """
+    Return the Delta and w of the norm-bounded model that reproduce an exact period.
 
     For the arrival times, the sliding coefficients and the reference yaw rate of a period,
     returns the scalar of every repeated-scalar block (``p_b = delta_b q_b``) and the value
@@ -404,7 +426,8 @@ def uncertainty_realisation(model: AugmentedErrorModel, arrival: np.ndarray, mu_
 def uncertain_model_step(model: AugmentedErrorModel, xi: np.ndarray, command: np.ndarray,
                          deltas: dict[str, float],
                          disturbances: dict[str, np.ndarray]) -> np.ndarray:
-    """``Phi_xi xi + B_xi u + sum_g H_g w_g + sum_b B_p,b delta_b q_b`` (eqs. 9-11).
+    """
+    ``Phi_xi xi + B_xi u + sum_g H_g w_g + sum_b B_p,b delta_b q_b`` (eqs. 9-11).
 
     ``q_b = C_xi,b xi + C_u,b u``; groups or blocks missing from the dictionaries are zero.
     """
@@ -423,7 +446,8 @@ def uncertain_model_step(model: AugmentedErrorModel, xi: np.ndarray, command: np
 # --------------------------------------------------------------------------- the LMI
 
 def lmi_matrix(tube: Tube) -> np.ndarray:
-    """Assemble the LMI matrix of :mod:`skidsync_ros.core.tube` numerically.
+    """
+    Assemble the LMI matrix of :mod:`skidsync_ros.core.tube` numerically.
 
     Assembled here in numpy from ``Q = P^-1``, ``Y = K Q``, lambda and the solver's
     multipliers (:class:`~skidsync_ros.core.tube.Certificate`), rows and columns ordered
@@ -436,8 +460,10 @@ def lmi_matrix(tube: Tube) -> np.ndarray:
 
     where ``D_w`` routes the command disturbances (odometry noise) into each block's q.
 
-    Raises:
-        ValueError: the tube carries no certificate.
+    Raises
+    ------
+    ValueError
+        the tube carries no certificate.
 
     """
     certificate = tube.certificate
@@ -479,14 +505,21 @@ def lmi_matrix(tube: Tube) -> np.ndarray:
 
 @dataclass(frozen=True)
 class CertificateReport:
-    """The LMI matrix checked numerically at the solution.
+    """
+    The LMI matrix checked numerically at the solution.
 
-    Attributes:
-        min_eigenvalue: smallest eigenvalue of :func:`lmi_matrix` (>= 0 when it holds).
-        scale: largest |eigenvalue|, for a relative reading of ``min_eigenvalue``.
-        multiplier_sum: ``lam + sum_g mu_g`` (the S-procedure needs <= 1).
-        min_scaling_eigenvalue: smallest eigenvalue over the D-scalings (>= 0 needed).
-        status: the solver status of the solution.
+    Attributes
+    ----------
+    min_eigenvalue
+        smallest eigenvalue of :func:`lmi_matrix` (>= 0 when it holds).
+    scale
+        largest |eigenvalue|, for a relative reading of ``min_eigenvalue``.
+    multiplier_sum
+        ``lam + sum_g mu_g`` (the S-procedure needs <= 1).
+    min_scaling_eigenvalue
+        smallest eigenvalue over the D-scalings (>= 0 needed).
+    status
+        the solver status of the solution.
 
     """
 
@@ -520,21 +553,35 @@ def lmi_certificate(tube: Tube) -> CertificateReport:
 
 @dataclass(frozen=True)
 class InvarianceReport:
-    """Result of :func:`sampled_invariance_check`.
+    """
+    Result of :func:`sampled_invariance_check`.
 
-    Attributes:
-        samples: number of sampled one-period transitions.
-        level: c, the level set ``{xi' P xi = c}`` the states were sampled on.
-        contraction: lambda of the tube.
-        promise: ``lam c + (1 - lam)``, the S-procedure bound of ``xi+' P xi+``.
-        max_next_level: largest ``xi+' P xi+`` found.
-        mean_next_level: its mean over the samples.
-        turn_rate: |w_D| of the reference during the period (rad/s).
-        max_noise_command: largest ``|K N n|`` per command component.
-        noise_bound: the bound the model assumed for it (``model.input_noise``).
-        worst_state: the sampled xi with the largest ``xi+' P xi+``.
-        worst_arrival: its arrival times.
-        worst_slip: its ``(mu_left, mu_right)``.
+    Attributes
+    ----------
+    samples
+        number of sampled one-period transitions.
+    level
+        c, the level set ``{xi' P xi = c}`` the states were sampled on.
+    contraction
+        lambda of the tube.
+    promise
+        ``lam c + (1 - lam)``, the S-procedure bound of ``xi+' P xi+``.
+    max_next_level
+        largest ``xi+' P xi+`` found.
+    mean_next_level
+        its mean over the samples.
+    turn_rate
+        |w_D| of the reference during the period (rad/s).
+    max_noise_command
+        largest ``|K N n|`` per command component.
+    noise_bound
+        the bound the model assumed for it (``model.input_noise``).
+    worst_state
+        the sampled xi with the largest ``xi+' P xi+``.
+    worst_arrival
+        its arrival times.
+    worst_slip
+        its ``(mu_left, mu_right)``.
 
     """
 
@@ -563,7 +610,7 @@ class InvarianceReport:
 
     @property
     def noise_covered(self) -> bool:
-        """True when every sampled ``|K N n|`` was inside the bound the LMIs assumed."""
+        """Return True when every sampled ``|K N n|`` was inside the bound the LMIs assumed."""
         return all(m <= b + 1e-12 for m, b in zip(self.max_noise_command, self.noise_bound))
 
     def summary(self) -> str:
@@ -578,27 +625,40 @@ def sampled_invariance_check(tube: Tube, samples: int, seed: int, level: float =
                              noise_xy: float = 0.0, noise_theta: float = 0.0,
                              turn_rate: float = 0.0, max_delay: Optional[float] = None,
                              vertex_fraction: float = 0.5) -> InvarianceReport:
-    """Sample one-period transitions from the level set ``{xi' P xi = level}``.
+    """
+    Sample one-period transitions from the level set ``{xi' P xi = level}``.
 
-    Args:
-        tube: the synthesised tube (its model, K, P and lambda are used).
-        samples: number of transitions.
-        seed: seed of the random generator (numpy ``default_rng``).
-        level: c; the promise is ``lam c + (1 - lam)``.
-        noise_xy: odometry noise bound per world axis (m); the command is
+    Parameters
+    ----------
+    tube
+        the synthesised tube (its model, K, P and lambda are used).
+    samples
+        number of transitions.
+    seed
+        seed of the random generator (numpy ``default_rng``).
+    level
+        c; the promise is ``lam c + (1 - lam)``.
+    noise_xy
+        odometry noise bound per world axis (m); the command is
             ``u = K (xi + N n)`` (:func:`noise_map`) with a random segment heading.
-        noise_theta: odometry heading-noise bound (rad).
-        turn_rate: |w_D| of the reference (rad/s), with a random sign per sample; at most
+    noise_theta
+        odometry heading-noise bound (rad).
+    turn_rate
+        |w_D| of the reference (rad/s), with a random sign per sample; at most
             the model's ``turn_rate``. 0 is a straight segment.
-        max_delay: tau_max (default: ``Nbar Ts``, all the model admits).
-        vertex_fraction: share of samples with slip and noise at box vertices and delays
+    max_delay
+        tau_max (default: ``Nbar Ts``, all the model admits).
+    vertex_fraction
+        share of samples with slip and noise at box vertices and delays
             at 0 or tau_max (module docstring).
 
     Each sample holds the sliding coefficients ``mu_l, mu_r in [1 - beta, 1 + beta]`` over
     the period, gives every command its own delay and is propagated by :func:`exact_step`.
 
-    Raises:
-        ValueError: a turn rate above the model's bound.
+    Raises
+    ------
+    ValueError
+        a turn rate above the model's bound.
 
     """
     model = tube.model
@@ -650,7 +710,8 @@ def sampled_invariance_check(tube: Tube, samples: int, seed: int, level: float =
 # --------------------------------------------------------------------------- command line
 
 def tube_from_delays(scenario_path: str, delays_path: str) -> tuple[Tube, Any]:
-    """Rebuild a tube (without LMI certificate) from a scenario and its delays file.
+    """
+    Rebuild a tube (without LMI certificate) from a scenario and its delays file.
 
     The model is the scenario's, with the odometry-noise command bound of the stored K
     (:func:`skidsync_ros.core.tube.noise_input_bound`): the sampled and worst-case checks
@@ -672,7 +733,8 @@ def tube_from_delays(scenario_path: str, delays_path: str) -> tuple[Tube, Any]:
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    """Print the verification numbers of a scenario's tube (synthesised or from a file).
+    """
+    Print the verification numbers of a scenario's tube (synthesised or from a file).
 
     Usage: ``python -m skidsync_ros.core.verification SCENARIO.yaml [--delays FILE]
     [--samples N] [--seed S]``.

@@ -1,4 +1,5 @@
-"""Forbidden departure offsets between robots: the offline phase (paper eqs. 16-36).
+"""
+Forbidden departure offsets between robots: the offline phase (paper eqs. 16-36).
 
 Two robots i and j depart at ``start_i`` and ``start_j``. With the offset
 ``Delta = start_j - start_i`` (the eq. 36 convention), robot i at time ``t_i`` after its
@@ -84,7 +85,8 @@ ProgressCallback = Callable[[int, int, str], None]
 # --------------------------------------------------------------------------- intervals
 
 def merge_intervals(intervals: Sequence[Interval]) -> list[Interval]:
-    """Union of open intervals as a sorted list of disjoint open intervals.
+    """
+    Union of open intervals as a sorted list of disjoint open intervals.
 
     Empty intervals (``hi <= lo``) are dropped. Two intervals that overlap, or whose gap is at
     most :data:`MERGE_TOLERANCE` seconds, are merged (this closes the single offset where two
@@ -109,7 +111,8 @@ def merge_intervals(intervals: Sequence[Interval]) -> list[Interval]:
 
 
 def interval_hull(intervals: Sequence[Interval]) -> Optional[Interval]:
-    """Return the smallest interval containing every non-empty one (an eq. 36 entry).
+    """
+    Return the smallest interval containing every non-empty one (an eq. 36 entry).
 
     Returns None when there is no non-empty interval.
     """
@@ -125,7 +128,8 @@ def negate_intervals(intervals: Sequence[Interval]) -> list[Interval]:
 
 
 def union_distance(first: Sequence[Interval], second: Sequence[Interval]) -> float:
-    """Hausdorff distance between the closures of two unions of intervals, seconds.
+    """
+    Hausdorff distance between the closures of two unions of intervals, seconds.
 
     It is the largest distance from a point of one union to the other union: the
     ``max |difference|`` of two window computations, robust to intervals that split or
@@ -233,7 +237,8 @@ RESCUE_SLACK = 1e-6
 
 
 class _StackedProblem:
-    """A DPP conflict-set problem with one parameter vector, plus its distance problem.
+    """
+    A DPP conflict-set problem with one parameter vector, plus its distance problem.
 
     ``problem`` is the stacked min/max SOCP; ``distance`` (same parameters, always
     feasible) minimises ``||gap||`` over the same variables. When Clarabel fails or is
@@ -276,7 +281,8 @@ class _StackedProblem:
 
 
 class _PairProblem(_StackedProblem):
-    """Min and max of ``cost_alpha alpha + cost_beta beta`` over a piece pair's conflict set.
+    """
+    Min and max of ``cost_alpha alpha + cost_beta beta`` over a piece pair's conflict set.
 
     The exact method (paper-notes 3) in DPP form. One parameter vector holds the relative
     start ``start_i - start_j`` (2), the displacements ``end_i - start_i`` and
@@ -317,7 +323,8 @@ class _PairProblem(_StackedProblem):
 
     def extremes(self, piece_i: _Piece, piece_j: _Piece, radius: float, cost_alpha: float,
                  cost_beta: float) -> Optional[tuple[tuple[float, float], tuple[float, float]]]:
-        """Return ((alpha, beta) at the min, (alpha, beta) at the max), None if no conflict.
+        """
+        Return ((alpha, beta) at the min, (alpha, beta) at the max), None if no conflict.
 
         An unbounded (stationary) piece sits at its start: its displacement is zero.
         """
@@ -333,7 +340,8 @@ class _PairProblem(_StackedProblem):
 
 
 class _SliceProblem(_StackedProblem):
-    """Min and max of beta at a fixed alpha: the paper's eqs. 22-26 and 27-31.
+    """
+    Min and max of beta at a fixed alpha: the paper's eqs. 22-26 and 27-31.
 
     One parameter vector: the centre of piece i at the fixed alpha relative to piece j's
     start (2), piece j's displacement (2), the roots L_i and L_j (4 + 4) and the threshold
@@ -393,7 +401,8 @@ def _slice_problem() -> _SliceProblem:
 
 
 def _solve(problem: cp.Problem) -> Optional[bool]:
-    """Solve with Clarabel: True if optimal, False if infeasible, None if unreliable.
+    """
+    Solve with Clarabel: True if optimal, False if infeasible, None if unreliable.
 
     ``warm_start=False``: cvxpy would otherwise reuse the previous Clarabel solver object
     through ``update``, which makes the last digits depend on the order of the solves (and
@@ -441,7 +450,8 @@ def segment_distance(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray)
 
 
 def _may_conflict(piece_i: _Piece, piece_j: _Piece, safety_distance: float) -> bool:
-    """Conservative pre-check on prepared pieces: False only if they never conflict.
+    """
+    Conservative pre-check on prepared pieces: False only if they never conflict.
 
     1. The bounding boxes (:meth:`TubePiece.bounding_box`, margins included) padded by
        ``safety_distance`` must meet.
@@ -457,7 +467,8 @@ def _may_conflict(piece_i: _Piece, piece_j: _Piece, safety_distance: float) -> b
 
 def pieces_may_conflict(piece_i: TubePiece, piece_j: TubePiece,
                         safety_distance: float) -> bool:
-    """Cheap conservative test: False only if the two pieces can never conflict.
+    """
+    Cheap conservative test: False only if the two pieces can never conflict.
 
     Padded bounding boxes first, then capsules (see :func:`_may_conflict`). It ignores time,
     so a True answer still needs the SOCPs.
@@ -469,7 +480,8 @@ def pieces_may_conflict(piece_i: TubePiece, piece_j: TubePiece,
 
 def piece_pair_window(piece_i: TubePiece, piece_j: TubePiece,
                       safety_distance: float) -> Optional[Interval]:
-    """Exact forbidden interval of ``Delta = start_j - start_i`` for one piece pair.
+    """
+    Exact forbidden interval of ``Delta = start_j - start_i`` for one piece pair.
 
     Replaces the alpha grid of eqs. 20-31 and the timing (34)-(35) by two SOCPs over the
     convex conflict set (module docstring, paper-notes 3): min and max of ``t_i - t_j``.
@@ -526,7 +538,8 @@ def _pair_window(piece_i: _Piece, piece_j: _Piece,
 
 
 def alpha_grid_size(piece: TubePiece, sampling_time: float, nominal_speed: float) -> int:
-    """N_AB of eq. 20: the largest integer <= l_AB / (vD Ts), at least 1.
+    """
+    N_AB of eq. 20: the largest integer <= l_AB / (vD Ts), at least 1.
 
     A tiny tolerance keeps ``floor`` from losing a whole step to rounding when the ratio is
     an integer. With N_AB = 0 (a segment shorter than one step) the grid is its endpoints.
@@ -538,7 +551,8 @@ def alpha_grid_size(piece: TubePiece, sampling_time: float, nominal_speed: float
 
 def paper_pair_window(piece_i: TubePiece, piece_j: TubePiece, safety_distance: float,
                       sampling_time: float, nominal_speed: float) -> list[Interval]:
-    """Run the paper's alpha-grid method (eqs. 20-31) on one piece pair, as a reference.
+    """
+    Run the paper's alpha-grid method (eqs. 20-31) on one piece pair, as a reference.
 
     Piece i is sampled at ``alpha = k / N_AB``, k = 0..N_AB (eqs. 20-21). At each alpha, the
     SOCPs (22)-(26) and (27)-(31) give the extremes of beta, and each alpha is paired with
@@ -617,7 +631,8 @@ def pair_windows(pieces_i: Sequence[TubePiece], pieces_j: Sequence[TubePiece],
                  safety_distance: float, method: str = 'exact',
                  sampling_time: Optional[float] = None,
                  nominal_speed: Optional[float] = None) -> list[Interval]:
-    """Forbidden offsets ``start_j - start_i`` of two robots: a union of open intervals.
+    """
+    Forbidden offsets ``start_j - start_i`` of two robots: a union of open intervals.
 
     Every pair of pieces that survives the pre-check of :func:`pieces_may_conflict`
     (padded bounding boxes, vectorised over all piece pairs, then capsules) goes to
@@ -654,7 +669,8 @@ def _candidates(robot_i: _RobotPieces, robot_j: _RobotPieces,
 
 def candidate_piece_pairs(pieces_i: Sequence[TubePiece], pieces_j: Sequence[TubePiece],
                           safety_distance: float) -> list[tuple[int, int]]:
-    """Return the indices (a, b) of the piece pairs that :func:`pair_windows` solves.
+    """
+    Return the indices (a, b) of the piece pairs that :func:`pair_windows` solves.
 
     The same conservative pre-check as :func:`pieces_may_conflict`, for diagnostics and
     benchmarks.
@@ -704,7 +720,8 @@ def _worker_pair(first: str, second: str) -> tuple[str, str, list[Interval]]:
 
 
 def _pool_context() -> multiprocessing.context.BaseContext:
-    """Start method for the worker pool.
+    """
+    Start method for the worker pool.
 
     ``fork`` when the platform has it and this process runs a single Python thread: the
     workers then inherit the imported modules (and any built problems) at no cost.
@@ -722,7 +739,8 @@ def fleet_windows(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: 
                   progress: Optional[ProgressCallback] = None,
                   sampling_time: Optional[float] = None,
                   nominal_speed: Optional[float] = None) -> dict[tuple[str, str], list[Interval]]:
-    """Windows of every ordered robot pair (eqs. 22-36 for a fleet).
+    """
+    Windows of every ordered robot pair (eqs. 22-36 for a fleet).
 
     Each unordered pair (i, j), i before j in dict order, is computed once with
     :func:`pair_windows`; ``(j, i)`` is filled by antisymmetry (:func:`negate_intervals`:
@@ -774,7 +792,8 @@ def fleet_windows(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: 
 def windows_matrices(robots: Sequence[str],
                      windows: dict[tuple[str, str], list[Interval]]
                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Build the paper's matrices of eq. 36: ``(delta_lower, delta_upper)``, N x N.
+    """
+    Build the paper's matrices of eq. 36: ``(delta_lower, delta_upper)``, N x N.
 
     Entry ``[i][j]`` is the hull of the forbidden ``start_j - start_i``. A pair without
     conflict (missing or empty) gets 0.0 in both, the empty open interval (0, 0); so does

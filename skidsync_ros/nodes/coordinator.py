@@ -1,4 +1,5 @@
-"""The coordinator node: online departure scheduling (paper Sect. III.B, eqs. 37-41).
+"""
+The coordinator node: online departure scheduling (paper Sect. III.B, eqs. 37-41).
 
 ROS glue only: it loads the delays file from its parameters, declares and validates its own
 parameters, converts messages and wires services, topics and a timer. Scheduling, expiry
@@ -93,14 +94,17 @@ def plan_message(trajectory: TimedTrajectory, start_time: float) -> Path:
 
 
 class Coordinator(Node):
-    """Grants departures so that every pair of robots stays outside its windows.
+    """
+    Grants departures so that every pair of robots stays outside its windows.
 
     Keyword arguments are passed to :class:`rclpy.node.Node` (tests inject ``context``,
     ``cli_args``, ``parameter_overrides``...). The delays file arrives as parameters
     (``--params-file``) and is parsed by :func:`skidsync_ros.core.delays.parse_delays`.
 
-    Raises:
-        InputError: bad delays parameters, bad ``windows_mode``/``state_file``, or a
+    Raises
+    ------
+    InputError
+        bad delays parameters, bad ``windows_mode``/``state_file``, or a
             state file that is corrupt or belongs to another scenario.
 
     """
@@ -236,7 +240,8 @@ class Coordinator(Node):
         self.held = held
 
     def handle_request(self, robot: str, response: Trigger.Response) -> Trigger.Response:
-        """Answer one ``/<robot>/request_start`` call (success=False with a reason on error).
+        """
+        Answer one ``/<robot>/request_start`` call (success=False with a reason on error).
 
         A robot on the monitor's ``/departure_hold`` gets no new grant (``error=
         departure_held``); asking again for a grant that stands still returns it.

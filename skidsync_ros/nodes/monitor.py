@@ -1,4 +1,5 @@
-"""Monitor node: pairwise distances, the safety stop, the departure hold and RViz markers.
+"""
+Monitor node: pairwise distances, the safety stop, the departure hold and RViz markers.
 
 Node ``monitor``. It loads the delays file as a parameter file (``--ros-args --params-file
 DELAYS.yaml``) for the robot names, gamma, the safety distance 2 gamma (eq. 33), the tube's
@@ -115,10 +116,13 @@ PALETTE = [(0.12, 0.47, 0.71), (0.84, 0.15, 0.16), (0.17, 0.63, 0.17), (1.0, 0.5
 
 
 def check_parameter(name: str, value: Any) -> Any:
-    """Validate one of the monitor's own parameters and return it with its proper type.
+    """
+    Validate one of the monitor's own parameters and return it with its proper type.
 
-    Raises:
-        InputError: naming the parameter and the expected range.
+    Raises
+    ------
+    InputError
+        naming the parameter and the expected range.
 
     """
     if name in ('marker_period', 'path_spacing', 'input_timeout'):
@@ -160,17 +164,21 @@ class _Plan:
 
 
 class MonitorNode(Node):
-    """Distances between the robots' true positions, the safety stop, the hold, markers.
+    """
+    Distances between the robots' true positions, the safety stop, the hold, markers.
 
     Attributes read by tests and tools: ``rounds`` (number of complete pose rounds) and
     ``decision`` (the current :class:`~skidsync_ros.core.safety.SafetyDecision`).
     """
 
     def __init__(self, **kwargs: Any) -> None:
-        """Declare and validate the parameters, wire the subscriptions and timers.
+        """
+        Declare and validate the parameters, wire the subscriptions and timers.
 
-        Raises:
-            InputError: a bad delays file or parameter (the message names it).
+        Raises
+        ------
+        InputError
+            a bad delays file or parameter (the message names it).
 
         """
         kwargs.setdefault('automatically_declare_parameters_from_overrides', True)
@@ -362,7 +370,8 @@ class MonitorNode(Node):
         self._publish_stop_flags()
 
     def _refresh(self, before: Optional[set[str]] = None) -> None:
-        """Recompute the decision; publish and log it when it changed.
+        """
+        Recompute the decision; publish and log it when it changed.
 
         ``before`` is the set of robots stopped before (default: as of now); robots that
         are stopped now and were not get a zero command at once.

@@ -1,4 +1,5 @@
-"""The fleet simulator node: publishes /clock, noisy odometry and true poses of every robot.
+"""
+The fleet simulator node: publishes /clock, noisy odometry and true poses of every robot.
 
 Node name ``simulation``. It runs on wall time (``use_sim_time`` is forced to false) and is
 the source of ``/clock`` for every other node. The physics (skid-steer kinematics with
@@ -158,13 +159,16 @@ def _names(value: Any, key: str) -> tuple[str, ...]:
 
 
 def parse_simulation_parameters(values: dict[str, Any]) -> SimulationConfig:
-    """Validate the node's parameters (plain values) and load the scenario.
+    """
+    Validate the node's parameters (plain values) and load the scenario.
 
     ``values`` holds this node's own parameters (missing ones take their defaults) and the
     delays file's parameters (rclpy's dotted names).
 
-    Raises:
-        InputError: naming the parameter and what was expected.
+    Raises
+    ------
+    InputError
+        naming the parameter and what was expected.
 
     """
     own = {key: values.get(key, default) for key, default in _DEFAULTS.items()}
@@ -224,7 +228,8 @@ def events_executor_class() -> Optional[Any]:
 
 
 def make_executor(choice: str) -> Any:
-    """Build the executor for ``main``: 'auto' takes the EventsExecutor where available.
+    """
+    Build the executor for ``main``: 'auto' takes the EventsExecutor where available.
 
     The EventsExecutor (rclpy.experimental) skips the wait-set rebuild of the
     SingleThreadedExecutor at every wake-up, which roughly halves the node's CPU time per
@@ -243,7 +248,8 @@ def _nanoseconds(stamp: TimeMsg) -> int:
 
 
 class Simulation(Node):
-    """The ``simulation`` node (see the module docstring).
+    """
+    The ``simulation`` node (see the module docstring).
 
     Attributes read by tests and tools: ``simulator`` (the physics), ``step`` (index k of
     the last published step), ``sim_time_ns``, ``started``, ``finished`` and
@@ -251,10 +257,13 @@ class Simulation(Node):
     """
 
     def __init__(self, **kwargs: Any) -> None:
-        """Read and validate the parameters, build the physics and the interfaces.
+        """
+        Read and validate the parameters, build the physics and the interfaces.
 
-        Raises:
-            InputError: a bad parameter or scenario file.
+        Raises
+        ------
+        InputError
+            a bad parameter or scenario file.
 
         """
         kwargs.setdefault('automatically_declare_parameters_from_overrides', True)

@@ -1,4 +1,5 @@
-"""Tracker node: one per robot, runs the control law of :mod:`skidsync_ros.core.control`.
+"""
+Tracker node: one per robot, runs the control law of :mod:`skidsync_ros.core.control`.
 
 Node ``tracker`` in the robot's namespace ``/<robot>``. It loads the delays file as a
 parameter file (``--ros-args --params-file DELAYS.yaml``) and follows the plan the
@@ -86,10 +87,13 @@ def stamp_nanoseconds(stamp: Any) -> int:
 
 
 def positive_seconds(name: str, value: Any, allow_zero: bool) -> float:
-    """Validate a duration parameter: a finite number, > 0 (or >= 0 with allow_zero).
+    """
+    Validate a duration parameter: a finite number, > 0 (or >= 0 with allow_zero).
 
-    Raises:
-        InputError: naming the parameter and the expected range.
+    Raises
+    ------
+    InputError
+        naming the parameter and the expected range.
 
     """
     if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -107,10 +111,13 @@ class TrackerNode(Node):
     """The per-robot tracker: odometry in, exactly one command out (lockstep answer)."""
 
     def __init__(self, **kwargs: Any) -> None:
-        """Declare and validate the parameters, build the controller, wire the topics.
+        """
+        Declare and validate the parameters, build the controller, wire the topics.
 
-        Raises:
-            InputError: a bad delays file or parameter (the message names it).
+        Raises
+        ------
+        InputError
+            a bad delays file or parameter (the message names it).
 
         """
         kwargs.setdefault('automatically_declare_parameters_from_overrides', True)
@@ -321,7 +328,8 @@ class TrackerNode(Node):
     # ------------------------------------------------------------------ watchdog
 
     def _on_watchdog(self) -> None:
-        """Detect stale odometry on the node clock (sim time included).
+        """
+        Detect stale odometry on the node clock (sim time included).
 
         The odometry callback only raises a flag; the watchdog stamps the flag with the
         node clock at its own tick. Staleness is therefore measured between watchdog ticks
@@ -378,7 +386,8 @@ class TrackerNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    """Run the tracker; bad parameters log one error line and exit with status 2.
+    """
+    Run the tracker; bad parameters log one error line and exit with status 2.
 
     The node spins on rclpy's EventsExecutor where this rclpy has it (about half the CPU
     time per lockstep step), else on the SingleThreadedExecutor

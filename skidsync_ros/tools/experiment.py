@@ -18,19 +18,21 @@ Usage::
    participant (``docs/design.md``): at each control instant t_k it waits until every
    tracker has answered (TwistStamped commands stamped t_k), it has the poses and odometry
    of t_k and the monitor's distances of t_k; then it makes the requests due at t_k, one at
-   a time, waits for each grant and for its plan, and only then publishes ``/lockstep_ack``
-   with stamp t_k. Requests therefore happen at exact sim times, trackers see a plan from
-   the next control instant on, and a run is a deterministic function of the seed.
+   a time, waits for each grant, for its plan and for the tracker's ``plan received`` line
+   on ``/rosout``, and only then publishes ``/lockstep_ack`` with stamp t_k. Requests
+   therefore happen at exact sim times, trackers follow a plan from the next control
+   instant on, and a run is a deterministic function of the seed.
 3. **Requests** (Sect. IV, Table I): robot 1 asks at t = 0; every other robot at a time
    drawn from a Gaussian (mean ``--request-mean`` 30 s, standard deviation
-   ``--request-sd`` 15 s) truncated to [0, ``--request-max`` = 60 s] (redrawn outside it,
+   ``--request-sd`` 15 s) truncated to [0, ``--request-max`` = 60 s] (scipy's truncnorm,
    so the bounds carry no point mass), rounded up to the next control instant. The paper
    says only "a Gaussian distribution in the range [0, 60] s"; mean and spread are ours.
    Draws use ``numpy.random.default_rng([seed, run])``; the simulation of run r gets the
    seed ``SeedSequence([seed, run])``.
-4. **End**: the simulation's ``end_time`` is the last planned arrival (the grants are
-   predicted with the coordinator's own :class:`GrantBook`) plus ``--tail``; a run ends at
-   that instant. Every robot must have reported ``arrived`` by then (claim 5).
+4. **End**: a run ends at the last planned arrival (the grants are predicted with the
+   coordinator's own :class:`GrantBook`) plus ``--tail``; every robot must have reported
+   ``arrived`` by then (claim 5). The simulation's ``end_time`` is one instant later, so
+   that it still runs (waiting for the ack) while the last instant is collected.
 5. **Outputs** in ``DIR/<UTC timestamp>/``: ``report.md``, ``summary.json``, ``table.md``,
    ``table.csv``, ``deltas.csv``, the figures (``fig3_distances.png``,
    ``fig4_tracking_errors.png``, ``fig5_velocities.png``, ``fig6_snapshot.png``,
@@ -98,10 +100,10 @@ DEFAULT_DOMAINS = '80-89'
 MAX_DOMAIN_ID = 232
 DRIVER = 'driver'
 #: Wall seconds to let every node match the simulation's endpoints before it may start.
-SETTLE_SECONDS = 1.0
+SETTLE_SECONDS = 2.0
 #: Wall seconds the driver waits for the monitor's distances of one instant before it
 #: counts the round as lost (the run itself does not depend on the monitor).
-MONITOR_WAIT = 10.0
+MONITOR_WAIT = 5.0
 #: Wall seconds the driver waits for a tracker to confirm a new plan (then it notes it).
 CONFIRM_WAIT = 10.0
 #: Wall seconds to collect the last tracker messages after the final instant.
@@ -371,6 +373,7 @@ class DriverState:
 
     grants: dict[str, report.GrantRecord] = field(default_factory=dict)
     arrivals: dict[str, float] = field(default_factory=dict)
+    departures: dict[str, float] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     alarms: int = 0
 
@@ -382,7 +385,7 @@ class Driver:
         context: the rclpy context of the run (its domain).
         data: the delays file.
         requests: robot -> (request instant ns, drawn time s).
-        end_ns: the simulation's last instant.
+        end_ns: the run's last instant (the simulation's end_time is one instant later).
 
     """
 
@@ -419,6 +422,7 @@ class Driver:
         self._last: dict[tuple[str, str], int] = {}
         self._distance_count = 0
         self._min_count = 0
+        self._status_count = {robot: 0 for robot in self.robots}
         self._ack_pub: Any = None
 
         deep = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
@@ -537,23 +541,21 @@ class Driver:
         self.levels[robot].append(float(msg.data))
 
     def _on_status(self, robot: str, msg: DiagnosticStatus) -> None:
+        # One status per odometry, published after the command: the driver holds each
+        # instant until it has every robot's status, so this one is of the current instant.
+        self._status_count[robot] += 1
         values = {kv.key: kv.value for kv in msg.values}
-        if values.get('state') != 'arrived' or robot in self.state.arrivals:
-            return
+        now = round(self.tick * 1e-9, 9) if self.tick is not None else math.nan
+        state = values.get('state')
+        if state == 'tracking' and robot not in self.state.departures:
+            self.state.departures[robot] = now
+        if state == 'arrived' and robot not in self.state.arrivals:
+            self.state.arrivals[robot] = now
         grant = self.state.grants.get(robot)
-        arrival = self.tick * 1e-9 if self.tick is not None else math.nan
-        try:
-            tau = float(values.get('tau', 'nan'))
-        except ValueError:
-            tau = math.nan
-        if grant is not None and math.isfinite(tau):
-            # The status carries tau with 6 significant digits; snap start + tau to the
-            # control instant it was computed at (exact and deterministic).
-            instant = round((grant.start_time + tau) * 1e9 / self.period_ns)
-            arrival = round(instant * self.period_ns * 1e-9, 9)
-        self.state.arrivals[robot] = arrival
         if grant is not None:
-            grant.arrival_time = arrival
+            grant.departure_time = self.state.departures.get(robot)
+            grant.arrival_time = self.state.arrivals.get(robot)
+        self.advance()
 
     def _on_plan(self, robot: str, msg: PathMsg) -> None:
         poses = np.array([[p.pose.position.x, p.pose.position.y, _yaw(p.pose.orientation)]
@@ -614,6 +616,8 @@ class Driver:
             for kind in ('cmd_vel', 'pose', 'odom'):
                 if self._last.get((kind, robot)) != tick:
                     return False
+            if self._status_count[robot] < self.ticks:
+                return False
         expected = self.ticks - self.monitor_missed
         if self._distance_count >= expected and self._min_count >= expected:
             return True
@@ -697,7 +701,8 @@ class Driver:
             robot=flight.robot, drawn_request_time=flight.drawn, request_time=request_time,
             start_time=start_time, delay=delay, binding=fields.get('binding', 'none'),
             edge=fields.get('edge', 'none'), sequence=int(fields.get('sequence', '0') or 0),
-            mode=fields.get('mode', ''), arrival_time=self.state.arrivals.get(flight.robot))
+            mode=fields.get('mode', ''), arrival_time=self.state.arrivals.get(flight.robot),
+            departure_time=self.state.departures.get(flight.robot))
         self._awaiting_plan = (flight.robot, int(round(start_time * 1e9)))
 
     def waiting_for(self) -> str:
@@ -713,6 +718,8 @@ class Driver:
         missing = [f'{kind} of {robot}' for robot in self.robots
                    for kind in ('cmd_vel', 'pose', 'odom')
                    if self._last.get((kind, robot)) != self.tick]
+        missing += [f'tracker_status of {robot}' for robot in self.robots
+                    if self._status_count[robot] < self.ticks]
         return ', '.join(missing) or 'the monitor\'s distances'
 
     def drained(self) -> bool:

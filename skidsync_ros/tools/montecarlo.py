@@ -1,4 +1,5 @@
-"""``montecarlo``: reliability campaign of the paper's experiment without ROS.
+"""
+``montecarlo``: reliability campaign of the paper's experiment without ROS.
 
 Usage::
 

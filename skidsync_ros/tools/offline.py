@@ -1,4 +1,5 @@
-"""``offline``: the offline phase as a command (paper Sect. III.A).
+"""
+``offline``: the offline phase as a command (paper Sect. III.A).
 
 Usage::
 
@@ -29,7 +30,7 @@ EXIT_BAD_INPUT = 2
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The command-line interface of ``offline``."""
+    """Return the command-line interface of ``offline``."""
     parser = argparse.ArgumentParser(
         prog='offline', description='Offline phase: tube synthesis and forbidden departure '
         'windows of a fleet scenario, written as a ROS 2 parameter file.')

@@ -1,4 +1,5 @@
-"""Stand-ins for ``ros2 service call`` and ``ros2 topic echo`` on machines without ros2cli.
+"""
+Stand-ins for ``ros2 service call`` and ``ros2 topic echo`` on machines without ros2cli.
 
 Usage::
 
