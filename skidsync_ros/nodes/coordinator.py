@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 import re
-import sys
 import threading
 from typing import Any, Optional
 
@@ -33,10 +32,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
-import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import InvalidParameterTypeException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -50,6 +47,7 @@ from skidsync_ros.core.grants import (
     format_failure_message, format_grant_message, Grant, GrantBook, StateWriteError)
 from skidsync_ros.core.scheduler import MODES, NoFeasibleStartError, SchedulerError
 from skidsync_ros.core.trajectory import TimedTrajectory
+from skidsync_ros.nodes.runtime import run_node
 
 NODE_NAME = 'coordinator'
 OWN_PARAMETERS = ('windows_mode', 'state_file')
@@ -340,38 +338,10 @@ class Coordinator(Node):
         self._schedule.publish(self.schedule_message())
 
 
-def _first_line(text: str) -> str:
-    """Return the informative head of an rcl error message (no source locations)."""
-    head = text.splitlines()[0] if text else 'unknown error'
-    return head.split(', at /')[0]
-
-
 def main(args: Optional[list[str]] = None) -> None:
     """Run the coordinator; bad parameters or files: one error line, exit status 2."""
-    logger = rclpy.logging.get_logger(NODE_NAME)
-    try:
-        rclpy.init(args=args)
-        node = Coordinator()
-    except InputError as error:
-        logger.error(str(error))
-        rclpy.try_shutdown()
-        sys.exit(2)
-    except Exception as error:  # noqa: B902 - rcl's argument and parameter-file errors
-        if type(error).__name__ != 'RCLError':
-            raise
-        logger.error(f'cannot start: {_first_line(str(error))}')
-        rclpy.try_shutdown()
-        sys.exit(2)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+    # The SingleThreadedExecutor: the node publishes new grants from a guard condition.
+    run_node(NODE_NAME, Coordinator, args, executor='single')
 
 
 if __name__ == '__main__':

@@ -71,15 +71,12 @@ guarantees and their limits are in ``docs/safety.md``.
 from __future__ import annotations
 
 import math
-import sys
 from typing import Any, Optional
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Path
 from rcl_interfaces.msg import SetParametersResult
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -96,6 +93,7 @@ from skidsync_ros.core.monitoring import (
 from skidsync_ros.core.safety import (
     alarm_message, alarm_values, parse_tracker_status, SafetyDecision, SafetySupervisor, SCOPES)
 from skidsync_ros.core.trajectory import TimedTrajectory
+from skidsync_ros.nodes.runtime import run_node
 
 NODE_NAME = 'monitor'
 DEFAULTS: dict[str, Any] = {
@@ -484,20 +482,7 @@ class MonitorNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Run the monitor; bad parameters log one error line and exit with status 2."""
-    rclpy.init(args=args)
-    try:
-        node = MonitorNode()
-    except InputError as error:
-        rclpy.logging.get_logger(NODE_NAME).error(f'bad parameters: {error}')
-        rclpy.try_shutdown()
-        sys.exit(2)
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(NODE_NAME, MonitorNode, args)
 
 
 if __name__ == '__main__':

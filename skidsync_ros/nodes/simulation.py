@@ -52,16 +52,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
-import sys
 import time
 from typing import Any, Optional
 
 from builtin_interfaces.msg import Time as TimeMsg
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
-import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -72,6 +69,9 @@ from skidsync_ros.core.delays import DelaysData, parse_delays
 from skidsync_ros.core.errors import InputError
 from skidsync_ros.core.physics import DELAY_MODES, FleetSimulator, SLIP_MODES
 from skidsync_ros.core.scenario import load_scenario, Scenario
+# make_executor is re-exported: benchmarks and tools build the same executor as main.
+from skidsync_ros.nodes.runtime import (  # noqa: F401
+    events_executor_class, make_executor, run_node)
 
 PACINGS = ('lockstep', 'realtime')
 _LATCHED_STOP = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -216,27 +216,6 @@ def parse_simulation_parameters(values: dict[str, Any]) -> SimulationConfig:
         raise InputError('this rclpy has no rclpy.experimental.EventsExecutor; use auto or '
                          'single', key='executor')
     return config
-
-
-def events_executor_class() -> Optional[Any]:
-    """Return rclpy's EventsExecutor class, or None where this rclpy lacks it."""
-    try:
-        from rclpy.experimental import EventsExecutor
-    except ImportError:
-        return None
-    return EventsExecutor
-
-
-def make_executor(choice: str) -> Any:
-    """
-    Build the executor for ``main``: 'auto' takes the EventsExecutor where available.
-
-    The EventsExecutor (rclpy.experimental) skips the wait-set rebuild of the
-    SingleThreadedExecutor at every wake-up, which roughly halves the node's CPU time per
-    lockstep step; the node works with either.
-    """
-    events = events_executor_class() if choice in ('auto', 'events') else None
-    return events() if events is not None else SingleThreadedExecutor()
 
 
 def _stamp(nanoseconds: int) -> TimeMsg:
@@ -543,24 +522,8 @@ def _fill_pose(pose: Any, q: Any) -> None:
 
 def main(args: Optional[list[str]] = None) -> None:
     """Run the simulation node until end_time or Ctrl-C; exit 2 on bad parameters."""
-    rclpy.init(args=args)
-    try:
-        node = Simulation()
-    except InputError as error:
-        rclpy.logging.get_logger('simulation').error(f'bad parameter: {error}')
-        rclpy.try_shutdown()
-        sys.exit(2)
-    executor = make_executor(node.config.executor)
-    executor.add_node(node)
-    try:
-        while rclpy.ok() and not node.finished:
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+    run_node('simulation', Simulation, args, executor=lambda node: node.config.executor,
+             finished=lambda node: node.finished)
 
 
 if __name__ == '__main__':

@@ -46,7 +46,6 @@ coincides with ``map`` (design.md, conventions).
 from __future__ import annotations
 
 import math
-import sys
 from typing import Any, Optional
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
@@ -54,8 +53,6 @@ from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry, Path
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -69,7 +66,7 @@ from skidsync_ros.core.control import (
     WAITING, yaw_from_quaternion)
 from skidsync_ros.core.delays import DelaysData, parse_delays
 from skidsync_ros.core.errors import InputError
-from skidsync_ros.nodes.simulation import make_executor
+from skidsync_ros.nodes.runtime import run_node
 
 NODE_NAME = 'tracker'
 DEFAULTS: dict[str, Any] = {
@@ -391,27 +388,9 @@ def main(args: list[str] | None = None) -> None:
 
     The node spins on rclpy's EventsExecutor where this rclpy has it (about half the CPU
     time per lockstep step), else on the SingleThreadedExecutor
-    (:func:`skidsync_ros.nodes.simulation.make_executor`). It is spun with ``spin_once``:
-    the EventsExecutor's ``spin()`` of rclpy 7.1 keeps the GIL and processes no callback.
+    (:func:`skidsync_ros.nodes.runtime.make_executor`).
     """
-    rclpy.init(args=args)
-    try:
-        node = TrackerNode()
-    except InputError as error:
-        rclpy.logging.get_logger(NODE_NAME).error(f'bad parameters: {error}')
-        rclpy.try_shutdown()
-        sys.exit(2)
-    executor = make_executor('auto')
-    executor.add_node(node)
-    try:
-        while rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(NODE_NAME, TrackerNode, args, executor='auto')
 
 
 if __name__ == '__main__':
