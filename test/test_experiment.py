@@ -1,4 +1,5 @@
-"""End-to-end test of the ``experiment`` tool (tools/experiment.py) on a small scenario.
+"""
+End-to-end test of the ``experiment`` tool (tools/experiment.py) on a small scenario.
 
 A short experiment (1 run, two robots whose 4 m paths cross, so one must wait for the
 other) goes through the real nodes over DDS in their own processes, in lockstep sim time,
@@ -18,6 +19,7 @@ from pathlib import Path
 import signal
 import subprocess
 import sys
+import time
 from typing import Any
 
 from matplotlib import image
@@ -168,8 +170,8 @@ def test_summary_agrees_with_the_bag(setup: dict[str, Any]) -> None:
     data = setup['data']
     assert summary['gamma'] == data.gamma and summary['seed'] == SEED
     assert summary['passed'] is True
-    assert {c['key'] for c in summary['claims']} == {'distance', 'errors', 'inputs', 'tube',
-                                                      'arrival'}
+    keys = {'distance', 'errors', 'inputs', 'tube', 'arrival'}
+    assert {c['key'] for c in summary['claims']} == keys
     assert set(summary['software']) >= {'python', 'numpy', 'scipy', 'cvxpy', 'rclpy',
                                         'rosbags', 'skidsync_ros'}
     run = summary['runs'][0]
@@ -257,16 +259,17 @@ def test_same_seed_same_run(setup: dict[str, Any]) -> None:
 def test_interrupt_stops_every_node(setup: dict[str, Any]) -> None:
     """SIGTERM during a run: exit status 130 and every node process is gone."""
     root = setup['root']
+    marker = str(root / 'interrupted')
     process = subprocess.Popen(
         [sys.executable, '-m', 'skidsync_ros.tools.experiment', '--scenario',
-         str(setup['scenario']), '--runs', '1', '--seed', str(SEED), '--output',
-         str(root / 'interrupted'), '--domain-ids', DOMAINS[1], *REQUESTS],
+         str(setup['scenario']), '--runs', '1', '--seed', str(SEED), '--output', marker,
+         '--domain-ids', DOMAINS[1], '--tail', '600', *REQUESTS],
         env=environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        for line in process.stderr:            # wait for the run to be under way
-            if 'real-time factor' in line:
-                break
-        assert orphans(str(root)), 'the nodes of the run should be running'
+        # the simulation is started last: once it runs, every node of the run does
+        while not any('skidsync_ros.nodes.simulation' in c for c in orphans(marker)):
+            assert process.poll() is None, process.communicate()[1]
+            time.sleep(0.1)
         process.send_signal(signal.SIGTERM)
         _, err = process.communicate(timeout=120)
     finally:
@@ -275,7 +278,7 @@ def test_interrupt_stops_every_node(setup: dict[str, Any]) -> None:
             process.wait()
     assert process.returncode == 130, err
     assert 'interrupted; the nodes were stopped' in err and 'Traceback' not in err
-    assert orphans(str(root)) == []
+    assert orphans(marker) == []
 
 
 def test_stale_delays_file_is_regenerated(setup: dict[str, Any], tmp_path: Path) -> None:
@@ -315,6 +318,25 @@ def test_bad_input_exits_2(argv: list[str], message: str, tmp_path: Path, capsys
     err = capsys.readouterr().err
     assert err.count('\n') == 1 and message in err and 'Traceback' not in err
     assert not (tmp_path / 'out').exists() or not any((tmp_path / 'out').iterdir())
+
+
+def test_domains_are_claimed_exclusively() -> None:
+    """A domain held by another experiment is skipped; none free: RunError at once."""
+    first, held = experiment.claim_domain([88, 89], 0, time.monotonic() + 60.0)
+    try:
+        assert first == 88
+        second, other = experiment.claim_domain([88, 89], 0, time.monotonic() + 60.0)
+        try:
+            assert second == 89
+            with pytest.raises(experiment.RunError, match='in use by another experiment'):
+                experiment.claim_domain([88, 89], 1, time.monotonic() - 1.0)
+        finally:
+            other.close()
+    finally:
+        held.close()
+    again, handle = experiment.claim_domain([88, 89], 0, time.monotonic())
+    handle.close()
+    assert again == 88
 
 
 def test_request_times_are_seeded_and_truncated() -> None:

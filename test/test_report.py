@@ -1,4 +1,5 @@
-"""Pure tests of core/report.py and core/bagio.py on synthetic recordings (no rclpy).
+"""
+Pure tests of core/report.py and core/bagio.py on synthetic recordings (no rclpy).
 
 The recordings are built by hand: two robots crossing at right angles (robot1 east along
 y = 0, robot2 north along x = 10), sampled every 0.1 s, with tracking errors, tube levels

@@ -1,4 +1,5 @@
-"""The experiment's ROS 2 bags: written and read with ``rosbags``, without rclpy.
+"""
+The experiment's ROS 2 bags: written and read with ``rosbags``, without rclpy.
 
 One bag per run of the experiment (paper Sect. IV; ``docs/experiment.md``). The driver of
 ``tools/experiment.py`` records every topic of the run into a :class:`Recording` of plain
@@ -275,7 +276,8 @@ def _schedule_message(sample: ScheduleSample) -> Any:
 
 
 def _latched() -> Qos:
-    """Return the QoS of the latched topics, so that ``ros2 bag play`` latches them too.
+    """
+    Return the QoS of the latched topics, so that ``ros2 bag play`` latches them too.
 
     Zero durations mean "unspecified", i.e. the RMW default (infinite).
     """
@@ -311,14 +313,17 @@ def _messages(recording: Recording) -> Iterable[tuple[int, int, str, Any]]:
 
 def write_bag(path: str | os.PathLike[str], recording: Recording,
               storage: str = 'mcap') -> None:
-    """Write ``recording`` as a rosbag2 directory at ``path`` (which must not exist).
+    """
+    Write ``recording`` as a rosbag2 directory at ``path`` (which must not exist).
 
     The bag is written into a temporary directory next to ``path`` and renamed into place
     when complete, so a failed write leaves nothing behind. ``recording.info`` goes into
     the metadata's ``custom_data`` under :data:`CUSTOM_KEY` (JSON).
 
-    Raises:
-        InputError: ``path`` exists, or an unknown storage.
+    Raises
+    ------
+    InputError
+        ``path`` exists, or an unknown storage.
 
     """
     if storage not in STORAGES:
@@ -384,12 +389,15 @@ def _robot_row(kind: str, message: Any) -> tuple[int, list[float]]:
 
 
 def read_bag(path: str | os.PathLike[str]) -> Recording:
-    """Read a bag written by :func:`write_bag` back into a :class:`Recording`.
+    """
+    Read a bag written by :func:`write_bag` back into a :class:`Recording`.
 
     Stamped messages are placed at their header stamp, the others at their bag timestamp.
 
-    Raises:
-        InputError: the path is not a readable rosbag2 directory.
+    Raises
+    ------
+    InputError
+        the path is not a readable rosbag2 directory.
 
     """
     source = Path(path)

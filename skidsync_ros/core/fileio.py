@@ -7,13 +7,21 @@ from pathlib import Path
 import tempfile
 
 
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
-    """
-    Write ``text`` to ``path`` atomically and durably.
+def _umask() -> int:
+    """Return the process umask (without changing it for good)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
-    The text goes to a temporary file in the same directory, which is flushed, fsynced
-    and renamed over the target; the directory is fsynced too. A crash at any moment
-    leaves either the previous file or the new one, never a partial file.
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """
+    Write ``data`` to ``path`` atomically and durably.
+
+    The bytes go to a temporary file in the same directory, which is flushed, fsynced,
+    given the usual mode (0666 less the umask) and renamed over the target; the directory
+    is fsynced too. A crash at any moment leaves either the previous file or the new one,
+    never a partial file.
     """
     target = Path(path)
     directory = target.parent if str(target.parent) else Path('.')
@@ -21,10 +29,11 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     descriptor, temporary = tempfile.mkstemp(prefix=f'.{target.name}.', suffix='.tmp',
                                              dir=directory)
     try:
-        with os.fdopen(descriptor, 'w', encoding='utf-8') as handle:
-            handle.write(text)
+        with os.fdopen(descriptor, 'wb') as handle:
+            handle.write(data)
             handle.flush()
             os.fsync(handle.fileno())
+        os.chmod(temporary, 0o666 & ~_umask())
         os.replace(temporary, target)
     except BaseException:
         try:
@@ -40,3 +49,8 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
         os.fsync(directory_fd)
     finally:
         os.close(directory_fd)
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Write UTF-8 ``text`` to ``path`` atomically and durably (:func:`atomic_write_bytes`)."""
+    atomic_write_bytes(path, text.encode('utf-8'))

@@ -1,4 +1,5 @@
-"""The experiment's report: metrics, claims, tables and figures (paper Sect. IV, Figs. 3-6).
+"""
+The experiment's report: metrics, claims, tables and figures (paper Sect. IV, Figs. 3-6).
 
 Pure: everything here works on recorded arrays (:class:`skidsync_ros.core.bagio.Recording`)
 and on the delays file (:class:`skidsync_ros.core.delays.DelaysData`); it never imports
@@ -33,8 +34,6 @@ from dataclasses import asdict, dataclass, field
 import io
 import math
 import os
-from pathlib import Path
-import tempfile
 from typing import Any, Mapping, Optional, Sequence
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -44,6 +43,7 @@ import numpy as np
 from skidsync_ros.core.bagio import Recording, Series
 from skidsync_ros.core.delays import DelaysData
 from skidsync_ros.core.errors import InputError
+from skidsync_ros.core.fileio import atomic_write_bytes
 from skidsync_ros.core.monitoring import circle_points, pair_labels, tube_ellipse
 
 #: Colours of the robots in every figure (Fig. 6: blue, red, green for robots 1-3).
@@ -65,21 +65,34 @@ FIGURE_FILES = {
 
 @dataclass
 class GrantRecord:
-    """One robot's request and grant in one run (a row of the Table II analogue).
+    """
+    One robot's request and grant in one run (a row of the Table II analogue).
 
-    Attributes:
-        robot: the robot.
-        drawn_request_time: the random request time drawn for the run, s.
-        request_time: the coordinator's clock when it handled the request, s.
-        start_time: the granted departure (activation) time, s.
-        delay: ``start_time - request_time`` (Delta_t of eq. 37), s.
-        binding: the robot whose window forced the wait, or ``'none'``.
-        edge: ``'upper'`` or ``'none'``.
-        sequence: grant number in the run.
-        mode: ``'exact'`` or ``'hull'``.
-        arrival_time: sim time at which the tracker reported ``arrived``, or None.
-        departure_time: sim time of the tracker's first ``tracking`` step (the first
-            control instant after the grant at or after the start), or None.
+    Attributes
+    ----------
+    robot
+        the robot.
+    drawn_request_time
+        the random request time drawn for the run, s.
+    request_time
+        the coordinator's clock when it handled the request, s.
+    start_time
+        the granted departure (activation) time, s.
+    delay
+        ``start_time - request_time`` (Delta_t of eq. 37), s.
+    binding
+        the robot whose window forced the wait, or ``'none'``.
+    edge
+        ``'upper'`` or ``'none'``.
+    sequence
+        grant number in the run.
+    mode
+        ``'exact'`` or ``'hull'``.
+    arrival_time
+        sim time at which the tracker reported ``arrived``, or None.
+    departure_time
+        sim time of the tracker's first ``tracking`` step (the first
+        control instant after the grant at or after the start), or None.
 
     """
 
@@ -151,7 +164,8 @@ def _min(values: np.ndarray) -> float:
 
 
 def pose_distances(recording: Recording) -> tuple[np.ndarray, list[str], np.ndarray]:
-    """Pair distances from the true poses at the stamps every robot has a pose for.
+    """
+    Pair distances from the true poses at the stamps every robot has a pose for.
 
     Returns ``(t_ns, labels, distances)`` with ``distances`` of shape (k, pairs), pairs in
     the order of :func:`skidsync_ros.core.monitoring.pair_labels`.
@@ -178,7 +192,8 @@ def pose_distances(recording: Recording) -> tuple[np.ndarray, list[str], np.ndar
 
 
 def closest_approach(recording: Recording) -> tuple[float, str, int]:
-    """Return (distance, pair label, t_ns) of the smallest pair distance of a run.
+    """
+    Return (distance, pair label, t_ns) of the smallest pair distance of a run.
 
     (inf, '', -1) when the fleet has fewer than two robots or no common pose stamp.
     """
@@ -294,10 +309,13 @@ def _nanmax(values: Sequence[float]) -> float:
 
 
 def evaluate_claims(runs: Sequence[RunMetrics], delays: DelaysData) -> list[Claim]:
-    """Evaluate every claim over all runs; the measured value is the worst run's.
+    """
+    Evaluate every claim over all runs; the measured value is the worst run's.
 
-    Raises:
-        InputError: no runs.
+    Raises
+    ------
+    InputError
+        no runs.
 
     """
     if not runs:
@@ -550,40 +568,12 @@ def _degrees(value: float) -> float:
 # ------------------------------------------------------------------------ figures
 
 
-def _write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
-    """Write bytes atomically (temporary file, fsync, rename), like atomic_write_text."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temporary = tempfile.mkstemp(prefix=f'.{target.name}.', suffix='.tmp',
-                                             dir=target.parent)
-    try:
-        with os.fdopen(descriptor, 'wb') as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.chmod(temporary, 0o666 & ~_umask())
-        os.replace(temporary, target)
-    except BaseException:
-        try:
-            os.unlink(temporary)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def _umask() -> int:
-    """Return the process umask (without changing it for good)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
 def save_figure(figure: Figure, path: str | os.PathLike[str], dpi: int = 110) -> None:
     """Render a figure with the Agg canvas and write it atomically as PNG."""
     FigureCanvasAgg(figure)
     buffer = io.BytesIO()
     figure.savefig(buffer, format='png', dpi=dpi)
-    _write_bytes(path, buffer.getvalue())
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def _colour(index: int) -> str:
@@ -694,7 +684,8 @@ def _pose_at(series: Series, t_ns: int) -> Optional[np.ndarray]:
 def plot_snapshot(run: int, recording: Recording, delays: DelaysData,
                   grants: Sequence[GrantRecord], t_ns: int, pair: str,
                   path: str | os.PathLike[str]) -> None:
-    """Fig. 6 analogue: the fleet at ``t_ns`` (the closest approach of ``pair``).
+    """
+    Fig. 6 analogue: the fleet at ``t_ns`` (the closest approach of ``pair``).
 
     Planned paths dashed, driven paths solid up to t, start squares and goal triangles,
     each robot's tube ellipse ``world_shape(c(tau) Q_xy, theta)`` around its reference at
@@ -751,7 +742,8 @@ def plot_snapshot(run: int, recording: Recording, delays: DelaysData,
 
 def forbidden_starts(delays: DelaysData, grants: Sequence[GrantRecord],
                      robot: str) -> list[tuple[str, float, float]]:
-    """List the start times forbidden to ``robot`` by the robots granted before it.
+    """
+    List the start times forbidden to ``robot`` by the robots granted before it.
 
     ``(other, lo, hi)``: robot may not start in the open interval ``(lo, hi)`` because of
     ``other``'s grant, ``(s_other + w_lo, s_other + w_hi)`` for each window ``(w_lo, w_hi)``
@@ -776,7 +768,8 @@ def forbidden_starts(delays: DelaysData, grants: Sequence[GrantRecord],
 
 def plot_schedule(runs: Sequence[tuple[int, Sequence[GrantRecord]]], delays: DelaysData,
                   path: str | os.PathLike[str]) -> None:
-    """Schedule chart: per run and robot, request, start and finish (eqs. 37-41).
+    """
+    Schedule chart: per run and robot, request, start and finish (eqs. 37-41).
 
     Shaded: the start times forbidden by the robots granted earlier (the windows of eq.
     36 shifted by their starts); the window that bound the grant is outlined.

@@ -1,4 +1,5 @@
-"""``experiment``: the paper's experiment end to end (Sect. IV, Tables I-II, Figs. 3-6).
+"""
+``experiment``: the paper's experiment end to end (Sect. IV, Tables I-II, Figs. 3-6).
 
 Usage::
 
@@ -49,6 +50,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, field
 import datetime
+import fcntl
 import importlib.metadata
 import json
 import math
@@ -58,8 +60,9 @@ import platform
 import signal
 import subprocess
 import sys
+import tempfile
 import time
-from typing import Any, Callable, NoReturn, Optional, Sequence
+from typing import Any, Callable, IO, NoReturn, Optional, Sequence
 
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -178,10 +181,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_domain_ids(text: str) -> list[int]:
-    """Parse ``A-B`` or ``A,B,...`` into a list of domain ids.
+    """
+    Parse ``A-B`` or ``A,B,...`` into a list of domain ids.
 
-    Raises:
-        InputError: not of that form, or an id outside [0, 232].
+    Raises
+    ------
+    InputError
+        not of that form, or an id outside [0, 232].
 
     """
     try:
@@ -201,7 +207,8 @@ def parse_domain_ids(text: str) -> list[int]:
 
 def draw_request_times(robots: Sequence[str], run: int, seed: int, mean: float, sd: float,
                        high: float) -> dict[str, float]:
-    """Draw the request times of one run (Sect. IV): robot 1 at 0, the others random.
+    """
+    Draw the request times of one run (Sect. IV): robot 1 at 0, the others random.
 
     Robots 2..N: Gaussian(mean, sd) truncated to [0, high] (scipy's truncnorm, so the
     bounds carry no point mass), from ``default_rng([seed, run])``; the same seed and run
@@ -233,7 +240,8 @@ def simulation_seed(seed: int, run: int) -> int:
 
 def predict_grants(data: DelaysData, mode: str,
                    requests_ns: dict[str, int]) -> dict[str, tuple[float, float]]:
-    """Predict the coordinator's grants: robot -> (request, start), seconds.
+    """
+    Predict the coordinator's grants: robot -> (request, start), seconds.
 
     The requests are made in time order (ties in the delays file's order) on the
     coordinator's own :class:`GrantBook`, with the same clock values (ns * 1e-9).
@@ -276,6 +284,38 @@ def software_versions() -> dict[str, Optional[str]]:
             continue
     versions['rmw_implementation'] = os.environ.get('RMW_IMPLEMENTATION') or 'default'
     return versions
+
+
+def claim_domain(ids: Sequence[int], first: int, deadline: float) -> tuple[int, IO[str]]:
+    """
+    Claim a ROS_DOMAIN_ID of ``ids`` for one run, starting with ``ids[first]``.
+
+    A domain is claimed by an exclusive ``flock`` on ``<tmp>/skidsync_ros_domain_<id>.lock``,
+    held until the returned file is closed, so that two experiments on one machine (CI
+    jobs, a developer and a test) never share a domain. Waits until ``deadline``
+    (monotonic) for a free one.
+
+    Raises
+    ------
+    RunError
+        every domain stayed taken until the deadline.
+
+    """
+    order = list(ids[first:]) + list(ids[:first])
+    while True:
+        for domain in order:
+            handle = open(Path(tempfile.gettempdir()) / f'skidsync_ros_domain_{domain}.lock',
+                          'a', encoding='utf-8')
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                handle.close()
+                continue
+            return domain, handle
+        if time.monotonic() > deadline:
+            raise RunError(f'every ROS_DOMAIN_ID of {list(ids)} is in use by another '
+                           'experiment; pass other --domain-ids')
+        time.sleep(0.5)
 
 
 # ------------------------------------------------------------------------ processes
@@ -379,13 +419,19 @@ class DriverState:
 
 
 class Driver:
-    """The experiment's lockstep participant, request maker and recorder (a node).
+    """
+    The experiment's lockstep participant, request maker and recorder (a node).
 
-    Args:
-        context: the rclpy context of the run (its domain).
-        data: the delays file.
-        requests: robot -> (request instant ns, drawn time s).
-        end_ns: the run's last instant (the simulation's end_time is one instant later).
+    Parameters
+    ----------
+    context
+        the rclpy context of the run (its domain).
+    data
+        the delays file.
+    requests
+        robot -> (request instant ns, drawn time s).
+    end_ns
+        the run's last instant (the simulation's end_time is one instant later).
 
     """
 
@@ -590,7 +636,8 @@ class Driver:
         self.advance()
 
     def _round_stamp(self, index: int) -> int:
-        """Return the sim time of the monitor's round ``index`` (0-based).
+        """
+        Return the sim time of the monitor's round ``index`` (0-based).
 
         The simulation publishes every robot's pose at t_k = k Ts, the monitor one round per
         instant, and the driver holds each instant until its round has arrived: round n is
@@ -824,7 +871,8 @@ class Experiment:
             raise RunError(f'run {run}: no schedule for these requests: {error}') from None
         finish = max(start + self.data.trajectories[robot].duration
                      for robot, (_, start) in predicted.items())
-        end_ns = quantise(finish + args.tail, self.period_ns)
+        # + Ts: a robot departs up to one period after its start (the driver's protocol)
+        end_ns = quantise(finish + self.data.sampling_time + args.tail, self.period_ns)
         return RunPlan(run=run, domain=self.domains[(run - 1) % len(self.domains)],
                        sim_seed=simulation_seed(args.seed, run), drawn=drawn,
                        requests_ns=requests_ns, predicted=predicted, end_ns=end_ns)
@@ -872,14 +920,25 @@ class Experiment:
             self._env(plan.domain), logs / 'simulation.log')
 
     def execute(self, plan: RunPlan, done: int) -> RunOutcome:
-        """Run the nodes of one run to its end and return what was recorded.
+        """
+        Run the nodes of one run to its end and return what was recorded.
 
-        Raises:
-            RunError: a node exited early, the run stalled, or a request was refused.
+        Raises
+        ------
+        RunError
+            a node exited early, the run stalled, or a request was refused.
 
         """
         wall = time.monotonic()
         logs = self.out_dir / 'logs' / f'run_{plan.run:02d}'
+        plan.domain, claim = claim_domain(self.domains, self.domains.index(plan.domain),
+                                          wall + self.args.startup_timeout)
+        try:
+            return self._execute(plan, logs, wall, done)
+        finally:
+            claim.close()
+
+    def _execute(self, plan: RunPlan, logs: Path, wall: float, done: int) -> RunOutcome:
         context = Context()
         # No rclpy signal handlers: Ctrl-C and SIGTERM raise KeyboardInterrupt here, and the
         # finally clause below stops the nodes.
@@ -980,6 +1039,8 @@ class Experiment:
             finally:
                 for sig, handler in previous.items():
                     signal.signal(sig, handler)
+                if interrupted:       # a signal after the last spin: honour it now
+                    raise KeyboardInterrupt
 
     @staticmethod
     def _check_schedule(driver: Driver) -> None:
@@ -1028,12 +1089,15 @@ class Experiment:
 def prepare_delays(scenario: Scenario, scenario_path: Path, explicit: Optional[str],
                    out_dir: Path, jobs: int, say: Callable[[str], None]
                    ) -> tuple[Path, DelaysData, str]:
-    """Put the experiment's delays file in ``out_dir``: reused if current, else computed.
+    """
+    Put the experiment's delays file in ``out_dir``: reused if current, else computed.
 
     Returns (path, data, how it was obtained).
 
-    Raises:
-        InputError: an explicit ``--delays`` that cannot be read, or an offline failure.
+    Raises
+    ------
+    InputError
+        an explicit ``--delays`` that cannot be read, or an offline failure.
 
     """
     candidate = Path(explicit) if explicit else default_delays_path(scenario_path)
@@ -1063,22 +1127,13 @@ def prepare_delays(scenario: Scenario, scenario_path: Path, explicit: Optional[s
               f'Scenario sha256: {scenario.digest}\n'
               'Layout: docs/delays-file.md. Do not edit by hand: regenerate.')
     write_delays(target, data, header=header)
-    _readable(target)
     say(f'offline phase done in {time.monotonic() - started:.1f} s')
     return target, load_delays(target), 'generated by run_offline'
 
 
-def _readable(path: Path) -> None:
-    """Give a file written through a temporary file the usual mode (0666 minus umask)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    os.chmod(path, 0o666 & ~mask)
-
-
 def _write_text(path: Path, text: str) -> None:
-    """Write an artefact atomically (core.fileio) with the usual file mode."""
+    """Write an artefact atomically (core.fileio, usual file mode)."""
     atomic_write_text(path, text)
-    _readable(path)
 
 
 def make_output_dir(base: str) -> Path:
@@ -1097,7 +1152,8 @@ def make_output_dir(base: str) -> Path:
 
 
 def find_scenario(name: str) -> Path:
-    """Resolve the scenario path; the default also in the installed share directory.
+    """
+    Resolve the scenario path; the default also in the installed share directory.
 
     ``config/paper_scenario.yaml`` relative to the working directory (a source tree) or,
     failing that, in ``share/skidsync_ros/config`` of an installed package (``ros2 run``).
@@ -1114,10 +1170,13 @@ def find_scenario(name: str) -> Path:
 
 
 def check_arguments(args: argparse.Namespace) -> None:
-    """Check the ranges that argparse cannot check.
+    """
+    Check the ranges that argparse cannot check.
 
-    Raises:
-        InputError: naming the option.
+    Raises
+    ------
+    InputError
+        naming the option.
 
     """
     if not 1 <= args.runs <= 99:
