@@ -24,7 +24,8 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <exec_depend>python3-cvxpy-pip</exec_depend>
+  <exec_depend>python3-cvxpy</exec_depend>
+  <!-- clarabel and rosbags are on PyPI; these pip keys may need a rosdep source of your own. -->
   <exec_depend>python3-clarabel-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
 
