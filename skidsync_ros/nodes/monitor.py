@@ -85,7 +85,6 @@ from std_msgs.msg import (
 from visualization_msgs.msg import Marker, MarkerArray
 
 from skidsync_ros.core.control import trajectory_from_stamps
-from skidsync_ros.core.delays import DelaysData, parse_delays
 from skidsync_ros.core.errors import InputError
 from skidsync_ros.core.monitoring import (
     PathDecimator, SameInstantRounds, ViolationTracker, footprint_radius, minimum_distance,
@@ -93,7 +92,7 @@ from skidsync_ros.core.monitoring import (
 from skidsync_ros.core.safety import (
     alarm_message, alarm_values, parse_tracker_status, SafetyDecision, SafetySupervisor, SCOPES)
 from skidsync_ros.core.trajectory import TimedTrajectory
-from skidsync_ros.nodes.runtime import run_node
+from skidsync_ros.nodes.runtime import declare_with_delays, run_node
 
 NODE_NAME = 'monitor'
 DEFAULTS: dict[str, Any] = {
@@ -181,15 +180,7 @@ class MonitorNode(Node):
         """
         kwargs.setdefault('automatically_declare_parameters_from_overrides', True)
         super().__init__(NODE_NAME, **kwargs)
-        for name, default in DEFAULTS.items():
-            if not self.has_parameter(name):
-                self.declare_parameter(name, default)
-        values = {name: param.value
-                  for name, param in self.get_parameters_by_prefix('').items()}
-        if 'format_version' not in values:
-            raise InputError('no delays-file parameters: run with --ros-args --params-file '
-                             'DELAYS.yaml (the output of the offline phase)')
-        self._data: DelaysData = parse_delays(values, file='delays parameters')
+        values, self._data = declare_with_delays(self, DEFAULTS)
         self._read_only = (set(values) - set(DEFAULTS) - {'use_sim_time'}) | set(READ_ONLY)
         settings = {name: check_parameter(name, values[name]) for name in DEFAULTS}
         self._radius = footprint_radius(self._data.gamma)

@@ -9,6 +9,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
+from skidsync_ros.core.delays import DelaysData, parse_delays
 from skidsync_ros.core.errors import InputError
 
 EXIT_BAD_INPUT = 2
@@ -78,3 +79,28 @@ def run_node(name: str, factory: Callable[[], Node], args: Optional[list[str]] =
         spinner.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def declare_with_delays(node: Node,
+                        defaults: dict[str, Any]) -> tuple[dict[str, Any], DelaysData]:
+    """
+    Declare a node's own parameters and read the delays-file tree it was started with.
+
+    The node must have been constructed with
+    ``automatically_declare_parameters_from_overrides=True``. Returns every parameter
+    value (rclpy's dotted names) and the parsed delays data.
+
+    Raises
+    ------
+    InputError
+        no delays-file parameters, or a bad delays file (the message names the key).
+
+    """
+    for name, default in defaults.items():
+        if not node.has_parameter(name):
+            node.declare_parameter(name, default)
+    values = {name: param.value for name, param in node.get_parameters_by_prefix('').items()}
+    if 'format_version' not in values:
+        raise InputError('no delays-file parameters: run with --ros-args --params-file '
+                         'DELAYS.yaml (the output of the offline phase)')
+    return values, parse_delays(values, file='delays parameters')

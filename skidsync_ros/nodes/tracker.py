@@ -64,9 +64,8 @@ from std_srvs.srv import Trigger
 from skidsync_ros.core.control import (
     ControlOutput, MISSED_DEPARTURE, STALE_ODOM, TrackingController, trajectory_from_stamps,
     WAITING, yaw_from_quaternion)
-from skidsync_ros.core.delays import DelaysData, parse_delays
 from skidsync_ros.core.errors import InputError
-from skidsync_ros.nodes.runtime import run_node
+from skidsync_ros.nodes.runtime import declare_with_delays, run_node
 
 NODE_NAME = 'tracker'
 DEFAULTS: dict[str, Any] = {
@@ -119,15 +118,7 @@ class TrackerNode(Node):
         """
         kwargs.setdefault('automatically_declare_parameters_from_overrides', True)
         super().__init__(NODE_NAME, **kwargs)
-        for name, default in DEFAULTS.items():
-            if not self.has_parameter(name):
-                self.declare_parameter(name, default)
-        values = {name: param.value
-                  for name, param in self.get_parameters_by_prefix('').items()}
-        if 'format_version' not in values:
-            raise InputError('no delays-file parameters: run with --ros-args --params-file '
-                             'DELAYS.yaml (the output of the offline phase)')
-        self._data: DelaysData = parse_delays(values, file='delays parameters')
+        values, self._data = declare_with_delays(self, DEFAULTS)
         self._read_only = set(values) - set(RUNTIME_PARAMETERS) - {'use_sim_time'}
         robot = values['robot_name']
         if not isinstance(robot, str):
