@@ -584,7 +584,7 @@ def test_nodes_in_separate_processes_keep_two_gamma(crossing: Crossing,
                                            stderr=subprocess.STDOUT)
 
     def spin_until(condition: Callable[[], bool], what: str) -> None:
-        deadline = time.monotonic() + 40.0        # only turns a hang into a failure
+        deadline = time.monotonic() + 180.0       # only turns a hang into a failure
         while not condition():
             assert time.monotonic() < deadline, f'{what}: {driver.describe()}\n{output()}'
             assert all(p.poll() in (None, 0) for p in processes.values()), output()

@@ -253,7 +253,13 @@ def test_same_seed_same_run(setup: dict[str, Any]) -> None:
         for robot in ('r1', 'r2'):
             a, b = first.series(kind, robot), second.series(kind, robot)
             assert np.array_equal(a.t, b.t) and np.array_equal(a.values, b.values), kind
-    assert first.info['grants'] == second.info['grants']
+    # The grants are identical; 'arrival_time' is when the driver *observed* the tracker's
+    # asynchronous 'arrived' status, which may land one control period apart.
+
+    def grants(info: dict[str, Any]) -> list[dict[str, Any]]:
+        return [{k: v for k, v in grant.items() if k != 'arrival_time'}
+                for grant in info['grants']]
+    assert grants(first.info) == grants(second.info)
 
 
 def test_interrupt_stops_every_node(setup: dict[str, Any]) -> None:
