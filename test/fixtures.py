@@ -7,7 +7,7 @@ tests do not depend on the LMI synthesis; the real gain is tested in test_tube.p
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 
@@ -59,3 +59,30 @@ def make_delays(waypoints: dict[str, list[list[float]]],
         error_box=(0.35, 0.45, np.radians(60.0)), speed_min=0.0, speed_max=0.4,
         yaw_rate_max=np.radians(35.0), method='exact', scenario_name='fixture',
         scenario_digest='fixture')
+
+
+def small_scenario(name: str, robots: list[dict[str, Any]],
+                   environment: Optional[dict[str, Any]] = None) -> dict[str, Any]:
+    """
+    Return a small, fast scenario document (a parsed YAML mapping, fresh each call).
+
+    Table I limits and the shipped scenario's tube options, with a 0.2 s delay and a
+    two-value lambda grid so that its synthesis takes seconds.
+    """
+    return {
+        'name': name,
+        'robot': {'footprint_width_m': 0.5, 'footprint_length_m': 0.7,
+                  'track_gauge_m': 0.45, 'gear_radius_m': 0.08},
+        'nominal_speed_mps': 0.2,
+        'control': {'sampling_time_s': 0.1, 'max_delay_s': 0.2, 'slip_band': 0.1,
+                    'odometry_noise_xy_m': 0.002, 'odometry_noise_theta_rad': 0.002},
+        'limits': {'error_x_m': 0.35, 'error_y_m': 0.45, 'error_theta_deg': 60.0,
+                   'speed_min_mps': 0.0, 'speed_max_mps': 0.4, 'yaw_rate_max_degps': 35.0},
+        'initial_error': {'x_m': 0.03, 'y_m': 0.03, 'theta_deg': 2.0},
+        'tube': {'corner_level_max': 3.0, 'max_turn_rate_degps': 6.0,
+                 'lambda_grid': [0.95, 0.97], 'level_excess_ratio': 0.25},
+        'environment': environment or {
+            'bounds_m': [[0.0, 0.0], [20.0, 12.0]], 'slip_variation_period_s': 5.0,
+            'default_mu': 1.0, 'default_variation': 0.05, 'areas': []},
+        'robots': robots,
+    }

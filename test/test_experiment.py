@@ -33,30 +33,20 @@ from skidsync_ros.core.grants import GrantBook
 from skidsync_ros.core.offline import run_offline
 from skidsync_ros.core.scenario import load_scenario
 from skidsync_ros.tools import experiment
+from fixtures import small_scenario
 
 DOMAINS = ('86', '87')
 SEED = 3
-SCENARIO: dict[str, Any] = {
-    'name': 'small_crossing',
-    'robot': {'footprint_width_m': 0.5, 'footprint_length_m': 0.7, 'track_gauge_m': 0.45,
-              'gear_radius_m': 0.08},
-    'nominal_speed_mps': 0.2,
-    'control': {'sampling_time_s': 0.1, 'max_delay_s': 0.2, 'slip_band': 0.1,
-                'odometry_noise_xy_m': 0.002, 'odometry_noise_theta_rad': 0.002},
-    'limits': {'error_x_m': 0.35, 'error_y_m': 0.45, 'error_theta_deg': 60.0,
-               'speed_min_mps': 0.0, 'speed_max_mps': 0.4, 'yaw_rate_max_degps': 35.0},
-    'initial_error': {'x_m': 0.03, 'y_m': 0.03, 'theta_deg': 2.0},
-    'tube': {'corner_level_max': 3.0, 'lambda_grid': [0.95, 0.97],
-             'level_excess_ratio': 0.25, 'max_turn_rate_degps': 6.0},
-    'environment': {
+SCENARIO: dict[str, Any] = small_scenario(
+    'small_crossing',
+    [{'name': 'r1', 'waypoints_m': [[0.0, 0.0], [4.0, 0.0]]},
+     {'name': 'r2', 'waypoints_m': [[2.0, -2.0], [2.0, 2.0]]}],
+    environment={
         'bounds_m': [[-1.0, -3.0], [5.0, 3.0]], 'slip_variation_period_s': 5.0,
         'default_mu': 1.0, 'default_variation': 0.05,
         'areas': [{'name': 'patch', 'polygon_m': [[1.0, -1.0], [3.0, -1.0], [3.0, 1.0],
                                                   [1.0, 1.0]],
-                   'mu_left': 0.97, 'mu_right': 1.03, 'variation': 0.05}]},
-    'robots': [{'name': 'r1', 'waypoints_m': [[0.0, 0.0], [4.0, 0.0]]},
-               {'name': 'r2', 'waypoints_m': [[2.0, -2.0], [2.0, 2.0]]}],
-}
+                   'mu_left': 0.97, 'mu_right': 1.03, 'variation': 0.05}]})
 REQUESTS = ['--request-mean', '2', '--request-sd', '2', '--request-max', '5']
 FIGURES = ('fig3_distances.png', 'fig4_tracking_errors.png', 'fig5_velocities.png',
            'fig6_snapshot.png', 'schedule.png')

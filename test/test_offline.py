@@ -32,6 +32,7 @@ from skidsync_ros.core.windows import (alpha_grid_size, candidate_piece_pairs,
                                        interval_hull, negate_intervals, pair_windows)
 from skidsync_ros.core.verification import sampled_invariance_check, tube_from_delays
 from skidsync_ros.tools import offline as offline_tool
+from fixtures import small_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_SCENARIO = ROOT / 'config' / 'paper_scenario.yaml'
@@ -40,23 +41,9 @@ REGENERATE = '.venv/bin/offline config/paper_scenario.yaml -o config/paper_delay
 #: Accuracy of the window SOCPs in seconds (core/windows.py: about 1e-6 s).
 SOLVER_TOLERANCE_S = 1e-6
 
-SMALL = {
-    'name': 'small_offline',
-    'robot': {'footprint_width_m': 0.5, 'footprint_length_m': 0.7, 'track_gauge_m': 0.45,
-              'gear_radius_m': 0.08},
-    'nominal_speed_mps': 0.2,
-    'control': {'sampling_time_s': 0.1, 'max_delay_s': 0.2, 'slip_band': 0.1,
-                'odometry_noise_xy_m': 0.002, 'odometry_noise_theta_rad': 0.002},
-    'limits': {'error_x_m': 0.35, 'error_y_m': 0.45, 'error_theta_deg': 60.0,
-               'speed_min_mps': 0.0, 'speed_max_mps': 0.4, 'yaw_rate_max_degps': 35.0},
-    'initial_error': {'x_m': 0.03, 'y_m': 0.03, 'theta_deg': 2.0},
-    'tube': {'corner_level_max': 3.0, 'max_turn_rate_degps': 6.0,
-             'lambda_grid': [0.95, 0.97], 'level_excess_ratio': 0.25},
-    'environment': {'bounds_m': [[0.0, 0.0], [20.0, 12.0]], 'slip_variation_period_s': 5.0,
-                    'default_mu': 1.0, 'default_variation': 0.05, 'areas': []},
-    'robots': [{'name': 'a', 'waypoints_m': [[1.0, 2.0], [10.0, 2.0], [10.0, 10.0]]},
-               {'name': 'b', 'waypoints_m': [[6.0, 8.0], [6.0, 1.0]]}],
-}
+SMALL = small_scenario('small_offline', [
+    {'name': 'a', 'waypoints_m': [[1.0, 2.0], [10.0, 2.0], [10.0, 10.0]]},
+    {'name': 'b', 'waypoints_m': [[6.0, 8.0], [6.0, 1.0]]}])
 
 
 def small(robots: list[dict[str, Any]] | None = None) -> Scenario:
