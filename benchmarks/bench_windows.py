@@ -4,7 +4,7 @@ Benchmark of the offline windows stage: exact SOCP method vs the paper's alpha g
 Usage::
 
     .venv/bin/python benchmarks/bench_windows.py [--quick] [--paper-max-robots N]
-                                                 [--jobs J] [--seed S]
+                                                 [--jobs J] [--seed S] [--repeat R]
 
 Cases: seeded random polyline fleets of N = 3, 10 and 20 robots (10-20 segments each; the
 20-robot fleet has exactly 15 segments per robot) in an area of 20 x 12 m scaled with
@@ -14,12 +14,14 @@ both ends; plus the paper scenario (config/paper_scenario.yaml through
 ``skidsync_ros.core.offline.scenario_tube_pieces``) when that is available.
 
 For each case the windows stage (:func:`skidsync_ros.core.windows.fleet_windows`) is timed
-with the exact method and with the paper method in the same run, and the two results are
-compared: ``max |diff|`` is the largest Hausdorff distance between the two unions over all
-robot pairs, and they agree when the paper union lies inside the exact one (to 1e-5 s) and
-is within one alpha step of time (``duration / N_AB``, about Ts) of it. The 20-robot case is
-also timed with the exact method on ``--jobs`` worker processes. Pre-check statistics (how
-many piece pairs reach a solver) are printed too.
+with the exact method, with the exact method without its covered-pair skip
+(``skip_covered=False``: every piece pair past the pre-checks is solved) and with the paper
+method, in the same run, and the results are compared: the two exact runs must be
+identical; ``max |diff|`` is the largest Hausdorff distance between the exact and the paper
+unions over all robot pairs, and they agree when the paper union lies inside the exact one
+(to 1e-5 s) and is within one alpha step of time (``duration / N_AB``, about Ts) of it.
+The 20-robot case is also timed with the exact method on ``--jobs`` worker processes.
+Pre-check statistics (how many piece pairs reach a solver) are printed too.
 """
 
 from __future__ import annotations
@@ -107,15 +109,20 @@ def paper_scenario() -> tuple[Optional[tuple[Fleet, float, float, float]], str]:
     return scenario_tube_pieces(load_scenario(SCENARIO)), ''
 
 
-def screened_pairs(fleet: Fleet, safety: float) -> tuple[int, int]:
-    """(all piece pairs, piece pairs that survive the pre-checks) over all robot pairs."""
+def screened_pairs(fleet: Fleet, safety: float) -> tuple[int, int, int]:
+    """
+    Piece pairs over all robot pairs: all, past the pre-checks, and solved by the exact method.
+
+    The last count is after the covered-pair skip.
+    """
     names = list(fleet)
-    total = kept = 0
+    total = kept = solved = 0
     for a, first in enumerate(names):
         for second in names[a + 1:]:
             total += len(fleet[first]) * len(fleet[second])
             kept += len(wmod.candidate_piece_pairs(fleet[first], fleet[second], safety))
-    return total, kept
+            solved += wmod.solved_piece_pairs(fleet[first], fleet[second], safety)
+    return total, kept, solved
 
 
 def compare(exact: Windows, paper: Windows, fleet: Fleet, sampling_time: float,
@@ -136,12 +143,16 @@ def compare(exact: Windows, paper: Windows, fleet: Fleet, sampling_time: float,
 
 
 def timed(fleet: Fleet, safety: float, method: str, jobs: int, sampling_time: float,
-          speed: float) -> tuple[float, Windows]:
-    """Wall time of one fleet_windows call."""
-    start = time.perf_counter()
-    found = wmod.fleet_windows(fleet, safety, method=method, jobs=jobs,
-                               sampling_time=sampling_time, nominal_speed=speed)
-    return time.perf_counter() - start, found
+          speed: float, skip_covered: bool = True, repeat: int = 1) -> tuple[float, Windows]:
+    """Median wall time of ``repeat`` fleet_windows calls, and the (last) result."""
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        found = wmod.fleet_windows(fleet, safety, method=method, jobs=jobs,
+                                   sampling_time=sampling_time, nominal_speed=speed,
+                                   skip_covered=skip_covered)
+        times.append(time.perf_counter() - start)
+    return float(np.median(times)), found
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -155,6 +166,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument('--jobs', type=int, default=2,
                         help='worker processes for the extra parallel exact run (default 2)')
     parser.add_argument('--seed', type=int, default=2026)
+    parser.add_argument('--repeat', type=int, default=5,
+                        help='exact-method timings are the median of this many runs '
+                             '(the paper method runs once); default 5')
     args = parser.parse_args(argv)
 
     # Build both cached SOCPs before timing anything (done once per process).
@@ -175,36 +189,43 @@ def main(argv: Optional[list[str]] = None) -> int:
     else:
         cases.insert(0, ('paper scenario', *scenario))
 
-    header = (f'{"case":<28} {"pieces":>7} {"solved":>7} {"exact s":>9} {"paper s":>9} '
-              f'{"paper/exact":>11} {"max|diff| s":>11} {"agree":>5}')
+    header = (f'{"case":<28} {"pieces":>7} {"checked":>7} {"solved":>6} {"exact s":>8} '
+              f'{"all s":>7} {"same":>4} {"paper s":>8} {"paper/exact":>11} '
+              f'{"paper/all":>9} {"max|diff| s":>11} {"agree":>5}')
     print(header)
     print('-' * len(header))
     for label, fleet, safety, sampling_time, speed in cases:
-        total, kept = screened_pairs(fleet, safety)
-        exact_time, exact = timed(fleet, safety, 'exact', 1, sampling_time, speed)
-        row = f'{label:<28} {total:>7} {kept:>7} {exact_time:>9.3f}'
+        total, kept, solved = screened_pairs(fleet, safety)
+        exact_time, exact = timed(fleet, safety, 'exact', 1, sampling_time, speed,
+                                  repeat=args.repeat)
+        every_time, every = timed(fleet, safety, 'exact', 1, sampling_time, speed,
+                                  skip_covered=False, repeat=args.repeat)
+        row = (f'{label:<28} {total:>7} {kept:>7} {solved:>6} {exact_time:>8.3f} '
+               f'{every_time:>7.3f} {"yes" if every == exact else "NO":>4}')
         if label == 'paper scenario' or len(fleet) <= args.paper_max_robots:
             paper_time, paper = timed(fleet, safety, 'paper', 1, sampling_time, speed)
             worst, agree = compare(exact, paper, fleet, sampling_time, speed)
-            row += (f' {paper_time:>9.2f} {paper_time / exact_time:>11.1f} {worst:>11.4f} '
+            row += (f' {paper_time:>8.2f} {paper_time / exact_time:>11.1f} '
+                    f'{paper_time / every_time:>9.1f} {worst:>11.4f} '
                     f'{"yes" if agree else "NO":>5}')
         else:
-            row += f' {"skipped":>9} {"-":>11} {"-":>11} {"-":>5}'
+            row += f' {"skipped":>8} {"-":>11} {"-":>9} {"-":>11} {"-":>5}'
         print(row, flush=True)
         if len(fleet) == 20:
             parallel_time, parallel = timed(fleet, safety, 'exact', args.jobs,
                                             sampling_time, speed)
             same = 'identical' if parallel == exact else 'DIFFERENT'
-            print(f'{label + f" jobs={args.jobs}":<28} {total:>7} {kept:>7} '
-                  f'{parallel_time:>9.3f}   (exact, {args.jobs} processes; result {same})',
+            print(f'{label + f" jobs={args.jobs}":<28} {total:>7} {kept:>7} {solved:>6} '
+                  f'{parallel_time:>8.3f}   (exact, {args.jobs} processes; result {same})',
                   flush=True)
     skipped = [label for label, fleet, *_ in cases
                if label != 'paper scenario' and len(fleet) > args.paper_max_robots]
     if skipped:
         print(f'paper method skipped (--paper-max-robots {args.paper_max_robots}): '
               + ', '.join(skipped))
-    print('pieces: piece pairs over all robot pairs; solved: pairs past the box and capsule '
-          'pre-checks')
+    print('pieces: piece pairs over all robot pairs; checked: past the box and capsule '
+          'pre-checks; solved: handed to the SOCPs after the covered-pair skip; all s: exact '
+          'method solving every checked pair (skip_covered=False); same: identical windows')
     return 0
 
 

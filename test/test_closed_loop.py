@@ -308,13 +308,17 @@ class Driver(Node):
         self._used = -1
         self.clients_ = {robot: self.create_client(Trigger, f'/{robot}/request_start')
                          for robot in ROBOTS}
-        self.ack_pub = self.create_publisher(Header, '/lockstep_ack', 10)
-        self.create_subscription(Clock, '/clock', self._on_clock, 10)
+        # Created once this node's own subscriptions have matched the simulation's
+        # publishers (:meth:`_ensure_ack_publisher`): the simulation starts only when it
+        # sees a /lockstep_ack publisher, so the first /clock and poses cannot be lost to
+        # the discovery race (a reader that matches a moment after the writer).
+        self.ack_pub: Optional[Any] = None
+        self._inputs = [self.create_subscription(Clock, '/clock', self._on_clock, 10)]
         self.create_subscription(Float64, '/min_distance',
                                  lambda msg: self.min_distances.append(msg.data), 100)
         for robot in ROBOTS:
-            self.create_subscription(PoseStamped, f'/{robot}/pose',
-                                     lambda msg, r=robot: self._on_pose(r, msg), 100)
+            self._inputs.append(self.create_subscription(
+                PoseStamped, f'/{robot}/pose', lambda msg, r=robot: self._on_pose(r, msg), 100))
             self.create_subscription(PathMsg, f'/{robot}/plan',
                                      lambda msg, r=robot: self._on_plan(r, msg), LATCHED)
             self.create_subscription(DiagnosticStatus, f'/{robot}/tracker_status',
@@ -345,8 +349,16 @@ class Driver(Node):
         offsets = [(stamp_ns(p.header.stamp) - start) * 1e-9 for p in msg.poses]
         return trajectory_from_stamps(positions, offsets, self.nominal_speed), start * 1e-9
 
+    def _ensure_ack_publisher(self) -> bool:
+        """Create the /lockstep_ack publisher once /clock and every pose topic matched."""
+        if self.ack_pub is None and all(sub.get_publisher_count() > 0 for sub in self._inputs):
+            self.ack_pub = self.create_publisher(Header, '/lockstep_ack', 10)
+        return self.ack_pub is not None
+
     def poll(self, request_ready: Callable[[int], bool] = lambda t: True) -> None:
         """Make the requests due now and acknowledge the period once it is complete."""
+        if not self._ensure_ack_publisher():
+            return
         t = self.clock_ns
         if t is None or (self.acked and t <= self.acked[-1]):
             return

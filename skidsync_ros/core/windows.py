@@ -189,16 +189,28 @@ class _Piece:
         return self.piece.t_end - self.piece.t_start
 
 
-def _square_root(shape: np.ndarray) -> np.ndarray:
-    """Return L with ``L L' = shape`` (symmetric square root; works for PSD shapes)."""
+def _square_root(shape: np.ndarray) -> tuple[np.ndarray, float]:
+    """
+    Return L with ``L L' = shape`` (symmetric square root) and ``||L||_2``.
+
+    Works for PSD shapes; ``||L||_2 = sqrt(lambda_max(shape))`` is the capsule radius.
+    """
     matrix = np.asarray(shape, dtype=float)
     if matrix.shape != (2, 2) or not np.all(np.isfinite(matrix)):
         raise InputError(f'tube shape must be a finite 2 x 2 matrix, got {matrix.tolist()}')
-    sym = 0.5 * (matrix + matrix.T)
-    values, vectors = np.linalg.eigh(sym)
-    if values[0] < -1e-12 * max(1.0, abs(values[-1])):
-        raise InputError(f'tube shape {sym.tolist()} is not positive semidefinite')
-    return (vectors * np.sqrt(np.clip(values, 0.0, None))) @ vectors.T
+    a, b, c = float(matrix[0, 0]), 0.5 * float(matrix[0, 1] + matrix[1, 0]), float(matrix[1, 1])
+    half_gap = math.hypot(0.5 * (a - c), b)
+    largest = 0.5 * (a + c) + half_gap
+    smallest = 0.5 * (a + c) - half_gap
+    if smallest < -1e-12 * max(1.0, abs(largest)):
+        raise InputError(f'tube shape {[[a, b], [b, c]]} is not positive semidefinite')
+    # Closed form for 2 x 2: sqrt(A) = (A + sqrt(det A) I) / sqrt(tr A + 2 sqrt(det A)).
+    root_det = math.sqrt(max(a * c - b * b, 0.0))
+    scale = math.sqrt(max(a + c + 2.0 * root_det, 0.0))
+    if scale == 0.0:
+        return np.zeros((2, 2)), 0.0
+    root = np.array([[a + root_det, b], [b, c + root_det]]) / scale
+    return root, math.sqrt(max(largest, 0.0))
 
 
 def _prepare(piece: TubePiece) -> _Piece:
@@ -216,8 +228,7 @@ def _prepare(piece: TubePiece) -> _Piece:
     if not bounded and not dwell:
         raise InputError(f'tube piece of segment {piece.segment} has an infinite time '
                          'bound but moves (only dwell pieces may be unbounded in time)')
-    root = _square_root(piece.shape)
-    reach = float(np.linalg.norm(root, 2))
+    root, reach = _square_root(piece.shape)
     low, high = piece.bounding_box()
     return _Piece(piece, start, end, root, reach, np.asarray(low, float),
                   np.asarray(high, float), bounded, dwell)
@@ -427,26 +438,38 @@ def _unit(value: object) -> float:
 
 # --------------------------------------------------------------------------- pruning
 
-def _point_segment_distance(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    d = b - a
-    length2 = float(d @ d)
-    s = 0.0 if length2 == 0.0 else min(max(float((point - a) @ d) / length2, 0.0), 1.0)
-    return float(np.linalg.norm(point - a - s * d))
+def _point_segment_distance(px: float, py: float, ax: float, ay: float, bx: float,
+                            by: float) -> float:
+    dx, dy = bx - ax, by - ay
+    length2 = dx * dx + dy * dy
+    s = 0.0 if length2 == 0.0 else min(max(((px - ax) * dx + (py - ay) * dy) / length2, 0.0),
+                                       1.0)
+    return math.hypot(px - ax - s * dx, py - ay - s * dy)
 
 
-def _orientation(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> float:
-    return float((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+def _orientation(ax: float, ay: float, bx: float, by: float, cx: float, cy: float) -> float:
+    return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
 
 
 def segment_distance(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> float:
-    """Exact distance between the 2-D segments [a, b] and [c, d] (0 if they cross)."""
-    a, b, c, d = (np.asarray(v, dtype=float) for v in (a, b, c, d))
-    if (_orientation(a, b, c) * _orientation(a, b, d) < 0.0
-            and _orientation(c, d, a) * _orientation(c, d, b) < 0.0):
+    """
+    Exact distance between the 2-D segments [a, b] and [c, d] (0 if they cross).
+
+    Plain floats: it runs for every piece pair past the box test.
+    """
+    ax, ay = float(a[0]), float(a[1])
+    bx, by = float(b[0]), float(b[1])
+    cx, cy = float(c[0]), float(c[1])
+    dx, dy = float(d[0]), float(d[1])
+    if (_orientation(ax, ay, bx, by, cx, cy) * _orientation(ax, ay, bx, by, dx, dy) < 0.0
+            and _orientation(cx, cy, dx, dy, ax, ay) * _orientation(cx, cy, dx, dy, bx, by)
+            < 0.0):
         return 0.0
     # Otherwise the minimum is attained at an endpoint of one segment (in 2-D).
-    return min(_point_segment_distance(a, c, d), _point_segment_distance(b, c, d),
-               _point_segment_distance(c, a, b), _point_segment_distance(d, a, b))
+    return min(_point_segment_distance(ax, ay, cx, cy, dx, dy),
+               _point_segment_distance(bx, by, cx, cy, dx, dy),
+               _point_segment_distance(cx, cy, ax, ay, bx, by),
+               _point_segment_distance(dx, dy, ax, ay, bx, by))
 
 
 def _may_conflict(piece_i: _Piece, piece_j: _Piece, safety_distance: float) -> bool:
@@ -461,6 +484,11 @@ def _may_conflict(piece_i: _Piece, piece_j: _Piece, safety_distance: float) -> b
     if (np.any(piece_i.low > piece_j.high + safety_distance)
             or np.any(piece_j.low > piece_i.high + safety_distance)):
         return False
+    return _capsules_meet(piece_i, piece_j, safety_distance)
+
+
+def _capsules_meet(piece_i: _Piece, piece_j: _Piece, safety_distance: float) -> bool:
+    """Test 2 of :func:`_may_conflict` alone (the boxes are tested vectorised)."""
     reach = _radius(piece_i, piece_j, safety_distance) + piece_i.reach + piece_j.reach
     return segment_distance(piece_i.start, piece_i.end, piece_j.start, piece_j.end) <= reach
 
@@ -474,6 +502,149 @@ def pieces_may_conflict(piece_i: TubePiece, piece_j: TubePiece,
     so a True answer still needs the SOCPs.
     """
     return _may_conflict(_prepare(piece_i), _prepare(piece_j), safety_distance)
+
+
+# --------------------------------------------------------------------------- outer bounds
+
+#: Relative and absolute padding of the disc radius in :func:`_disc_extremes`, and
+#: the padding (seconds) of the outer interval of :func:`_outer_window`. They only widen
+#: the outer bound, so rounding cannot make it miss a conflicting time.
+OUTER_PAD = 1e-9
+
+
+def _disc_extremes(offset: np.ndarray, dir_i: np.ndarray, dir_j: np.ndarray, radius: float,
+                   cost: tuple[float, float]) -> Optional[tuple[float, float]]:
+    """
+    Min and max of ``cost @ z`` over ``{z in [0, 1]^2: ||offset + M z|| <= radius}``.
+
+    ``M = [dir_i, -dir_j]`` and ``z = (alpha, beta)``: the (transformed) centre gap of two
+    pieces at their fractions alpha and beta is within ``radius``. A two-variable convex
+    problem solved in closed form: an optimum lies at a box vertex inside the disc, where a
+    box edge meets the circle, or (``M`` regular) at the point of the ellipse
+    ``||offset + M z|| = radius`` whose normal is ``cost``. When ``M`` is singular the set
+    is a strip and the optimum over its intersection with the box lies on the box boundary,
+    so the first two kinds suffice. Returns None if no candidate is feasible (the set is
+    empty). Plain floats: this runs for every candidate piece pair, and numpy's per-call
+    overhead would dominate.
+    """
+    ox, oy = float(offset[0]), float(offset[1])
+    columns = ((float(dir_i[0]), float(dir_i[1])), (-float(dir_j[0]), -float(dir_j[1])))
+    limit = radius * (1.0 + OUTER_PAD) + OUTER_PAD
+    limit2 = limit * limit
+    candidates = [(0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)]
+    for axis in (0, 1):             # edges z[axis] = 0 or 1, the other coordinate free
+        fixed_x, fixed_y = columns[axis]
+        slope_x, slope_y = columns[1 - axis]
+        a = slope_x * slope_x + slope_y * slope_y
+        if a <= 0.0:
+            continue
+        for fixed in (0.0, 1.0):
+            base_x, base_y = ox + fixed * fixed_x, oy + fixed * fixed_y
+            b = 2.0 * (base_x * slope_x + base_y * slope_y)
+            c = base_x * base_x + base_y * base_y - limit2
+            disc = b * b - 4.0 * a * c
+            if disc < 0.0:
+                continue
+            for root in ((-b - math.sqrt(disc)) / (2.0 * a), (-b + math.sqrt(disc)) / (2.0 * a)):
+                free = min(max(root, 0.0), 1.0)
+                candidates.append((fixed, free) if axis == 0 else (free, fixed))
+    (m00, m10), (m01, m11) = columns
+    determinant = m00 * m11 - m01 * m10
+    scale = max(abs(m00), abs(m01), abs(m10), abs(m11))
+    if abs(determinant) > 1e-12 * scale * scale and scale > 0.0:
+        # z = M^-1 (y - offset) with ||y|| = limit; cost @ z is largest where y || M^-T cost.
+        inv00, inv01 = m11 / determinant, -m01 / determinant
+        inv10, inv11 = -m10 / determinant, m00 / determinant
+        normal_x = inv00 * cost[0] + inv10 * cost[1]
+        normal_y = inv01 * cost[0] + inv11 * cost[1]
+        length = math.hypot(normal_x, normal_y)
+        if length > 0.0:
+            for sign in (-1.0, 1.0):
+                y_x = sign * limit * normal_x / length - ox
+                y_y = sign * limit * normal_y / length - oy
+                candidates.append((inv00 * y_x + inv01 * y_y, inv10 * y_x + inv11 * y_y))
+    low, high = math.inf, -math.inf
+    for alpha, beta in candidates:
+        if not (-OUTER_PAD <= alpha <= 1.0 + OUTER_PAD and -OUTER_PAD <= beta <= 1.0 + OUTER_PAD):
+            continue
+        gap_x = ox + m00 * alpha + m01 * beta
+        gap_y = oy + m10 * alpha + m11 * beta
+        if gap_x * gap_x + gap_y * gap_y <= limit2 * (1.0 + 1e-9):
+            value = cost[0] * alpha + cost[1] * beta
+            low, high = min(low, value), max(high, value)
+    if low > high:
+        return None
+    return low, high
+
+
+def _outer_metric(piece_i: _Piece, piece_j: _Piece, radius: float) -> np.ndarray:
+    """
+    Return S with ``||S x|| <= 1`` on an ellipse that contains ``E_i + E_j + ball(radius)``.
+
+    ``E(W_i) + E(W_j) + E(r^2 I)`` (Minkowski sum) lies in ``E(sum_k W_k / w_k)`` for any
+    positive weights summing to 1 (support functions and Cauchy-Schwarz; Boyd et al.,
+    LMIs in System and Control Theory, sect. 3.7.4); the weights ``w_k ~ sqrt(tr W_k)``
+    minimise the trace. S is the upper Cholesky factor of the inverse shape.
+    """
+    # Shapes as (xx, xy, yy), plain floats (this runs for every candidate piece pair).
+    shapes = [(float(s[0, 0]), 0.5 * float(s[0, 1] + s[1, 0]), float(s[1, 1]))
+              for s in (piece_i.piece.shape, piece_j.piece.shape)]
+    shapes.append((radius * radius, 0.0, radius * radius))
+    sizes = [math.sqrt(max(xx + yy, 0.0)) for xx, _, yy in shapes]
+    total = sum(sizes)
+    xx = xy = yy = 0.0
+    for (s_xx, s_xy, s_yy), size in zip(shapes, sizes):
+        if size > 0.0:
+            weight = total / size
+            xx, xy, yy = xx + s_xx * weight, xy + s_xy * weight, yy + s_yy * weight
+    determinant = xx * yy - xy * xy     # > 0: the ball term alone is positive definite
+    p, q, r = yy / determinant, -xy / determinant, xx / determinant   # the inverse shape
+    return np.array([[math.sqrt(p), q / math.sqrt(p)], [0.0, math.sqrt(max(r - q * q / p, 0.0))]])
+
+
+def _outer_window(piece_i: _Piece, piece_j: _Piece,
+                  safety_distance: float) -> Optional[Interval]:
+    """
+    Return a closed interval that contains the piece pair's exact window (None if empty).
+
+    In the conflict set of :func:`piece_pair_window` the centre gap
+    ``c_i(alpha) - c_j(beta)`` lies in the Minkowski sum of both tubes and the threshold
+    ball, hence in the ellipse of :func:`_outer_metric`; :func:`_disc_extremes` gives the
+    extremes of the times over that set in closed form. The windows of stationary
+    (unbounded) dwell pieces follow as in :func:`piece_pair_window`. Used to skip the SOCPs
+    of a pair whose window the union already covers (:func:`_solve_robot_pair`); never
+    used as a window itself.
+    """
+    metric = _outer_metric(piece_i, piece_j, _radius(piece_i, piece_j, safety_distance))
+    dir_i = piece_i.end - piece_i.start if piece_i.bounded else np.zeros(2)
+    dir_j = piece_j.end - piece_j.start if piece_j.bounded else np.zeros(2)
+    offset, dir_i, dir_j = metric @ (piece_i.start - piece_j.start), metric @ dir_i, metric @ dir_j
+    times_i = (piece_i.piece.t_start, piece_i.piece.t_end)
+    times_j = (piece_j.piece.t_start, piece_j.piece.t_end)
+    if piece_i.bounded and piece_j.bounded:
+        span_i, span_j = piece_i.span, piece_j.span
+        found = _disc_extremes(offset, dir_i, dir_j, 1.0, (span_i, -span_j))
+        if found is None:
+            return None
+        base = times_i[0] - times_j[0]
+        return (base + found[0] - OUTER_PAD, base + found[1] + OUTER_PAD)
+    if piece_j.bounded:
+        found = _disc_extremes(offset, dir_i, dir_j, 1.0, (0.0, 1.0))
+        if found is None:
+            return None
+        t_lo = times_j[0] + found[0] * piece_j.span
+        t_hi = times_j[0] + found[1] * piece_j.span
+        return (times_i[0] - t_hi - OUTER_PAD, times_i[1] - t_lo + OUTER_PAD)
+    if piece_i.bounded:
+        found = _disc_extremes(offset, dir_i, dir_j, 1.0, (1.0, 0.0))
+        if found is None:
+            return None
+        t_lo = times_i[0] + found[0] * piece_i.span
+        t_hi = times_i[0] + found[1] * piece_i.span
+        return (t_lo - times_j[1] - OUTER_PAD, t_hi - times_j[0] + OUTER_PAD)
+    if _disc_extremes(offset, dir_i, dir_j, 1.0, (0.0, 0.0)) is None:
+        return None
+    return (times_i[0] - times_j[1], times_i[1] - times_j[0])
 
 
 # --------------------------------------------------------------------------- one piece pair
@@ -630,7 +801,8 @@ def _check_safety(safety_distance: float) -> None:
 def pair_windows(pieces_i: Sequence[TubePiece], pieces_j: Sequence[TubePiece],
                  safety_distance: float, method: str = 'exact',
                  sampling_time: Optional[float] = None,
-                 nominal_speed: Optional[float] = None) -> list[Interval]:
+                 nominal_speed: Optional[float] = None,
+                 skip_covered: bool = True) -> list[Interval]:
     """
     Forbidden offsets ``start_j - start_i`` of two robots: a union of open intervals.
 
@@ -639,12 +811,15 @@ def pair_windows(pieces_i: Sequence[TubePiece], pieces_j: Sequence[TubePiece],
     :func:`piece_pair_window` (``method='exact'``) or :func:`paper_pair_window`
     (``method='paper'``, which needs ``sampling_time`` and ``nominal_speed``). The result is
     merged by :func:`merge_intervals`: sorted, disjoint. The paper keeps only the hull
-    (eq. 36); the union is what exact scheduling needs (paper-notes 3).
+    (eq. 36); the union is what exact scheduling needs (paper-notes 3). With
+    ``skip_covered`` (the default) the exact method leaves out the piece pairs whose window
+    the union already covers (:func:`_solve_robot_pair`); the union is the same.
     """
     _check_safety(safety_distance)
     _check_method(method, sampling_time, nominal_speed)
     return _robot_pair_windows(_RobotPieces(pieces_i), _RobotPieces(pieces_j),
-                               safety_distance, method, sampling_time, nominal_speed)
+                               safety_distance, method, sampling_time, nominal_speed,
+                               skip_covered)
 
 
 class _RobotPieces:
@@ -664,7 +839,7 @@ def _candidates(robot_i: _RobotPieces, robot_j: _RobotPieces,
              | np.any(robot_j.low[None, :, :] > robot_i.high[:, None, :] + safety_distance,
                       axis=2))
     return [(int(a), int(b)) for a, b in np.argwhere(~apart)
-            if _may_conflict(robot_i.pieces[a], robot_j.pieces[b], safety_distance)]
+            if _capsules_meet(robot_i.pieces[a], robot_j.pieces[b], safety_distance)]
 
 
 def candidate_piece_pairs(pieces_i: Sequence[TubePiece], pieces_j: Sequence[TubePiece],
@@ -681,20 +856,100 @@ def candidate_piece_pairs(pieces_i: Sequence[TubePiece], pieces_j: Sequence[Tube
 
 def _robot_pair_windows(robot_i: _RobotPieces, robot_j: _RobotPieces, safety_distance: float,
                         method: str, sampling_time: Optional[float],
-                        nominal_speed: Optional[float]) -> list[Interval]:
+                        nominal_speed: Optional[float],
+                        skip_covered: bool = True) -> list[Interval]:
     """:func:`pair_windows` on prepared robots (arguments already checked)."""
+    return _solve_robot_pair(robot_i, robot_j, safety_distance, method, sampling_time,
+                             nominal_speed, skip_covered)[0]
+
+
+def _uncovered_length(interval: Interval, union: list[Interval]) -> float:
+    """Length of the part of ``interval`` outside the sorted, disjoint ``union`` (may be inf)."""
+    lo, hi = interval
+    cursor, outside = lo, 0.0
+    for u_lo, u_hi in union:
+        if u_hi <= lo or u_lo >= hi:
+            continue
+        if u_lo > cursor:
+            outside += u_lo - cursor
+        cursor = max(cursor, u_hi)
+    if hi > cursor:
+        outside += hi - cursor
+    return outside
+
+
+def _covered(interval: Interval, union: list[Interval]) -> bool:
+    """Return True if one interval of the (merged) union contains ``interval``."""
+    return any(u_lo <= interval[0] and interval[1] <= u_hi for u_lo, u_hi in union)
+
+
+def _solve_robot_pair(robot_i: _RobotPieces, robot_j: _RobotPieces, safety_distance: float,
+                      method: str, sampling_time: Optional[float],
+                      nominal_speed: Optional[float],
+                      skip_covered: bool) -> tuple[list[Interval], int]:
+    """
+    Windows of a robot pair and the number of piece pairs handed to a solver.
+
+    Exact method with ``skip_covered``: every candidate piece pair gets the closed-form
+    outer interval of :func:`_outer_window`, which contains its exact window. The pairs
+    are solved greedily, the one whose outer interval sticks out of the union found so
+    far by the largest length first, and a pair whose outer interval already lies inside
+    one interval of the union is never solved: its window would not change the merged
+    union (it lies inside a merged interval, so it can neither extend nor join intervals).
+    The result is therefore the same union as solving every pair; only the number of
+    SOCPs drops. The paper method solves every candidate, as printed.
+    """
+    candidates = _candidates(robot_i, robot_j, safety_distance)
     intervals: list[Interval] = []
-    for a, b in _candidates(robot_i, robot_j, safety_distance):
-        piece_i, piece_j = robot_i.pieces[a], robot_j.pieces[b]
-        if method == 'exact':
-            window = _pair_window(piece_i, piece_j, safety_distance)
+    if method != 'exact':
+        assert sampling_time is not None and nominal_speed is not None
+        for a, b in candidates:
+            intervals.extend(_paper_window(robot_i.pieces[a], robot_j.pieces[b],
+                                           safety_distance, sampling_time, nominal_speed))
+        return merge_intervals(intervals), len(candidates)
+    if not skip_covered:
+        for a, b in candidates:
+            window = _pair_window(robot_i.pieces[a], robot_j.pieces[b], safety_distance)
             if window is not None:
                 intervals.append(window)
-        else:
-            assert sampling_time is not None and nominal_speed is not None
-            intervals.extend(_paper_window(piece_i, piece_j, safety_distance, sampling_time,
-                                           nominal_speed))
-    return merge_intervals(intervals)
+        return merge_intervals(intervals), len(candidates)
+    pending: list[tuple[Interval, int, int]] = []
+    for a, b in candidates:
+        piece_i, piece_j = robot_i.pieces[a], robot_j.pieces[b]
+        outer = _outer_window(piece_i, piece_j, safety_distance)
+        if outer is not None:   # None: the outer set is empty, so the pair never conflicts
+            pending.append((outer, a, b))
+    union: list[Interval] = []
+    solved = 0
+    while True:
+        pending = [item for item in pending if not _covered(item[0], union)]
+        if not pending:
+            break
+        chosen = max(range(len(pending)),
+                     key=lambda k: _uncovered_length(pending[k][0], union))
+        _, a, b = pending.pop(chosen)
+        solved += 1
+        window = _pair_window(robot_i.pieces[a], robot_j.pieces[b], safety_distance)
+        if window is not None:
+            union = merge_intervals(union + [window])
+    return union, solved
+
+
+def solved_piece_pairs(pieces_i: Sequence[TubePiece], pieces_j: Sequence[TubePiece],
+                       safety_distance: float, method: str = 'exact',
+                       sampling_time: Optional[float] = None,
+                       nominal_speed: Optional[float] = None,
+                       skip_covered: bool = True) -> int:
+    """
+    Return how many piece pairs :func:`pair_windows` hands to a solver, for benchmarks.
+
+    For the exact method with ``skip_covered`` this is after the covered-pair skip of
+    :func:`_solve_robot_pair`; otherwise every pair past the pre-checks.
+    """
+    _check_safety(safety_distance)
+    _check_method(method, sampling_time, nominal_speed)
+    return _solve_robot_pair(_RobotPieces(pieces_i), _RobotPieces(pieces_j), safety_distance,
+                             method, sampling_time, nominal_speed, skip_covered)[1]
 
 
 # --------------------------------------------------------------------------- fleets
@@ -704,11 +959,12 @@ _WORKER_STATE: dict[str, object] = {}
 
 def _init_worker(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: float,
                  method: str, sampling_time: Optional[float],
-                 nominal_speed: Optional[float]) -> None:
+                 nominal_speed: Optional[float], skip_covered: bool = True) -> None:
     """Prepare every robot's pieces once per process."""
     _WORKER_STATE.update(
         robots={name: _RobotPieces(pieces) for name, pieces in pieces_by_robot.items()},
-        options=(float(safety_distance), method, sampling_time, nominal_speed))
+        options=(float(safety_distance), method, sampling_time, nominal_speed,
+                 skip_covered))
 
 
 def _worker_pair(first: str, second: str) -> tuple[str, str, list[Interval]]:
@@ -738,7 +994,8 @@ def fleet_windows(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: 
                   method: str = 'exact', jobs: int = 1,
                   progress: Optional[ProgressCallback] = None,
                   sampling_time: Optional[float] = None,
-                  nominal_speed: Optional[float] = None) -> dict[tuple[str, str], list[Interval]]:
+                  nominal_speed: Optional[float] = None,
+                  skip_covered: bool = True) -> dict[tuple[str, str], list[Interval]]:
     """
     Windows of every ordered robot pair (eqs. 22-36 for a fleet).
 
@@ -751,6 +1008,7 @@ def fleet_windows(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: 
     (:func:`_pool_context`); every solve starts from scratch, so the result is identical
     to ``jobs = 1``. ``progress``, if given, is called in this process as
     ``progress(done_pairs, total_pairs, 'first-second')`` after each pair.
+    ``skip_covered`` is passed on to :func:`pair_windows`.
     """
     _check_safety(safety_distance)
     _check_method(method, sampling_time, nominal_speed)
@@ -767,7 +1025,7 @@ def fleet_windows(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: 
             progress(len(found), len(pairs), f'{first}-{second}')
 
     state = ({name: list(pieces) for name, pieces in pieces_by_robot.items()},
-             float(safety_distance), method, sampling_time, nominal_speed)
+             float(safety_distance), method, sampling_time, nominal_speed, bool(skip_covered))
     if jobs == 1 or len(pairs) <= 1:
         _init_worker(*state)
         try:
