@@ -48,6 +48,10 @@ Implementation notes:
   variables, separable objective); the paper method's (22) and (27) likewise.
 - Before any solver, piece pairs are pruned by padded bounding boxes and by capsules
   (:func:`pieces_may_conflict`); both tests are conservative.
+- Covered-pair skip (:func:`_solve_robot_pair`): a closed-form outer interval of each
+  pair's window (:func:`_outer_window`) lets the exact method leave out every pair whose
+  window the union already covers; the union is unchanged, and on the shipped scenario
+  11 of 147 candidate pairs reach the solver (docs/benchmarks.md).
 - Dwell pieces with an infinite time bound are stationary: their time is free, so only the
   other piece's time range is optimised (:func:`piece_pair_window`) and the window is
   half-infinite.
