@@ -89,7 +89,9 @@ def test_disc_extremes_match_cvxpy_and_bound_a_grid() -> None:
     for _ in range(150):
         offset, dir_i, dir_j, radius, cost = random_disc_case(rng)
         found = wmod._disc_extremes(offset, dir_i, dir_j, radius, (cost[0], cost[1]))
-        reference = cvxpy_disc_extremes(offset, dir_i, dir_j, radius, cost)
+        # The closed form pads the radius (OUTER_PAD); the reference solves the padded set.
+        padded = radius * (1.0 + wmod.OUTER_PAD) + wmod.OUTER_PAD
+        reference = cvxpy_disc_extremes(offset, dir_i, dir_j, padded, cost)
         gaps = (offset[:, None] + dir_i[:, None] * alpha - dir_j[:, None] * beta)
         inside = np.hypot(gaps[0], gaps[1]) <= radius
         if reference is None:

@@ -512,8 +512,9 @@ def pieces_may_conflict(piece_i: TubePiece, piece_j: TubePiece,
 
 #: Relative and absolute padding of the disc radius in :func:`_disc_extremes`, and
 #: the padding (seconds) of the outer interval of :func:`_outer_window`. They only widen
-#: the outer bound, so rounding cannot make it miss a conflicting time.
-OUTER_PAD = 1e-9
+#: the outer bound, so that neither rounding nor the solver's tolerance (the SOCPs'
+#: near-tangent rescue adds :data:`RESCUE_SLACK`) can put a window outside it.
+OUTER_PAD = 1e-6
 
 
 def _disc_extremes(offset: np.ndarray, dir_i: np.ndarray, dir_j: np.ndarray, radius: float,
