@@ -11,9 +11,10 @@ control:
   sampling_time_s: 0.1           # CHOSEN: Ts = 0.1 s (10 Hz remote control)
   max_delay_s: 0.4               # paper Table I: tau in [0, 400 ms]
   # DEPARTURE (docs/paper-deviations.md): the paper's +-25 % slip band cannot be certified
-  # by our LMIs together with tau_max = 0.4 s and |w| <= 35 deg/s (offline names the
-  # yaw-rate limit as the bound that is too tight). +-10 % is the band we certify.
-  slip_band: 0.10
+  # by our LMIs together with tau_max = 0.4 s, |w| <= 35 deg/s, the departure transient
+  # and 6 deg/s feed-forward turning (offline names control.slip_band as the bound that is
+  # too tight). +-12 % is the band we certify (slip treated at the four corners of the box).
+  slip_band: 0.12
   odometry_noise_xy_m: 0.002     # CHOSEN: bound per axis of the odometry noise
   odometry_noise_theta_rad: 0.002
 limits:                          # paper Table I
@@ -42,17 +43,17 @@ environment:                     # paper: an indoor space with three slip areas
       polygon_m: [[0.0, 0.0], [7.0, 0.0], [7.0, 12.0], [0.0, 12.0]]
       mu_left: 1.0
       mu_right: 1.0
-      variation: 0.10
+      variation: 0.12
     - name: lab
       polygon_m: [[7.0, 0.0], [13.0, 0.0], [13.0, 12.0], [7.0, 12.0]]
       mu_left: 0.97
       mu_right: 1.03
-      variation: 0.07
+      variation: 0.09
     - name: hall
       polygon_m: [[13.0, 0.0], [20.0, 0.0], [20.0, 12.0], [13.0, 12.0]]
       mu_left: 0.95
       mu_right: 0.95
-      variation: 0.05
+      variation: 0.07
 robots:
   # Two crossings (robot2 x robot3 near (10, 7), robot2 x robot1 at (6, 2)) and a close,
   # near-parallel stretch (robot1 and robot3 heading east 1.0-2.3 m apart from x = 12).

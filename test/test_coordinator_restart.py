@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -34,7 +35,7 @@ from skidsync_ros.nodes.coordinator import LATCHED
 sys.path.insert(0, os.path.dirname(__file__))
 from fixtures import make_delays  # noqa: E402
 from test_coordinator import (  # noqa: E402
-    call, coordinator_process, Harness, random_fleet, TIMEOUT, wait_for)
+    coordinator_process, Harness, random_fleet, TIMEOUT, wait_for)
 
 
 def pairs_outside_windows(data: DelaysData, grants: dict[str, Grant]) -> None:
@@ -163,9 +164,27 @@ class Incarnation:
         return self.clients[robot]
 
     def request(self, robot: str) -> dict[str, str]:
-        response = call(self.client(robot))
-        assert response.success, response.message
-        return parse_message(response.message)
+        """
+        Re-request a robot's grant (idempotent), asking again if an answer is lost.
+
+        Right after a restart a DDS service can be ready before the server has matched
+        the client's reply reader, and the first reply is then dropped (a discovery race
+        seen on a loaded machine); asking again is safe because the coordinator answers
+        a re-request with the grant it holds.
+        """
+        client = self.client(robot)
+        assert client.wait_for_service(timeout_sec=TIMEOUT), f'no service {client.srv_name}'
+        for _ in range(3):
+            future = client.call_async(Trigger.Request())
+            deadline = time.monotonic() + TIMEOUT / 3.0
+            while not future.done() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if future.done():
+                response = future.result()
+                assert response.success, response.message
+                return parse_message(response.message)
+            client.remove_pending_request(future)
+        raise AssertionError(f'no answer of {client.srv_name} to three requests')
 
     def kill(self) -> str:
         if self.process.poll() is None:

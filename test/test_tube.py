@@ -183,7 +183,10 @@ def test_inaccurate_solutions_are_kept_only_with_a_valid_certificate(
         tube: Tube, scenario: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
     """An ``optimal_inaccurate`` solution passes only if its LMI checks numerically."""
     assert tube_module._certificate_holds(tube)
-    detuned = dataclasses.replace(tube, gain=1.5 * tube.gain)
+    rng = np.random.default_rng(2)
+    detuned = dataclasses.replace(
+        tube, gain=tube.gain + 0.5 * np.abs(tube.gain).max() * rng.standard_normal(
+            tube.gain.shape))
     assert not tube_module._certificate_holds(detuned)
     model = tube.model
     synthesizer = TubeSynthesizer(model, list(scenario.limits.error_box),

@@ -329,3 +329,100 @@ def exact_linear_step(model: AugmentedErrorModel, xi: np.ndarray, command: np.nd
         next_xi[3:5] = command
         next_xi[5:] = xi[3:3 + 2 * (nbar - 1)]
     return next_xi
+
+
+def slip_vertices(slip_band: float) -> tuple[tuple[float, float], ...]:
+    """Return the four corners ``(d_r, d_l)`` of the slip box ``|d_r|, |d_l| <= band``."""
+    return tuple((sign_r * slip_band, sign_l * slip_band)
+                 for sign_r in (1.0, -1.0) for sign_l in (1.0, -1.0))
+
+
+def slip_vertex_models(sampling_time: float, speed: float, track_gauge: float,
+                       max_delay: float, slip_band: float,
+                       input_noise: tuple[float, float] = (0.0, 0.0),
+                       turn_rate: float = 0.0, input_bound_v: float = 0.0,
+                       input_bound_w: float = 0.0) -> tuple[AugmentedErrorModel, ...]:
+    """
+    Return the error model at each corner of the slip box (polytopic slip treatment).
+
+    For fixed sliding coefficients the applied command is ``S (u_D + du)`` with
+    ``S = I + d_r M_r + d_l M_l`` (eq. 5), so at a corner d_v the model of
+    :func:`build_error_model` without slip has every input map multiplied by ``S_v``
+    (the nominal part, the stored history, every delay block's switched step) and the
+    slip's effect on the feed-forward ``u_D`` is the fixed vector ``H_d d_v`` (plus
+    ``F(Ts) (S_v - I) [0, w_D]`` with |w_D| <= w_max along arcs).
+
+    Why it is sound (paper-notes 2 asks for the slip band inside the LMIs): for a fixed
+    realisation of every other uncertainty (delays, curvature) the one-step map is affine
+    in d, and the S-procedure matrix of :mod:`skidsync_ros.core.tube` is jointly affine in
+    (d, multipliers). If it is PSD at the four corners, each with its own multipliers, the
+    convex combination is PSD at any d of the box, with the combined multipliers. The
+    bound of the input-rotation disturbance along arcs uses the largest applied speed over
+    the corners, a constant, so that argument holds for it too.
+
+    Departure from :func:`build_error_model`: there the slip x feedback product and the
+    slip x u_D disturbance are separate terms that may take unrelated values every
+    period. Here both use the same d, which removes that conservatism; the slip may still
+    change arbitrarily from one period to the next (a common quadratic Lyapunov function
+    over the corners).
+    """
+    base = build_error_model(sampling_time, speed, track_gauge, max_delay, 0.0, input_noise,
+                             turn_rate=turn_rate, input_bound_v=input_bound_v)
+    if slip_band <= 0.0:
+        return (base,)
+    a, b, b_a = continuous_error_model(speed, track_gauge)
+    ts = sampling_time
+    n, nbar = base.state_dim, base.delay_steps
+    h_d = (ts * np.eye(3) + 0.5 * ts * ts * a) @ b_a        # columns: d_l, d_r
+    f_ts = held_input_matrix(a, b, ts)
+    maps = (np.array([[0.5, track_gauge / 4.0], [1.0 / track_gauge, 0.5]]),
+            np.array([[0.5, -track_gauge / 4.0], [-1.0 / track_gauge, 0.5]]))
+    corners = slip_vertices(slip_band)
+    applied = [np.eye(2) + d_r * maps[0] + d_l * maps[1] for d_r, d_l in corners]
+    # Largest applied speed deviation over the corners, for the arc's input rotation.
+    speed_bound = max(abs(s[0, 0]) * input_bound_v + abs(s[0, 1]) * input_bound_w
+                      for s in applied)
+    full_steps = {blk.name: blk for blk in base.blocks if blk.c_xi.shape[0] == 2
+                  and blk.name.startswith('delay_') and not blk.name.endswith('_sq')}
+    models = []
+    for (d_r, d_l), slip in zip(corners, applied):
+        phi_xi = base.phi_xi.copy()
+        b_xi = base.b_xi.copy()
+        b_xi[:3] = b_xi[:3] @ slip
+        if nbar:
+            phi_xi[:3, 3:] = phi_xi[:3, 3:] @ np.kron(np.eye(nbar), slip)
+        blocks = []
+        for blk in base.blocks:
+            if blk.name in full_steps:
+                blocks.append(UncertaintyBlock(blk.name, blk.b_p, slip @ blk.c_xi,
+                                               slip @ blk.c_u))
+            elif blk.name.startswith('delay_') and blk.name.endswith('_sq'):
+                step = full_steps[blk.name[:-3]]
+                blocks.append(UncertaintyBlock(blk.name, blk.b_p, (slip @ step.c_xi)[1:2],
+                                               (slip @ step.c_u)[1:2]))
+            else:
+                blocks.append(blk)
+        groups = []
+        for group in base.disturbances:
+            if group.input_channel >= 0:
+                groups.append(DisturbanceGroup(group.name, b_xi[:, [group.input_channel]],
+                                               group.m, group.input_channel))
+            elif group.name == 'curvature_input':
+                scale = 0.5 * turn_rate * ts * ts * max(speed_bound, 1e-9)
+                groups.append(DisturbanceGroup(group.name, group.h,
+                                               np.array([[1.0 / scale ** 2]])))
+            else:
+                groups.append(group)
+        offset = np.zeros((n, 1))
+        offset[:3, 0] = h_d @ np.array([d_l, d_r])
+        groups.append(DisturbanceGroup('slip_corner', offset, np.array([[1.0]])))
+        if turn_rate > 0.0:
+            arc = np.zeros((n, 1))
+            arc[:3] = f_ts @ (slip - np.eye(2))[:, 1:2]
+            groups.append(DisturbanceGroup('curvature_slip_corner', arc,
+                                           np.array([[1.0 / turn_rate ** 2]])))
+        models.append(AugmentedErrorModel(
+            sampling_time=ts, speed=speed, track_gauge=track_gauge, delay_steps=nbar,
+            slip_band=slip_band, input_noise=tuple(input_noise), turn_rate=turn_rate,
+            phi_xi=phi_xi, b_xi=b_xi, blocks=tuple(blocks), disturbances=tuple(groups)))
+    return tuple(models)

@@ -34,12 +34,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 import math
 from typing import Callable, Optional, Sequence
+import warnings
 
 import cvxpy as cp
 import numpy as np
 
 from skidsync_ros.core.errors import SynthesisError
-from skidsync_ros.core.model import AugmentedErrorModel, build_error_model
+from skidsync_ros.core.model import (AugmentedErrorModel, build_error_model,
+                                     slip_vertex_models)
 from skidsync_ros.core.scenario import Scenario
 from skidsync_ros.core.trajectory import TimedTrajectory
 
@@ -51,23 +53,27 @@ class Certificate:
 
     Attributes
     ----------
+    lmi_models
+        the models the LMI was written for: the four slip corners
+            (:func:`skidsync_ros.core.model.slip_vertex_models`), or one model.
     disturbance_multipliers
-        mu_g, one per disturbance group of the model.
+        per LMI model, mu_g, one per disturbance group of that model.
     block_scalings
-        the PSD D-scaling of each norm-bounded block (Petersen's lemma
-            with repeated scalars).
+        per LMI model, the PSD D-scaling of each norm-bounded block
+            (Petersen's lemma with repeated scalars).
     status
         the solver status (``optimal`` or ``optimal_inaccurate``).
 
     Notes
     -----
-    With the tube's Q, Y = K Q and lambda they make the LMI matrix checkable without the
+    With the tube's Q, Y = K Q and lambda they make the LMI matrices checkable without the
     solver (:func:`skidsync_ros.core.verification.lmi_certificate`).
 
     """
 
-    disturbance_multipliers: tuple[float, ...]
-    block_scalings: tuple[np.ndarray, ...]
+    lmi_models: tuple[AugmentedErrorModel, ...]
+    disturbance_multipliers: tuple[tuple[float, ...], ...]
+    block_scalings: tuple[tuple[np.ndarray, ...], ...]
     status: str
 
 
@@ -79,7 +85,9 @@ class Tube:
     Attributes
     ----------
     model
-        the uncertain model it was designed for.
+        the uncertain model it was designed for (the norm-bounded form of
+            :func:`~skidsync_ros.core.model.build_error_model`; the LMI itself may be
+            written for its slip corners, see ``certificate.lmi_models``).
     gain
         K, (2, n): ``du_k = K xi_hat_k``.
     shape_matrix
@@ -128,26 +136,64 @@ def _sym(matrix: cp.Expression) -> cp.Expression:
 
 
 class TubeSynthesizer:
-    """The LMI problem of the module docstring, built once with lambda as a Parameter."""
+    """
+    The LMI problem of the module docstring, built once with lambda as a Parameter.
+
+    One LMI per model of ``lmi_models`` (default: ``model`` alone), each with its own
+    multipliers, all sharing Q and Y: with the four slip corners of
+    :func:`skidsync_ros.core.model.slip_vertex_models` this certifies every slip of the
+    box (polytopic treatment).
+    """
 
     def __init__(self, model: AugmentedErrorModel, error_box: Sequence[float],
                  input_box: Sequence[float], initial_states: Sequence[np.ndarray],
                  level_max: float,
-                 departure_states: Sequence[np.ndarray] = ()) -> None:
+                 departure_states: Sequence[np.ndarray] = (),
+                 lmi_models: Optional[Sequence[AugmentedErrorModel]] = None) -> None:
         """Build the cvxpy problem (DPP: lambda is the only Parameter)."""
         self.model = model
+        self.lmi_models = tuple(lmi_models) if lmi_models is not None else (model,)
         self.level_max = float(level_max)
         n = model.state_dim
+        if any(m.state_dim != n for m in self.lmi_models):
+            raise ValueError('every LMI model must have the state dimension of the model')
         self.lam = cp.Parameter(nonneg=True, value=0.9)
         q = cp.Variable((n, n), symmetric=True)
         y = cp.Variable((2, n))
+        self.q, self.y = q, y
+        self.mus: list[list[cp.Variable]] = []
+        self.scalings: list[list[cp.Variable]] = []
+        constraints = [q >> 1e-9 * np.eye(n)]
+        for lmi_model in self.lmi_models:
+            constraints += self._invariance(lmi_model)
+        for axis, bound in enumerate(error_box):
+            constraints.append(self.level_max * q[axis, axis] <= bound ** 2)
+        for row, bound in enumerate(input_box):
+            constraints.append(_sym(cp.bmat([[np.array([[bound ** 2 / self.level_max]]),
+                                              y[row:row + 1, :]],
+                                             [y[row:row + 1, :].T, q]])) >> 0)
+        for xi0 in initial_states:
+            column = np.asarray(xi0, dtype=float).reshape(-1, 1)
+            constraints.append(_sym(cp.bmat([[np.ones((1, 1)), column.T],
+                                             [column, q]])) >> 0)
+        for xi0 in departure_states:
+            # Departure: xi0' P xi0 <= level_max, from where V contracts back to 1.
+            column = np.asarray(xi0, dtype=float).reshape(-1, 1)
+            constraints.append(_sym(cp.bmat([[self.level_max * np.ones((1, 1)), column.T],
+                                             [column, q]])) >> 0)
+        self.objective = cp.trace(q[:2, :2])
+        self.problem = cp.Problem(cp.Minimize(self.objective), constraints)
+
+    def _invariance(self, model: AugmentedErrorModel) -> list[cp.Constraint]:
+        """Return the invariance LMI of the module docstring for one model (own multipliers)."""
+        q, y, n = self.q, self.y, model.state_dim
         mus = [cp.Variable(nonneg=True) for _ in model.disturbances]
         # Every block is a repeated scalar (delta I), so its multiplier may be any PSD
         # matrix that commutes with it: a full symmetric matrix (D-scaling).
         scalings = [cp.Variable((blk.c_xi.shape[0], blk.c_xi.shape[0]), PSD=True)
                     for blk in model.blocks]
-        self.q, self.y = q, y
-        self.mus, self.scalings = mus, scalings
+        self.mus.append(mus)
+        self.scalings.append(scalings)
         a_cl = model.phi_xi @ q + model.b_xi @ y
         # Block rows/columns: xi, each disturbance group, xi+, each uncertainty block.
         sizes = ([n] + [g.h.shape[1] for g in model.disturbances] + [n]
@@ -176,32 +222,22 @@ class TubeSynthesizer:
             put(b_index, b_index, scaling)
             bp_term = bp_term + blk.b_p @ scaling @ blk.b_p.T
         put(nxt, nxt, q - bp_term)
-        lmi = cp.bmat(grid)
-        constraints = [_sym(lmi) >> 0, q >> 1e-9 * np.eye(n),
-                       self.lam + sum(mus) <= 1.0]
-        for axis, bound in enumerate(error_box):
-            constraints.append(self.level_max * q[axis, axis] <= bound ** 2)
-        for row, bound in enumerate(input_box):
-            constraints.append(_sym(cp.bmat([[np.array([[bound ** 2 / self.level_max]]),
-                                              y[row:row + 1, :]],
-                                             [y[row:row + 1, :].T, q]])) >> 0)
-        for xi0 in initial_states:
-            column = np.asarray(xi0, dtype=float).reshape(-1, 1)
-            constraints.append(_sym(cp.bmat([[np.ones((1, 1)), column.T],
-                                             [column, q]])) >> 0)
-        for xi0 in departure_states:
-            # Departure: xi0' P xi0 <= level_max, from where V contracts back to 1.
-            column = np.asarray(xi0, dtype=float).reshape(-1, 1)
-            constraints.append(_sym(cp.bmat([[self.level_max * np.ones((1, 1)), column.T],
-                                             [column, q]])) >> 0)
-        self.objective = cp.trace(q[:2, :2])
-        self.problem = cp.Problem(cp.Minimize(self.objective), constraints)
+        return [_sym(cp.bmat(grid)) >> 0, self.lam + sum(mus) <= 1.0]
 
     def solve(self, lam: float) -> Optional[Tube]:
-        """Solve for one lambda; None when infeasible or the solver fails."""
+        """
+        Solve for one lambda; None when infeasible or the solver fails.
+
+        cvxpy's warning on ``optimal_inaccurate`` is silenced: such a solution is kept only
+        if its LMI checks numerically (:func:`_certificate_holds`), so the warning would
+        only alarm the user of the command-line tools.
+        """
         self.lam.value = float(lam)
         try:
-            self.problem.solve(solver=cp.CLARABEL)
+            with warnings.catch_warnings():
+                warnings.filterwarnings('ignore', message='Solution may be inaccurate',
+                                        category=UserWarning)
+                self.problem.solve(solver=cp.CLARABEL)
         except cp.error.SolverError:
             return None
         if self.problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or self.q.value is None:
@@ -212,8 +248,11 @@ class TubeSynthesizer:
         gain = self.y.value @ np.linalg.inv(q)
         p = np.linalg.inv(q)
         certificate = Certificate(
-            disturbance_multipliers=tuple(float(mu.value) for mu in self.mus),
-            block_scalings=tuple(np.array(0.5 * (s.value + s.value.T)) for s in self.scalings),
+            lmi_models=self.lmi_models,
+            disturbance_multipliers=tuple(tuple(float(mu.value) for mu in mus)
+                                          for mus in self.mus),
+            block_scalings=tuple(tuple(np.array(0.5 * (s.value + s.value.T)) for s in scalings)
+                                 for scalings in self.scalings),
             status=str(self.problem.status))
         tube = Tube(model=self.model, gain=gain, shape_matrix=0.5 * (p + p.T),
                     contraction=float(lam), level_max=self.level_max,
@@ -323,6 +362,25 @@ def scenario_model(scenario: Scenario,
                              input_bound_v=_input_box(scenario)[0])
 
 
+def scenario_lmi_models(scenario: Scenario,
+                        input_noise: tuple[float, float] = (0.0, 0.0),
+                        **overrides: float) -> tuple[AugmentedErrorModel, ...]:
+    """
+    Return the models the tube LMI is written for: the slip corners of the scenario.
+
+    :func:`skidsync_ros.core.model.slip_vertex_models` with the scenario's values
+    (overrides as in :func:`scenario_model`).
+    """
+    control = scenario.control
+    inputs = _input_box(scenario)
+    return slip_vertex_models(control.sampling_time, scenario.nominal_speed,
+                              scenario.geometry.track_gauge,
+                              overrides.get('max_delay', control.max_delay),
+                              overrides.get('slip_band', control.slip_band), input_noise,
+                              turn_rate=scenario.tube.max_turn_rate,
+                              input_bound_v=inputs[0], input_bound_w=inputs[1])
+
+
 def synthesize_tube(scenario: Scenario,
                     accept: Optional[Callable[[Tube], bool]] = None,
                     progress: Optional[Callable[[str], None]] = None,
@@ -359,7 +417,8 @@ def synthesize_tube(scenario: Scenario,
         synthesizer = TubeSynthesizer(model, box, inputs,
                                       initial_corner_states(model, scenario.initial_error),
                                       scenario.tube.corner_level_max,
-                                      departure_states(model, scenario.initial_error))
+                                      departure_states(model, scenario.initial_error),
+                                      lmi_models=scenario_lmi_models(scenario, assumed))
         feasible: list[Tube] = []
         for lam in scenario.tube.lambda_grid:
             tube = synthesizer.solve(lam)
@@ -443,7 +502,8 @@ def _diagnose_infeasible(scenario: Scenario) -> tuple[Optional[str], str]:
                 model, change.get('box', box), change.get('inputs', inputs),  # type: ignore
                 initial_corner_states(model, initial),  # type: ignore
                 float(change.get('level', scenario.tube.corner_level_max)),  # type: ignore
-                departure_states(model, initial))  # type: ignore
+                departure_states(model, initial),  # type: ignore
+                lmi_models=scenario_lmi_models(scenario, (0.0, 0.0), **overrides))
             if any(synthesizer.solve(lam) is not None for lam in scenario.tube.lambda_grid):
                 message = (f'the tube LMIs are infeasible for the given bounds; relaxing '
                            f'{key} alone{how} makes them feasible, so that bound is most '

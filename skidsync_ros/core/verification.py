@@ -445,7 +445,7 @@ def uncertain_model_step(model: AugmentedErrorModel, xi: np.ndarray, command: np
 
 # --------------------------------------------------------------------------- the LMI
 
-def lmi_matrix(tube: Tube) -> np.ndarray:
+def lmi_matrix(tube: Tube, index: int = 0) -> np.ndarray:
     """
     Assemble the LMI matrix of :mod:`skidsync_ros.core.tube` numerically.
 
@@ -459,6 +459,7 @@ def lmi_matrix(tube: Tube) -> np.ndarray:
          [C Q + D Y,   D_w,         0,                         diag(S_b)   ]]
 
     where ``D_w`` routes the command disturbances (odometry noise) into each block's q.
+    ``index`` picks the LMI model (``certificate.lmi_models``: the slip corners).
 
     Raises
     ------
@@ -469,7 +470,9 @@ def lmi_matrix(tube: Tube) -> np.ndarray:
     certificate = tube.certificate
     if certificate is None:
         raise ValueError('the tube carries no LMI certificate (multipliers)')
-    model = tube.model
+    model = certificate.lmi_models[index]
+    multipliers = certificate.disturbance_multipliers[index]
+    block_scalings = certificate.block_scalings[index]
     n = model.state_dim
     q = np.linalg.inv(tube.shape_matrix)
     q = 0.5 * (q + q.T)
@@ -488,11 +491,11 @@ def lmi_matrix(tube: Tube) -> np.ndarray:
     nxt = 1 + len(groups)
     put(0, 0, tube.contraction * q)
     put(nxt, 0, model.phi_xi @ q + model.b_xi @ y)
-    for index, (mu, group) in enumerate(zip(certificate.disturbance_multipliers, groups), 1):
+    for index, (mu, group) in enumerate(zip(multipliers, groups), 1):
         put(index, index, mu * group.m)
         put(nxt, index, group.h)
     spread = np.zeros((n, n))
-    for index, (scaling, blk) in enumerate(zip(certificate.block_scalings, blocks), nxt + 1):
+    for index, (scaling, blk) in enumerate(zip(block_scalings, blocks), nxt + 1):
         put(index, 0, blk.c_xi @ q + blk.c_u @ y)
         for g_index, group in enumerate(groups, 1):
             if group.input_channel >= 0:
@@ -537,15 +540,28 @@ class CertificateReport:
 
 
 def lmi_certificate(tube: Tube) -> CertificateReport:
-    """Eigenvalues of the assembled LMI matrix and the multiplier conditions."""
-    matrix = lmi_matrix(tube)
-    values = np.linalg.eigvalsh(matrix)
+    """
+    Eigenvalues of the assembled LMI matrices and the multiplier conditions.
+
+    The worst over the LMI models (the slip corners): the smallest eigenvalue, relative
+    to its own matrix's scale, and the largest multiplier sum.
+    """
     certificate = tube.certificate
-    assert certificate is not None
-    scalings = [float(np.linalg.eigvalsh(s).min()) for s in certificate.block_scalings]
+    if certificate is None:
+        raise ValueError('the tube carries no LMI certificate (multipliers)')
+    worst: Optional[tuple[float, float]] = None
+    sums, scalings = [], []
+    for index in range(len(certificate.lmi_models)):
+        values = np.linalg.eigvalsh(lmi_matrix(tube, index))
+        pair = (float(values.min()), float(np.abs(values).max()))
+        if worst is None or pair[0] / pair[1] < worst[0] / worst[1]:
+            worst = pair
+        sums.append(tube.contraction + float(sum(certificate.disturbance_multipliers[index])))
+        scalings += [float(np.linalg.eigvalsh(s).min())
+                     for s in certificate.block_scalings[index]]
+    assert worst is not None
     return CertificateReport(
-        min_eigenvalue=float(values.min()), scale=float(np.abs(values).max()),
-        multiplier_sum=tube.contraction + float(sum(certificate.disturbance_multipliers)),
+        min_eigenvalue=worst[0], scale=worst[1], multiplier_sum=max(sums),
         min_scaling_eigenvalue=min(scalings, default=0.0), status=certificate.status)
 
 
