@@ -29,6 +29,10 @@ Departures from the printed paper, and why:
 - The sliding coefficients are taken constant over one control period (the simulator
   holds them for a period, zero-order hold); they vary arbitrarily from one period to
   the next. The slip x input product is written exactly as ``d_r M_r + d_l M_l``.
+- Two forms of the slip: :func:`build_error_model` keeps it as norm-bounded blocks and
+  disturbances (the tube's reference model, used by the verification), and
+  :func:`slip_vertex_models` writes the model at the four corners of the slip box, which
+  is what the tube LMI uses (less conservative: the same d drives every slip term).
 """
 
 from __future__ import annotations

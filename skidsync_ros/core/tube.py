@@ -14,7 +14,9 @@ a Schur complement and Petersen's lemma (one multiplier per norm-bounded block,
      [Phi Q + B Y, H,    Q - sum_b eps_b Bp_b Bp_b',   0          ],
      [C Q + D Y,   0,    0,                            diag(eps_b I)]]  >= 0
 
-with ``lam + sum_g mu_g <= 1``. Then every level set ``{xi' P xi <= c}``, c >= 1, is
+with ``lam + sum_g mu_g <= 1``, written once for each corner of the slip box
+(:func:`skidsync_ros.core.model.slip_vertex_models`; each corner has its own multipliers,
+all share Q and Y). Then every level set ``{xi' P xi <= c}``, c >= 1, is
 invariant too, and ``V_k <= 1 + lam^k (V_0 - 1)``: a contracting tube. That is how the
 heading jump at a waypoint is absorbed (paper-notes 2, corners): the jump throws the
 state to a level ``c <= corner_level_max`` from which it contracts back. The state box
