@@ -1,5 +1,6 @@
 """Monte Carlo campaign (pure): request draws, grants, and the figures of a short run."""
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,10 @@ def test_short_campaign_has_no_violation_and_is_deterministic(tmp_path) -> None:
     assert summary['distance_violations'] == 0
     assert summary['tube_violations'] == 0
     assert summary['min_distance'] >= delays.safety_distance
+    on_time = dataclasses.replace(first[0], starts=dict(first[0].requests))
+    late = dataclasses.replace(first[0], starts={robot: t + (1.5 if robot == 'robot2' else 0.0)
+                                                 for robot, t in first[0].requests.items()})
+    assert summarise([on_time, late, on_time], delays)['delayed_runs'] == 1
     output = tmp_path / 'mc.json'
     assert main(['--scenario', SCENARIO, '--delays', DELAYS, '--runs', '1', '--seed', '2',
                  '--output', str(output)]) == 0

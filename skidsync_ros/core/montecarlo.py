@@ -132,6 +132,8 @@ def summarise(results: list[RunResult], delays: DelaysData) -> dict[str, object]
                            or r.max_abs_yaw_rate > delays.yaw_rate_max * (1 + 1e-9)
                            for r in results)
     worst = [r for r in results if r.slip_mode == 'extreme']
+    delayed = sum(any(r.starts[robot] > r.requests[robot] + 1e-9 for robot in r.starts)
+                  for r in results)
     return {
         'runs': len(results),
         'worst_case_runs': len(worst),
@@ -147,5 +149,6 @@ def summarise(results: list[RunResult], delays: DelaysData) -> dict[str, object]
         'max_abs_error': [max(r.max_abs_error[i] for r in results) for i in range(3)]
         if results else [0.0, 0.0, 0.0],
         'mean_makespan': float(np.mean([r.makespan for r in results])) if results else 0.0,
+        'delayed_runs': int(delayed),
         'results': [asdict(r) for r in results],
     }
