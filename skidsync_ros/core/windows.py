@@ -51,7 +51,7 @@ Implementation notes:
 - Covered-pair skip (:func:`_solve_robot_pair`): a closed-form outer interval of each
   pair's window (:func:`_outer_window`) lets the exact method leave out every pair whose
   window the union already covers; the union is unchanged, and on the shipped scenario
-  11 of 147 candidate pairs reach the solver (docs/benchmarks.md).
+  11 of 128 candidate pairs reach the solver (docs/benchmarks.md).
 - Dwell pieces with an infinite time bound are stationary: their time is free, so only the
   other piece's time range is optimised (:func:`piece_pair_window`) and the window is
   half-infinite.

@@ -68,7 +68,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for key in ('runs', 'worst_case_runs', 'distance_violations', 'tube_violations',
                 'error_box_violations', 'input_box_violations', 'min_distance',
                 'min_distance_worst_case', 'max_tube_level', 'max_tube_level_worst_case',
-                'max_abs_error', 'safety_distance', 'mean_makespan'):
+                'max_abs_error', 'safety_distance', 'mean_makespan', 'delayed_runs'):
         print(f'{key}: {summary[key]}')
     print(f'written {args.output}')
     violations = (summary['distance_violations'], summary['tube_violations'],
