@@ -11,6 +11,7 @@ test_tube.py draw such slips.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -20,7 +21,7 @@ from skidsync_ros.core.model import (build_error_model, exact_linear_step, slip_
                                      slip_vertices)
 from skidsync_ros.core.tube import (departure_states, initial_corner_states,
                                     TubeSynthesizer)
-from skidsync_ros.core.verification import (exact_step, random_arrivals,
+from skidsync_ros.core.verification import (exact_step, lmi_certificate, random_arrivals,
                                             uncertain_model_step, uncertainty_realisation)
 
 TS = 0.1
@@ -122,3 +123,11 @@ def test_corners_certify_a_band_the_norm_bounded_blocks_cannot() -> None:
     found = [tube for tube in (polytopic.solve(lam) for lam in lambdas) if tube is not None]
     assert found and len(found[0].certificate.lmi_models) == 4
     assert departure_states(model, (0.0, 0.0, 0.0))     # the helper stays usable
+    # The numerical check covers every corner: spoiling one corner's D-scalings fails it.
+    tube = found[0]
+    assert lmi_certificate(tube).holds(1e-7)
+    scalings = list(tube.certificate.block_scalings)
+    scalings[2] = tuple(np.zeros_like(s) for s in scalings[2])
+    spoiled = dataclasses.replace(tube, certificate=dataclasses.replace(
+        tube.certificate, block_scalings=tuple(scalings)))
+    assert not lmi_certificate(spoiled).holds(1e-7)

@@ -445,7 +445,7 @@ def uncertain_model_step(model: AugmentedErrorModel, xi: np.ndarray, command: np
 
 # --------------------------------------------------------------------------- the LMI
 
-def lmi_matrix(tube: Tube, index: int = 0) -> np.ndarray:
+def lmi_matrix(tube: Tube, corner: int = 0) -> np.ndarray:
     """
     Assemble the LMI matrix of :mod:`skidsync_ros.core.tube` numerically.
 
@@ -459,7 +459,7 @@ def lmi_matrix(tube: Tube, index: int = 0) -> np.ndarray:
          [C Q + D Y,   D_w,         0,                         diag(S_b)   ]]
 
     where ``D_w`` routes the command disturbances (odometry noise) into each block's q.
-    ``index`` picks the LMI model (``certificate.lmi_models``: the slip corners).
+    ``corner`` picks the LMI model (``certificate.lmi_models``: the slip corners).
 
     Raises
     ------
@@ -470,9 +470,9 @@ def lmi_matrix(tube: Tube, index: int = 0) -> np.ndarray:
     certificate = tube.certificate
     if certificate is None:
         raise ValueError('the tube carries no LMI certificate (multipliers)')
-    model = certificate.lmi_models[index]
-    multipliers = certificate.disturbance_multipliers[index]
-    block_scalings = certificate.block_scalings[index]
+    model = certificate.lmi_models[corner]
+    multipliers = certificate.disturbance_multipliers[corner]
+    block_scalings = certificate.block_scalings[corner]
     n = model.state_dim
     q = np.linalg.inv(tube.shape_matrix)
     q = 0.5 * (q + q.T)
@@ -551,14 +551,14 @@ def lmi_certificate(tube: Tube) -> CertificateReport:
         raise ValueError('the tube carries no LMI certificate (multipliers)')
     worst: Optional[tuple[float, float]] = None
     sums, scalings = [], []
-    for index in range(len(certificate.lmi_models)):
-        values = np.linalg.eigvalsh(lmi_matrix(tube, index))
+    for corner in range(len(certificate.lmi_models)):
+        values = np.linalg.eigvalsh(lmi_matrix(tube, corner))
         pair = (float(values.min()), float(np.abs(values).max()))
         if worst is None or pair[0] / pair[1] < worst[0] / worst[1]:
             worst = pair
-        sums.append(tube.contraction + float(sum(certificate.disturbance_multipliers[index])))
+        sums.append(tube.contraction + float(sum(certificate.disturbance_multipliers[corner])))
         scalings += [float(np.linalg.eigvalsh(s).min())
-                     for s in certificate.block_scalings[index]]
+                     for s in certificate.block_scalings[corner]]
     assert worst is not None
     return CertificateReport(
         min_eigenvalue=worst[0], scale=worst[1], multiplier_sum=max(sums),
