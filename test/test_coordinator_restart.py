@@ -377,6 +377,11 @@ def test_twenty_concurrent_clients_in_separate_processes(tmp_path: FilePath) -> 
     try:
         for client in clients:                  # barrier: every client sees the service
             assert client.stdout.readline().strip() == 'READY'
+        # A client sees the service once it has matched the server's endpoints; the server
+        # may match the client's reply reader later, and a reply sent before that is lost
+        # (DDS discovery, slow with 21 processes starting on two cores). Let discovery
+        # settle before the burst; the burst itself is what the test is about.
+        time.sleep(3.0)
         for client in clients:
             client.stdin.write('go\n')
             client.stdin.flush()
