@@ -398,7 +398,9 @@ def test_twenty_concurrent_clients_in_separate_processes(tmp_path: FilePath) -> 
             server.send_signal(signal.SIGINT)
         _, server_log = server.communicate(timeout=30)
     assert sorted(r['robot'] for r in results) == sorted(data.robots)
-    assert all(r['answers'] == 1 and r['success'] for r in results), results
+    failing = [(r['robot'], r['answers'], r.get('success'), r.get('message'))
+               for r in results if not (r['answers'] == 1 and r.get('success'))]
+    assert not failing, f'clients without exactly one good answer: {failing}'
     grants, _ = StateFile(state, data.robots, data.scenario_digest).load()
     assert sorted(g.sequence for g in grants.values()) == list(range(1, 21))
     for result in results:
