@@ -351,8 +351,9 @@ def slip_vertex_models(sampling_time: float, speed: float, track_gauge: float,
 
     For fixed sliding coefficients the applied command is ``S (u_D + du)`` with
     ``S = I + d_r M_r + d_l M_l`` (eq. 5), so at a corner d_v the model of
-    :func:`build_error_model` without slip has every input map multiplied by ``S_v``
-    (the nominal part, the stored history, every delay block's switched step) and the
+    :func:`build_error_model` without slip has every map from a command to the error
+    multiplied by ``S_v`` (the current and the stored commands, every delay block's
+    switched step; the history itself stores the commands as sent) and the
     slip's effect on the feed-forward ``u_D`` is the fixed vector ``H_d d_v`` (plus
     ``F(Ts) (S_v - I) [0, w_D]`` with |w_D| <= w_max along arcs).
 
