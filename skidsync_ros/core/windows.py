@@ -615,8 +615,8 @@ def _outer_window(piece_i: _Piece, piece_j: _Piece,
     In the conflict set of :func:`piece_pair_window` the centre gap
     ``c_i(alpha) - c_j(beta)`` lies in the Minkowski sum of both tubes and the threshold
     ball, hence in the ellipse of :func:`_outer_metric`; :func:`_disc_extremes` gives the
-    extremes of the times over that set in closed form. The windows of stationary
-    (unbounded) dwell pieces follow as in :func:`piece_pair_window`. Used to skip the SOCPs
+    extremes of the times over that set in closed form, turned into a window by
+    :func:`_window_of_times` and widened by :data:`OUTER_PAD`. Used to skip the SOCPs
     of a pair whose window the union already covers (:func:`_solve_robot_pair`); never
     used as a window itself.
     """
@@ -624,32 +624,13 @@ def _outer_window(piece_i: _Piece, piece_j: _Piece,
     dir_i = piece_i.end - piece_i.start if piece_i.bounded else np.zeros(2)
     dir_j = piece_j.end - piece_j.start if piece_j.bounded else np.zeros(2)
     offset, dir_i, dir_j = metric @ (piece_i.start - piece_j.start), metric @ dir_i, metric @ dir_j
-    times_i = (piece_i.piece.t_start, piece_i.piece.t_end)
-    times_j = (piece_j.piece.t_start, piece_j.piece.t_end)
-    if piece_i.bounded and piece_j.bounded:
-        span_i, span_j = piece_i.span, piece_j.span
-        found = _disc_extremes(offset, dir_i, dir_j, 1.0, (span_i, -span_j))
-        if found is None:
-            return None
-        base = times_i[0] - times_j[0]
-        return (base + found[0] - OUTER_PAD, base + found[1] + OUTER_PAD)
-    if piece_j.bounded:
-        found = _disc_extremes(offset, dir_i, dir_j, 1.0, (0.0, 1.0))
-        if found is None:
-            return None
-        t_lo = times_j[0] + found[0] * piece_j.span
-        t_hi = times_j[0] + found[1] * piece_j.span
-        return (times_i[0] - t_hi - OUTER_PAD, times_i[1] - t_lo + OUTER_PAD)
-    if piece_i.bounded:
-        found = _disc_extremes(offset, dir_i, dir_j, 1.0, (1.0, 0.0))
-        if found is None:
-            return None
-        t_lo = times_i[0] + found[0] * piece_i.span
-        t_hi = times_i[0] + found[1] * piece_i.span
-        return (t_lo - times_j[1] - OUTER_PAD, t_hi - times_j[0] + OUTER_PAD)
-    if _disc_extremes(offset, dir_i, dir_j, 1.0, (0.0, 0.0)) is None:
+    window = _window_of_times(
+        piece_i, piece_j,
+        lambda cost_alpha, cost_beta: _disc_extremes(offset, dir_i, dir_j, 1.0,
+                                                     (cost_alpha, cost_beta)))
+    if window is None:
         return None
-    return (times_i[0] - times_j[1], times_i[1] - times_j[0])
+    return (window[0] - OUTER_PAD, window[1] + OUTER_PAD)
 
 
 # --------------------------------------------------------------------------- one piece pair
@@ -683,32 +664,55 @@ def _pair_window(piece_i: _Piece, piece_j: _Piece,
     """:func:`piece_pair_window` on prepared pieces."""
     radius = _radius(piece_i, piece_j, safety_distance)
     problem = _pair_problem()
+
+    def extremes(cost_alpha: float, cost_beta: float) -> Optional[tuple[float, float]]:
+        found = problem.extremes(piece_i, piece_j, radius, cost_alpha, cost_beta)
+        if found is None:
+            return None
+        (alpha_lo, beta_lo), (alpha_hi, beta_hi) = found
+        return (alpha_lo * cost_alpha + beta_lo * cost_beta,
+                alpha_hi * cost_alpha + beta_hi * cost_beta)
+
+    return _window_of_times(piece_i, piece_j, extremes)
+
+
+def _window_of_times(piece_i: _Piece, piece_j: _Piece,
+                     extremes: Callable[[float, float], Optional[tuple[float, float]]]
+                     ) -> Optional[Interval]:
+    """
+    Turn extremes over a conflict set into the window of ``Delta = start_j - start_i``.
+
+    ``extremes(cost_alpha, cost_beta)`` returns the min and max of
+    ``cost_alpha alpha + cost_beta beta`` over the set (None if it is empty); the exact
+    SOCPs (:func:`_pair_window`) and the closed-form outer bound (:func:`_outer_window`)
+    both supply it. Two bounded pieces: ``Delta = t_i - t_j`` with the times affine in
+    alpha and beta. A stationary, unbounded dwell piece has a free time within its bound,
+    so only the other piece's time is optimised and the window is half-infinite; two of
+    them give a static check (module docstring).
+    """
     times_i = (piece_i.piece.t_start, piece_i.piece.t_end)
     times_j = (piece_j.piece.t_start, piece_j.piece.t_end)
     if piece_i.bounded and piece_j.bounded:
-        span_i, span_j = piece_i.span, piece_j.span
-        found = problem.extremes(piece_i, piece_j, radius, span_i, -span_j)
+        found = extremes(piece_i.span, -piece_j.span)
         if found is None:
             return None
         base = times_i[0] - times_j[0]
-        (alpha_lo, beta_lo), (alpha_hi, beta_hi) = found
-        return (base + alpha_lo * span_i - beta_lo * span_j,
-                base + alpha_hi * span_i - beta_hi * span_j)
+        return (base + found[0], base + found[1])
     if piece_j.bounded:     # i is a stationary, unbounded dwell: only j's time matters
-        found = problem.extremes(piece_i, piece_j, radius, 0.0, 1.0)
+        found = extremes(0.0, 1.0)
         if found is None:
             return None
-        t_lo = times_j[0] + found[0][1] * piece_j.span
-        t_hi = times_j[0] + found[1][1] * piece_j.span
+        t_lo = times_j[0] + found[0] * piece_j.span
+        t_hi = times_j[0] + found[1] * piece_j.span
         return (times_i[0] - t_hi, times_i[1] - t_lo)
     if piece_i.bounded:     # j is a stationary, unbounded dwell: only i's time matters
-        found = problem.extremes(piece_i, piece_j, radius, 1.0, 0.0)
+        found = extremes(1.0, 0.0)
         if found is None:
             return None
-        t_lo = times_i[0] + found[0][0] * piece_i.span
-        t_hi = times_i[0] + found[1][0] * piece_i.span
+        t_lo = times_i[0] + found[0] * piece_i.span
+        t_hi = times_i[0] + found[1] * piece_i.span
         return (t_lo - times_j[1], t_hi - times_j[0])
-    if problem.extremes(piece_i, piece_j, radius, 0.0, 0.0) is None:
+    if extremes(0.0, 0.0) is None:
         return None
     return (times_i[0] - times_j[1], times_i[1] - times_j[0])
 
