@@ -30,15 +30,15 @@ offsets ``start_j - start_i``. A pair that never conflicts has no ``windows`` en
 ``delta_lower[i][j] == delta_upper[i][j] == 0``: the empty open interval (0, 0); when no
 pair conflicts, ``windows`` is left out altogether (rcl cannot parse an empty mapping).
 Infinite bounds (a robot parked at its start or goal in another's way) are ``.inf``.
-:func:`parse_delays` checks every key and the consistency of the matrices with the
-windows; :func:`write_delays` refuses data that would not load back.
+:func:`parse_delays` checks every key (with :class:`~skidsync_ros.core.io.schema.SchemaReader`)
+and the consistency of the matrices with the windows; :func:`write_delays` refuses data
+that would not load back.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 import math
-import numbers
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
@@ -48,6 +48,7 @@ import yaml
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.common.intervals import Interval, negate_intervals
 from skidsync_ros.core.io.fileio import atomic_write_text
+from skidsync_ros.core.io.schema import is_number, SchemaReader, show
 from skidsync_ros.core.io.scenario import _first_duplicate_key, read_yaml, valid_robot_name
 from skidsync_ros.core.common.trajectory import TimedTrajectory
 
@@ -261,14 +262,6 @@ _TUBE_KEYS = ('xy', 'K', 'K_shape', 'P', 'P_shape', 'lambda', 'margin', 'corner_
 _LIMIT_KEYS = ('error_box', 'speed_min', 'speed_max', 'yaw_rate_max')
 
 
-def _show(value: Any) -> str:
-    """Show a bad value on one short line."""
-    if value is None:
-        return 'null (an empty value)'
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + '...'
-
-
 def _close(a: float, b: float) -> bool:
     """Equal to 1e-6 relative (and exactly equal when infinite)."""
     if math.isinf(a) or math.isinf(b):
@@ -276,109 +269,39 @@ def _close(a: float, b: float) -> bool:
     return abs(a - b) <= 1e-6 * max(1.0, abs(a), abs(b))
 
 
-class _Checker:
-    def __init__(self, file: str) -> None:
-        self.file = file
-
-    def fail(self, key: str, message: str, robot: Optional[str] = None) -> InputError:
-        return InputError(message, file=self.file, key=key, robot=robot)
-
-    def get(self, data: Mapping[str, Any], key: str, prefix: str = '') -> Any:
-        if key not in data:
-            raise self.fail(prefix + key, 'missing required key')
-        return data[key]
-
-    def mapping(self, value: Any, key: str, what: str) -> Mapping[str, Any]:
-        if not isinstance(value, Mapping):
-            raise self.fail(key, f'expected {what}, got {_show(value)}')
-        return value
-
-    def known(self, data: Mapping[str, Any], allowed: Sequence[str], prefix: str) -> None:
-        for key in data:
-            if key not in allowed:
-                raise self.fail(prefix + str(key), f'unknown key: expected one of '
-                                f'{", ".join(allowed)}')
-
-    def number(self, data: Mapping[str, Any], key: str, prefix: str = '',
-               positive: bool = False, nonnegative: bool = False) -> float:
-        value = self.get(data, key, prefix)
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-            raise self.fail(prefix + key, f'expected a number, got {_show(value)}')
-        try:
-            number = float(value)
-        except (OverflowError, ValueError):
-            raise self.fail(prefix + key, 'expected a finite number, got an integer too '
-                            'large for a float') from None
-        if not math.isfinite(number):
-            raise self.fail(prefix + key, f'expected a finite number, got {number}')
-        if positive and number <= 0:
-            raise self.fail(prefix + key, f'expected a number > 0, got {number:g}')
-        if nonnegative and number < 0:
-            raise self.fail(prefix + key, f'expected a number >= 0, got {number:g}')
-        return number
-
-    def string(self, data: Mapping[str, Any], key: str, default: str,
-               nonempty: bool = False) -> str:
-        value = data.get(key, default)
-        if not isinstance(value, str) or (nonempty and not value):
-            raise self.fail(key, f'expected a{" non-empty" if nonempty else ""} string, got '
-                            f'{_show(value)}')
-        return value
-
-    def numbers(self, value: Any, key: str, length: Optional[int] = None,
-                allow_inf: bool = False, robot: Optional[str] = None) -> np.ndarray:
-        if isinstance(value, np.ndarray):
-            value = value.ravel().tolist()
-        if (isinstance(value, (str, bytes, bytearray, memoryview))
-                or not isinstance(value, Sequence)):
-            raise self.fail(key, f'expected a list of numbers, got {_show(value)}', robot)
-        out = []
-        for item in value:
-            if isinstance(item, (bool, np.bool_)) or not isinstance(item, numbers.Real):
-                raise self.fail(key, f'expected a list of numbers, found {_show(item)}', robot)
-            try:
-                number = float(item)
-            except (OverflowError, ValueError):
-                raise self.fail(key, 'expected finite numbers, found an integer too large '
-                                'for a float', robot) from None
-            if math.isnan(number) or (not allow_inf and math.isinf(number)):
-                raise self.fail(key, f'expected {"numbers" if allow_inf else "finite numbers"}'
-                                f', found {number}', robot)
-            out.append(number)
-        if length is not None and len(out) != length:
-            raise self.fail(key, f'expected {length} numbers, got {len(out)}', robot)
-        return np.asarray(out, dtype=float)
-
-    def matrix(self, data: Mapping[str, Any], key: str, prefix: str,
-               shape: Optional[tuple[int, int]] = None, allow_inf: bool = False) -> np.ndarray:
-        if shape is None:
-            shape_value = self.get(data, key + '_shape', prefix)
-            dims = self.numbers(shape_value, prefix + key + '_shape', 2)
-            if np.any(dims < 1) or np.any(dims != np.round(dims)):
-                raise self.fail(prefix + key + '_shape', 'expected two positive integers, got '
-                                f'{_show(shape_value)}')
-            shape = (int(dims[0]), int(dims[1]))
-        size = shape[0] * shape[1]
-        values = self.numbers(self.get(data, key, prefix), prefix + key, allow_inf=allow_inf)
-        if len(values) != size:
-            raise self.fail(prefix + key, f'expected {size} numbers (a {shape[0]} x {shape[1]} '
-                            f'matrix, row-major), got {len(values)}')
-        return values.reshape(shape)
-
-    def symmetric_positive(self, matrix: np.ndarray, key: str) -> None:
-        scale = float(np.max(np.abs(matrix)))
-        if not np.allclose(matrix, matrix.T, rtol=0.0, atol=1e-6 * scale):
-            raise self.fail(key, 'expected a symmetric matrix')
-        try:
-            with np.errstate(all='ignore'):
-                smallest = float(np.linalg.eigvalsh(0.5 * (matrix + matrix.T)).min())
-        except np.linalg.LinAlgError:
-            smallest = math.nan
-        if not smallest > 0.0:
-            raise self.fail(key, 'expected a positive definite matrix')
+def _matrix(check: SchemaReader, data: Mapping[str, Any], key: str,
+            shape: Optional[tuple[int, int]] = None, finite: bool = True) -> np.ndarray:
+    """Read the row-major matrix ``data[key]``; without ``shape``, from ``data[key_shape]``."""
+    if shape is None:
+        shape_value = check.get(data, key + '_shape')
+        dims = check.numbers(shape_value, key + '_shape', 2)
+        if np.any(dims < 1) or np.any(dims != np.round(dims)):
+            raise check.fail(key + '_shape', 'expected two positive integers, got '
+                             f'{show(shape_value)}')
+        shape = (int(dims[0]), int(dims[1]))
+    size = shape[0] * shape[1]
+    values = check.numbers(check.get(data, key), key, finite=finite)
+    if len(values) != size:
+        raise check.fail(key, f'expected {size} numbers (a {shape[0]} x {shape[1]} matrix, '
+                         f'row-major), got {len(values)}')
+    return values.reshape(shape)
 
 
-def _insert(check: _Checker, nested: dict[str, Any], parts: list[str], value: Any) -> None:
+def _symmetric_positive(check: SchemaReader, matrix: np.ndarray, key: str) -> None:
+    """Refuse a matrix that is not symmetric positive definite (to 1e-6 relative)."""
+    scale = float(np.max(np.abs(matrix)))
+    if not np.allclose(matrix, matrix.T, rtol=0.0, atol=1e-6 * scale):
+        raise check.fail(key, 'expected a symmetric matrix')
+    try:
+        with np.errstate(all='ignore'):
+            smallest = float(np.linalg.eigvalsh(0.5 * (matrix + matrix.T)).min())
+    except np.linalg.LinAlgError:
+        smallest = math.nan
+    if not smallest > 0.0:
+        raise check.fail(key, 'expected a positive definite matrix')
+
+
+def _insert(check: SchemaReader, nested: dict[str, Any], parts: list[str], value: Any) -> None:
     """Put ``value`` at ``parts`` in ``nested``; a name given twice is an error."""
     node = nested
     for depth, part in enumerate(parts[:-1]):
@@ -395,7 +318,7 @@ def _insert(check: _Checker, nested: dict[str, Any], parts: list[str], value: An
         for key, item in value.items():
             if not isinstance(key, str):
                 raise check.fail('.'.join(parts) + f'.{key}',
-                                 f'expected a text key, got {_show(key)}')
+                                 f'expected a text key, got {show(key)}')
             _insert(check, nested, parts + key.split('.'), item)
         return
     if last in node:
@@ -403,7 +326,7 @@ def _insert(check: _Checker, nested: dict[str, Any], parts: list[str], value: An
     node[last] = value
 
 
-def _nest(flat: Mapping[str, Any], check: Optional[_Checker] = None) -> dict[str, Any]:
+def _nest(flat: Mapping[str, Any], check: Optional[SchemaReader] = None) -> dict[str, Any]:
     """
     Turn rclpy's dotted parameter names (``tube.K``) into nested mappings.
 
@@ -411,11 +334,11 @@ def _nest(flat: Mapping[str, Any], check: Optional[_Checker] = None) -> dict[str
     twice, or both as a value and as a prefix, is an error. Other parameters (a node's
     own, such as ``use_sim_time`` or ``qos_overrides./clock...``) are kept as they are.
     """
-    check = check or _Checker('<delays>')
+    check = check or SchemaReader('<delays>')
     nested: dict[str, Any] = {}
     for key, value in flat.items():
         if not isinstance(key, str):
-            raise check.fail(str(key), f'expected a text parameter name, got {_show(key)}')
+            raise check.fail(str(key), f'expected a text parameter name, got {show(key)}')
         parts = key.split('.')
         if parts[0] in _KNOWN:
             _insert(check, nested, parts, value)
@@ -424,24 +347,24 @@ def _nest(flat: Mapping[str, Any], check: Optional[_Checker] = None) -> dict[str
     return nested
 
 
-def _parse_robots(check: _Checker, params: Mapping[str, Any]) -> list[str]:
+def _parse_robots(check: SchemaReader, params: Mapping[str, Any]) -> list[str]:
     value = check.get(params, 'robots')
     if isinstance(value, np.ndarray):
         value = value.tolist()
     if (not isinstance(value, Sequence) or isinstance(value, (str, bytes, bytearray))
             or not value):
         raise check.fail('robots', f'expected a non-empty list of robot names, got '
-                         f'{_show(value)}')
+                         f'{show(value)}')
     if len(value) > MAX_ROBOTS:
         raise check.fail('robots', f'expected at most {MAX_ROBOTS} robots (the largest fleet '
                          f'the online nodes accept), got {len(value)}')
     for name in value:
         if not valid_robot_name(name):
             raise check.fail('robots', 'expected ROS name tokens (an ASCII letter, then ASCII '
-                             f'letters, digits or single underscores), got {_show(name)}')
+                             f'letters, digits or single underscores), got {show(name)}')
         if len(name) > MAX_ROBOT_NAME_LENGTH:
             raise check.fail('robots', f'expected names of at most {MAX_ROBOT_NAME_LENGTH} '
-                             f'characters, got one of {len(name)} ({_show(name)})')
+                             f'characters, got one of {len(name)} ({show(name)})')
     robots = [str(name) for name in value]
     for index, name in enumerate(robots):
         if name in robots[:index]:
@@ -450,7 +373,7 @@ def _parse_robots(check: _Checker, params: Mapping[str, Any]) -> list[str]:
     return robots
 
 
-def _parse_windows(check: _Checker, params: Mapping[str, Any],
+def _parse_windows(check: SchemaReader, params: Mapping[str, Any],
                    robots: list[str]) -> dict[tuple[str, str], list[Interval]]:
     windows: dict[tuple[str, str], list[Interval]] = {}
     windows_value = check.mapping(params.get('windows', {}), 'windows',
@@ -464,7 +387,7 @@ def _parse_windows(check: _Checker, params: Mapping[str, Any],
             key = f'windows.{first}.{second}'
             if second not in robots or second == first:
                 raise check.fail(key, 'expected another robot listed in robots', str(second))
-            values = check.numbers(flat, key, allow_inf=True, robot=second)
+            values = check.numbers(flat, key, finite=False, robot=second)
             if len(values) % 2 or not len(values):
                 raise check.fail(key, 'expected pairs [lo1, hi1, lo2, hi2, ...]', second)
             pairs = [(float(values[k]), float(values[k + 1])) for k in range(0, len(values), 2)]
@@ -486,7 +409,7 @@ def _parse_windows(check: _Checker, params: Mapping[str, Any],
     return windows
 
 
-def _check_matrices(check: _Checker, robots: list[str], lower: np.ndarray, upper: np.ndarray,
+def _check_matrices(check: SchemaReader, robots: list[str], lower: np.ndarray, upper: np.ndarray,
                     windows: Mapping[tuple[str, str], list[Interval]]) -> None:
     """Check the eq. 36 matrices: zero diagonal, antisymmetric, covering every window."""
     for i, first in enumerate(robots):
@@ -536,64 +459,65 @@ def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> Delay
         naming the file, key and robot of the first mistake.
 
     """
-    check = _Checker(file)
+    check = SchemaReader(file)
     if not isinstance(parameters, Mapping):
-        raise check.fail('ros__parameters', f'expected a mapping, got {_show(parameters)}')
+        raise check.fail('ros__parameters', f'expected a mapping, got {show(parameters)}')
     params = _nest(parameters, check)
     version = check.get(params, 'format_version')
-    if (isinstance(version, (bool, np.bool_)) or not isinstance(version, numbers.Integral)
-            or version != FORMAT_VERSION):
-        raise check.fail('format_version', f'expected {FORMAT_VERSION}, got {_show(version)}')
+    if not (is_number(version) and isinstance(version, (int, np.integer))
+            and version == FORMAT_VERSION):
+        raise check.fail('format_version', f'expected {FORMAT_VERSION}, got {show(version)}')
     robots = _parse_robots(check, params)
     n = len(robots)
-    lower = check.matrix(params, 'delta_lower', '', (n, n), allow_inf=True)
-    upper = check.matrix(params, 'delta_upper', '', (n, n), allow_inf=True)
+    lower = _matrix(check, params, 'delta_lower', (n, n), finite=False)
+    upper = _matrix(check, params, 'delta_upper', (n, n), finite=False)
     windows = _parse_windows(check, params, robots)
     _check_matrices(check, robots, lower, upper, windows)
 
-    delay_steps = check.number(params, 'delay_steps', nonnegative=True)
-    if delay_steps != int(delay_steps) or delay_steps > 1000:
-        raise check.fail('delay_steps', f'expected an integer >= 0, got {delay_steps:g}')
-    dim = 3 + 2 * int(delay_steps)
+    delay_steps = check.integer(check.get(params, 'delay_steps'), 'delay_steps', minimum=0,
+                                maximum=1000, whole_floats=True)
+    dim = 3 + 2 * delay_steps
     tube_value = check.mapping(check.get(params, 'tube'), 'tube', 'a mapping')
-    check.known(tube_value, _TUBE_KEYS, 'tube.')
-    gain = check.matrix(tube_value, 'K', 'tube.')
-    shape_matrix = check.matrix(tube_value, 'P', 'tube.')
+    check.known(tube_value, _TUBE_KEYS, 'tube')
+    at = check.child('tube')
+    gain = _matrix(at, tube_value, 'K')
+    shape_matrix = _matrix(at, tube_value, 'P')
     if shape_matrix.shape != (dim, dim):
         raise check.fail('tube.P_shape', f'expected [{dim}, {dim}] (xi has 3 + 2 * '
                          f'delay_steps = {dim} entries), got {list(shape_matrix.shape)}')
     if gain.shape != (2, dim):
         raise check.fail('tube.K_shape', f'expected [2, {dim}] for delay_steps = '
                          f'{int(delay_steps)}, got {list(gain.shape)}')
-    check.symmetric_positive(shape_matrix, 'tube.P')
-    xy_shape = check.matrix(tube_value, 'xy', 'tube.', (2, 2))
-    check.symmetric_positive(xy_shape, 'tube.xy')
-    contraction = check.number(tube_value, 'lambda', 'tube.', positive=True)
+    _symmetric_positive(check, shape_matrix, 'tube.P')
+    xy_shape = _matrix(at, tube_value, 'xy', (2, 2))
+    _symmetric_positive(check, xy_shape, 'tube.xy')
+    contraction = at.get_number(tube_value, 'lambda', positive=True)
     if contraction >= 1.0:
         raise check.fail('tube.lambda', f'expected a contraction rate < 1, got {contraction:g}')
-    corner_level_max = check.number(tube_value, 'corner_level_max', 'tube.', positive=True)
+    corner_level_max = at.get_number(tube_value, 'corner_level_max', positive=True)
     if corner_level_max < 1.0:
         raise check.fail('tube.corner_level_max', f'expected a level >= 1, got '
                          f'{corner_level_max:g}')
     tube = TubeData(gain=gain, shape_matrix=shape_matrix, xy_shape=xy_shape,
                     contraction=contraction,
-                    margin=check.number(tube_value, 'margin', 'tube.', nonnegative=True),
+                    margin=at.get_number(tube_value, 'margin', nonnegative=True),
                     corner_level_max=corner_level_max)
 
     limits = check.mapping(check.get(params, 'limits'), 'limits', 'a mapping')
-    check.known(limits, _LIMIT_KEYS, 'limits.')
-    box = check.numbers(check.get(limits, 'error_box', 'limits.'), 'limits.error_box', 3)
+    check.known(limits, _LIMIT_KEYS, 'limits')
+    at = check.child('limits')
+    box = at.numbers(at.get(limits, 'error_box'), 'error_box', 3)
     if not np.all(box > 0.0):
         raise check.fail('limits.error_box', 'expected three bounds > 0 [ex m, ey m, eth rad]')
-    speed_min = check.number(limits, 'speed_min', 'limits.', nonnegative=True)
-    speed_max = check.number(limits, 'speed_max', 'limits.', positive=True)
-    nominal_speed = check.number(params, 'nominal_speed', positive=True)
+    speed_min = at.get_number(limits, 'speed_min', nonnegative=True)
+    speed_max = at.get_number(limits, 'speed_max', positive=True)
+    nominal_speed = check.get_number(params, 'nominal_speed', positive=True)
     if not speed_min < nominal_speed < speed_max:
         raise check.fail('nominal_speed', f'expected a speed strictly between limits.speed_min '
                          f'({speed_min:g}) and limits.speed_max ({speed_max:g}), got '
                          f'{nominal_speed:g}')
-    gamma = check.number(params, 'gamma', positive=True)
-    safety_distance = check.number(params, 'safety_distance', positive=True)
+    gamma = check.get_number(params, 'gamma', positive=True)
+    safety_distance = check.get_number(params, 'safety_distance', positive=True)
     if safety_distance < 2.0 * gamma * (1.0 - 1e-9):
         raise check.fail('safety_distance', f'expected at least 2 gamma = {2.0 * gamma:g} m, '
                          f'got {safety_distance:g}')
@@ -649,31 +573,28 @@ def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> Delay
         gamma=gamma,
         safety_distance=safety_distance,
         nominal_speed=nominal_speed,
-        sampling_time=check.number(params, 'sampling_time', positive=True),
+        sampling_time=check.get_number(params, 'sampling_time', positive=True),
         delay_steps=int(delay_steps),
-        track_gauge=check.number(params, 'track_gauge', positive=True),
-        gear_radius=check.number(params, 'gear_radius', positive=True),
+        track_gauge=check.get_number(params, 'track_gauge', positive=True),
+        gear_radius=check.get_number(params, 'gear_radius', positive=True),
         delta_lower=lower, delta_upper=upper, windows=windows, trajectories=trajectories,
         tube_levels=levels, tube=tube, error_box=(float(box[0]), float(box[1]), float(box[2])),
         speed_min=speed_min,
         speed_max=speed_max,
-        yaw_rate_max=check.number(limits, 'yaw_rate_max', 'limits.', positive=True),
-        method=check.string(params, 'method', 'exact', nonempty=True),
+        yaw_rate_max=at.get_number(limits, 'yaw_rate_max', positive=True),
+        method=check.string(params.get('method', 'exact'), 'method'),
         departure_tolerance=_departure_tolerance(check, params),
-        scenario_name=check.string(params, 'scenario_name', ''),
-        scenario_digest=check.string(params, 'scenario_digest', ''),
+        scenario_name=check.string(params.get('scenario_name', ''), 'scenario_name',
+                                   nonempty=False),
+        scenario_digest=check.string(params.get('scenario_digest', ''), 'scenario_digest',
+                                     nonempty=False),
         extra={k: v for k, v in params.items() if k not in _KNOWN},
     )
 
 
-def _departure_tolerance(check: Any, params: Mapping[str, Any]) -> float:
+def _departure_tolerance(check: SchemaReader, params: Mapping[str, Any]) -> float:
     """Return optional ``departure_tolerance`` (s, >= 0): the windows are widened by it."""
-    if 'departure_tolerance' not in params:
-        return 0.0
-    value = check.number(params, 'departure_tolerance')
-    if value < 0.0:
-        raise check.fail('departure_tolerance', f'expected a number >= 0, got {value:g}')
-    return value
+    return check.get_number(params, 'departure_tolerance', nonnegative=True, default=0.0)
 
 
 def check_delays_size(path: str | Path) -> None:

@@ -12,15 +12,14 @@ Validation is strict. Every mistake raises :class:`~skidsync_ros.core.common.err
 naming the file, the key, the robot and the waypoint, and saying what was expected. A key
 given twice, an unknown key inside a section (a misspelt optional key must not fall back
 to its default), a non-finite number and starts or goals closer than 2 gamma are errors.
+The checks and their messages are those of :class:`~skidsync_ros.core.io.schema.SchemaReader`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-import difflib
 import hashlib
 import math
-import numbers
 from pathlib import Path
 import re
 from typing import Any, Mapping, Optional, Sequence
@@ -29,6 +28,7 @@ import numpy as np
 import yaml
 
 from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.io.schema import SchemaReader
 
 
 @dataclass(frozen=True)
@@ -165,7 +165,6 @@ COORDINATE_LIMIT_M = 1.0e7
 MAX_DELAY_STEPS = 10
 
 _ROBOT_NAME = re.compile(r'[A-Za-z][A-Za-z0-9_]*')
-_NUMERIC_TEXT = re.compile(r'[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?')
 _MERGE_TAG = 'tag:yaml.org,2002:merge'
 
 
@@ -181,162 +180,21 @@ def valid_robot_name(name: Any) -> bool:
             and '__' not in name)
 
 
-def _show(value: Any) -> str:
-    """Show a bad value on one short line."""
-    if value is None:
-        return 'null (an empty value)'
-    if isinstance(value, (bytes, bytearray)):
-        return f'binary data ({len(value)} bytes)'
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + '...'
+def _section(reader: SchemaReader, data: Mapping[str, Any], key: str,
+             optional: bool = False) -> Mapping[str, Any]:
+    """Read the section ``key`` of ``data``: a mapping whose keys the schema knows."""
+    if key not in data:
+        if optional:
+            return {}
+        raise reader.fail(key, 'missing required section')
+    section = reader.mapping(data[key], key)
+    reader.known(section, _SCHEMA[reader.key(key)], key)
+    return section
 
 
-class _Reader:
-    """Typed access to a YAML mapping with precise errors."""
-
-    def __init__(self, file: str) -> None:
-        self.file = file
-
-    def fail(self, key: str, message: str, robot: Optional[str] = None,
-             waypoint: Optional[int] = None) -> InputError:
-        return InputError(message, file=self.file, key=key, robot=robot, waypoint=waypoint)
-
-    def mapping(self, data: Any, key: str, robot: Optional[str] = None) -> Mapping[str, Any]:
-        if not isinstance(data, Mapping):
-            raise self.fail(key, f'expected a mapping of keys to values, got {_show(data)}',
-                            robot)
-        return data
-
-    def known(self, data: Mapping[Any, Any], section: str, prefix: str,
-              robot: Optional[str] = None, strict: bool = True) -> None:
-        """
-        Reject keys the schema does not know (a typo must not fall back to a default).
-
-        With ``strict=False`` (the top level) only keys that look like a misspelt known
-        key are rejected; other sections are left to other tools (``Scenario.raw``).
-        """
-        allowed = _SCHEMA[section]
-        for key in data:
-            if not isinstance(key, str):
-                raise self.fail(prefix + str(key), f'expected a text key, got {_show(key)}',
-                                robot)
-            if key in allowed:
-                continue
-            close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.75)
-            if not strict and not close:
-                continue
-            hint = f'; did you mean {close[0]!r}?' if close else ''
-            raise self.fail(prefix + key, f'unknown key: expected one of {", ".join(allowed)}'
-                            f'{hint}', robot)
-
-    def section(self, data: Mapping[str, Any], key: str, prefix: str = '',
-                optional: bool = False) -> Mapping[str, Any]:
-        full = prefix + key
-        if key not in data:
-            if optional:
-                return {}
-            raise self.fail(full, 'missing required section')
-        section = self.mapping(data[key], full)
-        self.known(section, full, full + '.')
-        return section
-
-    def number(self, data: Mapping[str, Any], key: str, prefix: str = '', *,
-               positive: bool = False, nonnegative: bool = False,
-               default: Optional[float] = None, robot: Optional[str] = None,
-               upper: Optional[float] = None) -> float:
-        full = prefix + key
-        if key not in data:
-            if default is not None:
-                return float(default)
-            raise self.fail(full, 'missing required number', robot=robot)
-        return self.check_number(data[key], full, positive=positive,
-                                 nonnegative=nonnegative, robot=robot, upper=upper)
-
-    def check_number(self, value: Any, key: str, *, positive: bool = False,
-                     nonnegative: bool = False, robot: Optional[str] = None,
-                     waypoint: Optional[int] = None, upper: Optional[float] = None,
-                     magnitude: Optional[float] = None) -> float:
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-            hint = ''
-            if isinstance(value, str) and _NUMERIC_TEXT.fullmatch(value.strip()):
-                hint = (' (a quoted number, or an exponent without a decimal point such as '
-                        '4e-1, is text in YAML: write 0.4 or 4.0e-1)')
-            raise self.fail(key, f'expected a number, got {_show(value)}{hint}', robot,
-                            waypoint)
-        try:
-            number = float(value)
-        except (OverflowError, ValueError):
-            raise self.fail(key, 'expected a finite number, got an integer too large for '
-                            'a float', robot, waypoint) from None
-        if not math.isfinite(number):
-            raise self.fail(key, f'expected a finite number, got {number}', robot, waypoint)
-        if positive and number <= 0.0:
-            raise self.fail(key, f'expected a number > 0, got {number:g}', robot, waypoint)
-        if nonnegative and number < 0.0:
-            raise self.fail(key, f'expected a number >= 0, got {number:g}', robot, waypoint)
-        if upper is not None and number > upper:
-            raise self.fail(key, f'expected a number <= {upper:g}, got {number:g}', robot,
-                            waypoint)
-        if magnitude is not None and abs(number) > magnitude:
-            raise self.fail(key, f'expected a coordinate within +-{magnitude:g} m, got '
-                            f'{number:g}', robot, waypoint)
-        return number
-
-    def string(self, data: Mapping[str, Any], key: str, prefix: str = '') -> str:
-        full = prefix + key
-        if key not in data:
-            raise self.fail(full, 'missing required string')
-        value = data[key]
-        if not isinstance(value, str) or not value.strip():
-            raise self.fail(full, f'expected a non-empty string, got {_show(value)}')
-        return value
-
-    def sequence(self, value: Any, key: str, what: str,
-                 robot: Optional[str] = None) -> Sequence[Any]:
-        if isinstance(value, np.ndarray):
-            value = value.tolist()
-        if (not isinstance(value, Sequence)
-                or isinstance(value, (str, bytes, bytearray, memoryview))):
-            raise self.fail(key, f'expected {what}, got {_show(value)}', robot)
-        return value
-
-    def points(self, value: Any, key: str, robot: Optional[str] = None,
-               minimum: int = 1) -> np.ndarray:
-        """
-        Read a list of [x, y]; a bad point is named as a waypoint of ``robot``.
-
-        Without a robot (bounds, polygons) the point's index goes into the key instead.
-        """
-        value = self.sequence(value, key, 'a list of [x, y] points', robot)
-        if len(value) < minimum:
-            raise self.fail(key, f'expected at least {minimum} points [x, y], got {len(value)}',
-                            robot)
-
-        def where(index: int) -> str:
-            return key if robot is not None else f'{key}[{index}]'
-
-        def waypoint(index: int) -> Optional[int]:
-            return index if robot is not None else None
-
-        rows = []
-        for index, point in enumerate(value):
-            if isinstance(point, np.ndarray):
-                point = point.tolist()
-            if (not isinstance(point, Sequence)
-                    or isinstance(point, (str, bytes, bytearray, memoryview))
-                    or len(point) != 2):
-                raise self.fail(where(index), f'expected a point [x, y], got '
-                                f'{_show(point)}', robot, waypoint(index))
-            rows.append([self.check_number(coordinate, where(index), robot=robot,
-                                           waypoint=waypoint(index),
-                                           magnitude=COORDINATE_LIMIT_M)
-                         for coordinate in point])
-        return np.asarray(rows, dtype=float)
-
-
-def _name_ok(name: str) -> bool:
-    """ROS 2 name token rules (see :func:`valid_robot_name`)."""
-    return valid_robot_name(name)
+def _string(reader: SchemaReader, data: Mapping[str, Any], key: str) -> str:
+    """Read the required non-empty string ``data[key]``."""
+    return reader.string(reader.get(data, key, 'string'), key)
 
 
 def _polygon_area(polygon: np.ndarray) -> float:
@@ -384,32 +242,33 @@ def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Sce
         for any mistake, naming file, key, robot and waypoint.
 
     """
-    reader = _Reader(file)
+    reader = SchemaReader(file, yaml_hints=True)
     if data is None:
         raise reader.fail('<top level>', 'the document is empty: expected a scenario mapping '
                           '(name, robot, nominal_speed_mps, control, ...)')
     root = reader.mapping(data, '<top level>')
-    reader.known(root, '', '', strict=False)
-    name = reader.string(root, 'name')
+    reader.known(root, _SCHEMA[''], strict=False)
+    name = _string(reader, root, 'name')
 
-    robot = reader.section(root, 'robot')
+    robot = _section(reader, root, 'robot')
+    at = reader.child('robot')
     geometry = RobotGeometry(
-        footprint_width=reader.number(robot, 'footprint_width_m', 'robot.', positive=True),
-        footprint_length=reader.number(robot, 'footprint_length_m', 'robot.', positive=True),
-        track_gauge=reader.number(robot, 'track_gauge_m', 'robot.', positive=True),
-        gear_radius=reader.number(robot, 'gear_radius_m', 'robot.', positive=True),
+        footprint_width=at.get_number(robot, 'footprint_width_m', positive=True),
+        footprint_length=at.get_number(robot, 'footprint_length_m', positive=True),
+        track_gauge=at.get_number(robot, 'track_gauge_m', positive=True),
+        gear_radius=at.get_number(robot, 'gear_radius_m', positive=True),
     )
-    nominal_speed = reader.number(root, 'nominal_speed_mps', positive=True)
+    nominal_speed = reader.get_number(root, 'nominal_speed_mps', positive=True)
 
-    control = reader.section(root, 'control')
+    control = _section(reader, root, 'control')
+    at = reader.child('control')
     control_spec = ControlSpec(
-        sampling_time=reader.number(control, 'sampling_time_s', 'control.', positive=True),
-        max_delay=reader.number(control, 'max_delay_s', 'control.', nonnegative=True),
-        slip_band=reader.number(control, 'slip_band', 'control.', nonnegative=True,
-                                default=0.25, upper=0.9),
-        noise_xy=reader.number(control, 'odometry_noise_xy_m', 'control.', nonnegative=True),
-        noise_theta=reader.number(control, 'odometry_noise_theta_rad', 'control.',
-                                  nonnegative=True),
+        sampling_time=at.get_number(control, 'sampling_time_s', positive=True),
+        max_delay=at.get_number(control, 'max_delay_s', nonnegative=True),
+        slip_band=at.get_number(control, 'slip_band', nonnegative=True, default=0.25,
+                                maximum=0.9),
+        noise_xy=at.get_number(control, 'odometry_noise_xy_m', nonnegative=True),
+        noise_theta=at.get_number(control, 'odometry_noise_theta_rad', nonnegative=True),
     )
     # Checked on the ratio before ControlSpec.delay_steps is used: ceil() of an infinite
     # ratio (1e300 s of delay at 1e-10 s sampling) would raise OverflowError.
@@ -421,16 +280,16 @@ def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Sce
                           f'(Nbar = ceil(max_delay_s / sampling_time_s) sets the size '
                           f'3 + 2 Nbar of the augmented state), got {control_spec.max_delay:g}')
 
-    limits = reader.section(root, 'limits')
+    limits = _section(reader, root, 'limits')
+    at = reader.child('limits')
     limits_spec = Limits(
-        error_box=(reader.number(limits, 'error_x_m', 'limits.', positive=True),
-                   reader.number(limits, 'error_y_m', 'limits.', positive=True),
-                   math.radians(reader.number(limits, 'error_theta_deg', 'limits.',
-                                              positive=True, upper=90.0))),
-        speed_min=reader.number(limits, 'speed_min_mps', 'limits.', nonnegative=True),
-        speed_max=reader.number(limits, 'speed_max_mps', 'limits.', positive=True),
-        yaw_rate_max=math.radians(reader.number(limits, 'yaw_rate_max_degps', 'limits.',
-                                                positive=True)),
+        error_box=(at.get_number(limits, 'error_x_m', positive=True),
+                   at.get_number(limits, 'error_y_m', positive=True),
+                   math.radians(at.get_number(limits, 'error_theta_deg', positive=True,
+                                              maximum=90.0))),
+        speed_min=at.get_number(limits, 'speed_min_mps', nonnegative=True),
+        speed_max=at.get_number(limits, 'speed_max_mps', positive=True),
+        yaw_rate_max=math.radians(at.get_number(limits, 'yaw_rate_max_degps', positive=True)),
     )
     if not limits_spec.speed_min < nominal_speed < limits_spec.speed_max:
         raise reader.fail('nominal_speed_mps',
@@ -438,11 +297,12 @@ def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Sce
                           f'({limits_spec.speed_min:g}) and limits.speed_max_mps '
                           f'({limits_spec.speed_max:g}), got {nominal_speed:g}')
 
-    initial = reader.section(root, 'initial_error')
+    initial = _section(reader, root, 'initial_error')
+    at = reader.child('initial_error')
     initial_error = (
-        reader.number(initial, 'x_m', 'initial_error.', nonnegative=True),
-        reader.number(initial, 'y_m', 'initial_error.', nonnegative=True),
-        math.radians(reader.number(initial, 'theta_deg', 'initial_error.', nonnegative=True)),
+        at.get_number(initial, 'x_m', nonnegative=True),
+        at.get_number(initial, 'y_m', nonnegative=True),
+        math.radians(at.get_number(initial, 'theta_deg', nonnegative=True)),
     )
     axes = (('initial_error.x_m', 'limits.error_x_m', 1.0),
             ('initial_error.y_m', 'limits.error_y_m', 1.0),
@@ -453,29 +313,30 @@ def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Sce
             raise reader.fail(key, f'expected an initial error smaller than its Table I '
                               f'limit {limit_key} = {bound * scale:g}, got {value * scale:g}')
 
-    tube = reader.section(root, 'tube', optional=True)
+    tube = _section(reader, root, 'tube', optional=True)
+    at = reader.child('tube')
     defaults = TubeOptions()
-    grid_value = reader.sequence(tube.get('lambda_grid', list(defaults.lambda_grid)),
-                                 'tube.lambda_grid', 'a non-empty list of numbers in (0, 1)')
+    grid_value = at.sequence(tube.get('lambda_grid', list(defaults.lambda_grid)),
+                             'lambda_grid', 'a non-empty list of numbers in (0, 1)')
     if not grid_value:
-        raise reader.fail('tube.lambda_grid', 'expected a non-empty list of numbers in (0, 1)')
-    lambda_grid = tuple(reader.check_number(value, 'tube.lambda_grid', positive=True)
+        raise at.fail('lambda_grid', 'expected a non-empty list of numbers in (0, 1)')
+    lambda_grid = tuple(at.number(value, 'lambda_grid', positive=True)
                         for value in grid_value)
     if any(value >= 1.0 for value in lambda_grid):
-        raise reader.fail('tube.lambda_grid', 'expected every lambda strictly below 1')
+        raise at.fail('lambda_grid', 'expected every lambda strictly below 1')
     tube_options = TubeOptions(
-        corner_level_max=reader.number(tube, 'corner_level_max', 'tube.', positive=True,
+        corner_level_max=at.get_number(tube, 'corner_level_max', positive=True,
                                        default=defaults.corner_level_max),
         lambda_grid=lambda_grid,
-        level_excess_ratio=reader.number(tube, 'level_excess_ratio', 'tube.', positive=True,
-                                         default=defaults.level_excess_ratio, upper=0.9),
-        max_turn_rate=math.radians(reader.number(
-            tube, 'max_turn_rate_degps', 'tube.', positive=True,
-            default=math.degrees(defaults.max_turn_rate), upper=90.0)),
+        level_excess_ratio=at.get_number(tube, 'level_excess_ratio', positive=True,
+                                         default=defaults.level_excess_ratio, maximum=0.9),
+        max_turn_rate=math.radians(at.get_number(
+            tube, 'max_turn_rate_degps', positive=True,
+            default=math.degrees(defaults.max_turn_rate), maximum=90.0)),
     )
     if tube_options.corner_level_max < 1.0:
-        raise reader.fail('tube.corner_level_max',
-                          f'expected a level >= 1, got {tube_options.corner_level_max:g}')
+        raise at.fail('corner_level_max',
+                      f'expected a level >= 1, got {tube_options.corner_level_max:g}')
 
     environment = _parse_environment(reader, root, control_spec.slip_band)
     robots = _parse_robots(reader, root, environment, geometry.gamma)
@@ -486,62 +347,62 @@ def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Sce
                     robots=robots, raw=root)
 
 
-def _parse_environment(reader: _Reader, root: Mapping[str, Any],
+def _parse_environment(reader: SchemaReader, root: Mapping[str, Any],
                        slip_band: float) -> Environment:
-    env = reader.section(root, 'environment')
+    env = _section(reader, root, 'environment')
+    at = reader.child('environment')
     if 'bounds_m' not in env:
-        raise reader.fail('environment.bounds_m',
-                          'missing required [[x_min, y_min], [x_max, y_max]]')
-    bounds = reader.points(env['bounds_m'], 'environment.bounds_m', minimum=2)
+        raise at.fail('bounds_m', 'missing required [[x_min, y_min], [x_max, y_max]]')
+    bounds = at.points(env['bounds_m'], 'bounds_m', minimum=2,
+                       coordinate_limit=COORDINATE_LIMIT_M)
     if bounds.shape[0] != 2 or not np.all(bounds[1] > bounds[0]):
-        raise reader.fail('environment.bounds_m',
-                          'expected [[x_min, y_min], [x_max, y_max]] with max > min')
-    period = reader.number(env, 'slip_variation_period_s', 'environment.', positive=True)
-    default_mu = reader.number(env, 'default_mu', 'environment.', positive=True, default=1.0)
-    default_variation = reader.number(env, 'default_variation', 'environment.',
-                                      nonnegative=True, default=slip_band)
-    _check_slip_range(reader, 'environment.default_mu', default_mu, default_variation,
-                      slip_band)
-    areas_value = reader.sequence(env.get('areas', []), 'environment.areas',
-                                  'a list of areas (write [] for none)')
+        raise at.fail('bounds_m', 'expected [[x_min, y_min], [x_max, y_max]] with max > min')
+    period = at.get_number(env, 'slip_variation_period_s', positive=True)
+    default_mu = at.get_number(env, 'default_mu', positive=True, default=1.0)
+    default_variation = at.get_number(env, 'default_variation', nonnegative=True,
+                                      default=slip_band)
+    _check_slip_range(at, 'default_mu', default_mu, default_variation, slip_band)
+    areas_value = at.sequence(env.get('areas', []), 'areas',
+                              'a list of areas (write [] for none)')
     areas = []
     seen: set[str] = set()
     for index, area_value in enumerate(areas_value):
-        prefix = f'environment.areas[{index}].'
-        area = reader.mapping(area_value, prefix.rstrip('.'))
-        reader.known(area, 'environment.areas[]', prefix)
-        area_name = reader.string(area, 'name', prefix)
+        item = at.item(index, 'areas')
+        area = item.mapping(area_value)
+        item.known(area, _SCHEMA['environment.areas[]'])
+        area_name = _string(item, area, 'name')
         if area_name in seen:
-            raise reader.fail(prefix + 'name', f'duplicate area name {area_name!r}')
+            raise item.fail('name', f'duplicate area name {area_name!r}')
         seen.add(area_name)
         if 'polygon_m' not in area:
-            raise reader.fail(prefix + 'polygon_m', 'missing required polygon [[x, y], ...]')
-        polygon = reader.points(area['polygon_m'], prefix + 'polygon_m', minimum=3)
+            raise item.fail('polygon_m', 'missing required polygon [[x, y], ...]')
+        polygon = item.points(area['polygon_m'], 'polygon_m', minimum=3,
+                              coordinate_limit=COORDINATE_LIMIT_M)
         for vertex in range(len(polygon)):
             if np.array_equal(polygon[vertex], polygon[(vertex + 1) % len(polygon)]):
                 repeated = (vertex + 1) % len(polygon)
-                raise reader.fail(f'{prefix}polygon_m[{repeated}]', 'repeated vertex: '
-                                  'expected distinct consecutive vertices (the polygon closes '
-                                  'itself; do not repeat the first vertex at the end)')
+                raise item.fail(f'polygon_m[{repeated}]', 'repeated vertex: expected '
+                                'distinct consecutive vertices (the polygon closes itself; '
+                                'do not repeat the first vertex at the end)')
         crossing = _self_intersection(polygon)
         if crossing is not None:
-            raise reader.fail(prefix + 'polygon_m', f'expected a simple polygon, but edge '
-                              f'{crossing[0]} (from vertex {crossing[0]}) touches edge '
-                              f'{crossing[1]} (from vertex {crossing[1]})')
+            raise item.fail('polygon_m', f'expected a simple polygon, but edge '
+                            f'{crossing[0]} (from vertex {crossing[0]}) touches edge '
+                            f'{crossing[1]} (from vertex {crossing[1]})')
         if abs(_polygon_area(polygon)) < 1e-9:
-            raise reader.fail(prefix + 'polygon_m', 'expected a polygon with non-zero area')
-        variation = reader.number(area, 'variation', prefix, nonnegative=True)
-        mu_left = reader.number(area, 'mu_left', prefix, positive=True)
-        mu_right = reader.number(area, 'mu_right', prefix, positive=True)
+            raise item.fail('polygon_m', 'expected a polygon with non-zero area')
+        variation = item.get_number(area, 'variation', nonnegative=True)
+        mu_left = item.get_number(area, 'mu_left', positive=True)
+        mu_right = item.get_number(area, 'mu_right', positive=True)
         for side, mu in (('mu_left', mu_left), ('mu_right', mu_right)):
-            _check_slip_range(reader, prefix + side, mu, variation, slip_band)
+            _check_slip_range(item, side, mu, variation, slip_band)
         areas.append(Area(area_name, polygon, mu_left, mu_right, variation))
     return Environment(bounds=((bounds[0, 0], bounds[0, 1]), (bounds[1, 0], bounds[1, 1])),
                        slip_variation_period=period, default_mu=default_mu,
                        default_variation=default_variation, areas=tuple(areas))
 
 
-def _check_slip_range(reader: _Reader, key: str, mu: float, variation: float,
+def _check_slip_range(reader: SchemaReader, key: str, mu: float, variation: float,
                       slip_band: float) -> None:
     low, high = mu - variation, mu + variation
     if low < 1.0 - slip_band - 1e-12 or high > 1.0 + slip_band + 1e-12:
@@ -550,7 +411,7 @@ def _check_slip_range(reader: _Reader, key: str, mu: float, variation: float,
                                f'{1.0 + slip_band:g}] that the tube absorbs')
 
 
-def _parse_robots(reader: _Reader, root: Mapping[str, Any], environment: Environment,
+def _parse_robots(reader: SchemaReader, root: Mapping[str, Any], environment: Environment,
                   gamma: float) -> tuple[RobotPlan, ...]:
     if 'robots' not in root:
         raise reader.fail('robots', 'missing required list of robots')
@@ -561,42 +422,42 @@ def _parse_robots(reader: _Reader, root: Mapping[str, Any], environment: Environ
     seen: set[str] = set()
     (x_min, y_min), (x_max, y_max) = environment.bounds
     for index, robot_value in enumerate(robots_value):
-        prefix = f'robots[{index}].'
-        robot = reader.mapping(robot_value, prefix.rstrip('.'))
+        item = reader.item(index, 'robots')
+        robot = item.mapping(robot_value)
         named = robot.get('name') if valid_robot_name(robot.get('name')) else None
-        reader.known(robot, 'robots[]', prefix, robot=named)
-        robot_name = reader.string(robot, 'name', prefix)
+        item.known(robot, _SCHEMA['robots[]'], robot=named)
+        robot_name = _string(item, robot, 'name')
         if not valid_robot_name(robot_name):
-            raise reader.fail(prefix + 'name', 'expected a ROS name token (an ASCII letter, '
-                              'then ASCII letters, digits or single underscores), got '
-                              f'{robot_name!r}')
+            raise item.fail('name', 'expected a ROS name token (an ASCII letter, then ASCII '
+                            'letters, digits or single underscores), got '
+                            f'{robot_name!r}')
         if robot_name in seen:
-            raise reader.fail(prefix + 'name', f'duplicate robot name {robot_name!r}: '
-                              'expected unique names', robot=robot_name)
+            raise item.fail('name', f'duplicate robot name {robot_name!r}: expected unique '
+                            'names', robot=robot_name)
         seen.add(robot_name)
-        key = prefix + 'waypoints_m'
+        at = item.for_robot(robot_name)
         if 'waypoints_m' not in robot:
-            raise reader.fail(key, 'missing required list of waypoints', robot=robot_name)
-        waypoints = reader.points(robot['waypoints_m'], key, robot_name, minimum=0)
+            raise at.fail('waypoints_m', 'missing required list of waypoints')
+        waypoints = at.points(robot['waypoints_m'], 'waypoints_m', robot_name, minimum=0,
+                              coordinate_limit=COORDINATE_LIMIT_M)
         if waypoints.shape[0] < 2:
-            raise reader.fail(key, 'expected at least 2 waypoints (one segment), got '
-                              f'{waypoints.shape[0]}', robot=robot_name)
+            raise at.fail('waypoints_m', 'expected at least 2 waypoints (one segment), got '
+                          f'{waypoints.shape[0]}')
         lengths = np.hypot(*np.diff(waypoints, axis=0).T)
         for segment, length in enumerate(lengths):
             if length < 1e-6:
-                raise reader.fail(key, 'zero-length segment: expected consecutive waypoints '
-                                  'to differ', robot=robot_name, waypoint=segment + 1)
+                raise at.fail('waypoints_m', 'zero-length segment: expected consecutive '
+                              'waypoints to differ', waypoint=segment + 1)
         for point_index, (x, y) in enumerate(waypoints):
             if not (x_min <= x <= x_max and y_min <= y <= y_max):
-                raise reader.fail(key, f'expected the waypoint ({x:g}, {y:g}) inside '
-                                  'environment.bounds_m', robot=robot_name,
-                                  waypoint=point_index)
+                raise at.fail('waypoints_m', f'expected the waypoint ({x:g}, {y:g}) inside '
+                              'environment.bounds_m', waypoint=point_index)
         robots.append(RobotPlan(robot_name, waypoints))
     _check_ends(reader, robots, gamma)
     return tuple(robots)
 
 
-def _check_ends(reader: _Reader, robots: Sequence[RobotPlan], gamma: float) -> None:
+def _check_ends(reader: SchemaReader, robots: Sequence[RobotPlan], gamma: float) -> None:
     """
     Reject starts (and goals) closer than 2 gamma: the footprints would overlap.
 
