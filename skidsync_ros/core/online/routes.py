@@ -1,0 +1,417 @@
+"""
+Route mode of the coordinator: a robot's route certified against the grants that count.
+
+In the offline mode every route is fixed in the scenario and the windows of every pair are
+computed before the fleet starts (paper Sect. III.A). In route mode the coordinator knows
+only each robot type's tube; a robot sends its route with its request and the coordinator
+
+1. quantises the route's poses to :data:`ROUTE_RESOLUTION_M` and names it by
+   :func:`route_digest` (the poses it certifies are the quantised ones, so two routes with
+   one digest are certified identically);
+2. fillets its corners, times it at vD (eq. 34, paper-notes 3) and bounds its tube level
+   with the offline phase's own functions
+   (:func:`skidsync_ros.core.offline.pipeline.prepare_references`, which refuses a corner
+   naming the waypoint and the admissible angle, and a level above the cap), then cuts it
+   into tube pieces (:func:`skidsync_ros.core.offline.pipeline.robot_pieces`, eqs. 21,
+   24-25);
+3. computes the exact windows (:func:`skidsync_ros.core.offline.windows.pair_windows`,
+   eqs. 22-36 with the SOCPs of paper-notes 3) against every grant that still counts, and
+   only those, widened by the departure tolerance
+   (:func:`skidsync_ros.core.offline.pipeline.widen_windows`);
+4. takes the earliest start at or after the request with the scheduler's exact rule
+   (:func:`skidsync_ros.core.online.scheduler.earliest_start`, eqs. 37-41).
+
+Departures from the printed paper, beyond those of the offline phase:
+
+* The paper's fleet shares one footprint and its safety distance is 2 gamma (eq. 33). A
+  mixed fleet keeps each pair apart by ``gamma_i + gamma_j``: the footprints' enclosing
+  circles of radii gamma_i and gamma_j are disjoint exactly when their centres are that far
+  apart. Every grant therefore carries its robot's gamma (and its tube pieces, which come
+  from its own robot type's tube).
+* The windows of a pair are computed when the later robot asks, against the tube pieces
+  the earlier one was granted with, instead of for all pairs before the fleet starts; the
+  numbers are the same as the offline phase's for the same two routes (test_routes.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+import hashlib
+import math
+import struct
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.common.intervals import interval_hull
+from skidsync_ros.core.common.trajectory import TimedTrajectory, TubePiece
+from skidsync_ros.core.io.delays import DelaysData, Interval
+from skidsync_ros.core.io.scenario import COORDINATE_LIMIT_M, RobotPlan, Scenario
+from skidsync_ros.core.offline.pipeline import (intersample_margin, prepare_references,
+                                                robot_pieces, stop_margin, widen_windows)
+from skidsync_ros.core.offline.tube import noise_input_bound, scenario_model, Tube
+from skidsync_ros.core.offline.windows import pair_windows
+from skidsync_ros.core.online.scheduler import earliest_start, MODES, StartDecision
+
+#: Resolution of a route's poses, metres: they are rounded to the nearest multiple of it
+#: before the digest is taken and before the route is certified.
+ROUTE_RESOLUTION_M = 1.0e-4
+#: Integer steps per metre of :data:`ROUTE_RESOLUTION_M` (rounded poses are ``n / scale``,
+#: so a pose given with at most four decimals is certified bit for bit as given).
+ROUTE_SCALE = 10_000
+#: First bytes of the digest's canonical encoding; bump the version when it changes.
+DIGEST_PREFIX = b'skidsync_ros route v1\n'
+#: Name of the route's pose list in messages (``nav_msgs/Path.poses``), for errors.
+POSES_KEY = 'poses'
+
+
+@dataclass(frozen=True)
+class RobotTube:
+    """
+    One robot type in route mode: the scenario sections its tube depends on, and the tube.
+
+    Attributes
+    ----------
+    scenario
+        a scenario of the type: its geometry (gamma, eq. 33), nominal speed, control loop,
+            limits, initial-error box and tube options; its environment and robots are not
+            used.
+    tube
+        the type's synthesised tube (:func:`skidsync_ros.core.offline.tube.synthesize_tube`,
+            a cached one, or :func:`tube_from_delays`).
+
+    """
+
+    scenario: Scenario
+    tube: Tube
+
+    @property
+    def gamma(self) -> float:
+        """Radius of the footprint's enclosing circle (eq. 33), metres."""
+        return float(self.scenario.gamma)
+
+
+@dataclass(frozen=True)
+class RouteGrant:
+    """
+    A grant that still counts: the robot, its certified route's tube pieces, its start.
+
+    Attributes
+    ----------
+    robot
+        the granted robot.
+    pieces
+        the tube pieces of its certified route (:attr:`CertifiedRoute.pieces`).
+    start
+        its granted start, seconds on the coordinator's clock.
+    gamma
+        its footprint radius (eq. 33), metres: a pair's safety distance is the sum.
+    route_digest
+        the digest of its certified route (:func:`route_digest`), for the record.
+
+    """
+
+    robot: str
+    pieces: tuple[TubePiece, ...]
+    start: float
+    gamma: float
+    route_digest: str = ''
+
+
+@dataclass(frozen=True)
+class CertifiedRoute:
+    """
+    The answer of :func:`certify_route`.
+
+    Attributes
+    ----------
+    robot
+        the robot that asked.
+    route_digest
+        SHA-256 of the quantised poses (:func:`route_digest`).
+    pose_count
+        number of poses of the route as given.
+    request_time
+        the request time, seconds.
+    start_time
+        the earliest safe start at or after it (eqs. 37-41, exact rule).
+    decision
+        the scheduler's decision (start, binding window).
+    windows
+        per other robot g, the forbidden open intervals of ``start_robot - start_g`` the
+            scheduler used: exact windows widened by the departure tolerance (in hull
+            mode, their hull).
+    exact_windows
+        the same before widening, as :func:`pair_windows` returns them.
+    poses
+        (n, 2) the quantised poses that were certified, metres.
+    trajectory
+        the filleted, timed reference (eq. 34).
+    levels
+        its tube-level schedule, rows ``(t, c)``.
+    pieces
+        its tube pieces, dwell at the start and at the goal included.
+    gamma
+        the robot's footprint radius, metres.
+
+    """
+
+    robot: str
+    route_digest: str
+    pose_count: int
+    request_time: float
+    start_time: float
+    decision: StartDecision
+    windows: dict[str, list[Interval]]
+    exact_windows: dict[str, list[Interval]]
+    poses: np.ndarray
+    trajectory: TimedTrajectory
+    levels: np.ndarray
+    pieces: tuple[TubePiece, ...]
+    gamma: float
+
+    def grant(self) -> RouteGrant:
+        """Return the grant this certificate gives, for the next requests to count."""
+        return RouteGrant(self.robot, self.pieces, self.start_time, self.gamma,
+                          self.route_digest)
+
+
+def quantised_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
+    """
+    Return the route's (x, y) poses rounded to :data:`ROUTE_RESOLUTION_M`, shape (n, 2).
+
+    Raises
+    ------
+    InputError
+        fewer than two poses, a pose that is not a finite (x, y) within
+            ``COORDINATE_LIMIT_M``, or two consecutive poses equal after rounding (a
+            segment shorter than the resolution); named by the pose's index.
+
+    """
+    steps = _route_steps(robot, poses)
+    return steps.astype(float) / ROUTE_SCALE
+
+
+def route_digest(robot: str, poses: Sequence[Sequence[float]] | np.ndarray) -> str:
+    """
+    SHA-256 (hex) of a route: its poses rounded to :data:`ROUTE_RESOLUTION_M`.
+
+    The canonical encoding is :data:`DIGEST_PREFIX` followed by every pose as two signed
+    64-bit big-endian integers, ``round(x / resolution)`` and ``round(y / resolution)``.
+    Noise far below the resolution leaves the digest unchanged (unless a coordinate sits
+    on a rounding boundary); a pose moved by more than the resolution changes it. The
+    robot's name is not part of it (it only names the robot in errors).
+    """
+    steps = _route_steps(robot, poses)
+    digest = hashlib.sha256(DIGEST_PREFIX)
+    for x, y in steps:
+        digest.update(struct.pack('>qq', int(x), int(y)))
+    return digest.hexdigest()
+
+
+def _route_steps(robot: str, poses: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
+    """Validate a route and return its poses in integer resolution steps, (n, 2) int64."""
+    try:
+        table = np.asarray(poses, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError('expected a list of (x, y) poses in metres', key=POSES_KEY,
+                         robot=robot) from None
+    if table.ndim != 2 or table.shape[1] != 2:
+        raise InputError(f'expected a list of (x, y) poses, got an array of shape '
+                         f'{table.shape}', key=POSES_KEY, robot=robot)
+    if table.shape[0] < 2:
+        raise InputError(f'expected at least 2 poses (one segment), got {table.shape[0]}',
+                         key=POSES_KEY, robot=robot)
+    for index, (x, y) in enumerate(table):
+        if not (math.isfinite(x) and math.isfinite(y)
+                and abs(x) <= COORDINATE_LIMIT_M and abs(y) <= COORDINATE_LIMIT_M):
+            raise InputError(f'expected finite coordinates within +-{COORDINATE_LIMIT_M:g} m, '
+                             f'got ({x!r}, {y!r})', key=POSES_KEY, robot=robot,
+                             waypoint=index)
+    steps = np.rint(table * ROUTE_SCALE).astype(np.int64)
+    for index in range(1, len(steps)):
+        if np.array_equal(steps[index], steps[index - 1]):
+            raise InputError(f'pose {index} repeats pose {index - 1} (to '
+                             f'{ROUTE_RESOLUTION_M:g} m): expected consecutive poses to '
+                             'differ', key=POSES_KEY, robot=robot, waypoint=index)
+    return steps
+
+
+def tube_from_delays(data: DelaysData, scenario: Scenario) -> Tube:
+    """
+    Return the tube stored in a delays file, for the robot type described by ``scenario``.
+
+    The delays file keeps K, P, lambda and the level cap; the uncertain model comes from
+    the scenario's sections (:func:`skidsync_ros.core.offline.tube.scenario_model`), with
+    the odometry-noise command bound recomputed from K
+    (:func:`skidsync_ros.core.offline.tube.noise_input_bound`; the synthesis may have
+    assumed a slightly larger one, which nothing in route certification reads).
+
+    Raises
+    ------
+    InputError
+        the file's loop, robot or tube does not belong to the scenario (sampling time,
+            delay steps, nominal speed, track gauge, gamma, margin or the xy shadow of P).
+
+    """
+    control = scenario.control
+    checks = (('sampling_time', data.sampling_time, control.sampling_time),
+              ('delay_steps', data.delay_steps, control.delay_steps),
+              ('nominal_speed', data.nominal_speed, scenario.nominal_speed),
+              ('track_gauge', data.track_gauge, scenario.geometry.track_gauge),
+              ('gamma', data.gamma, scenario.gamma),
+              ('tube.margin', data.tube.margin, intersample_margin(scenario)))
+    for key, stored, expected in checks:
+        if not math.isclose(float(stored), float(expected), rel_tol=1e-9, abs_tol=1e-12):
+            raise InputError(f'the delays file has {stored!r}, its scenario {expected!r}: '
+                             'expected the tube of this robot type', key=key)
+    noise = noise_input_bound(data.tube.gain, control.noise_xy, control.noise_theta)
+    tube = Tube(model=scenario_model(scenario, noise), gain=np.asarray(data.tube.gain),
+                shape_matrix=np.asarray(data.tube.shape_matrix),
+                contraction=float(data.tube.contraction),
+                level_max=float(data.tube.corner_level_max),
+                objective=float(np.trace(data.tube.xy_shape)))
+    if not np.allclose(tube.xy_shape, data.tube.xy_shape, rtol=1e-9, atol=1e-15):
+        raise InputError('the xy shape is not the xy shadow of P: expected a consistent '
+                         'tube section', key='tube.xy')
+    return tube
+
+
+def route_reference(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
+                    robot_tube: RobotTube
+                    ) -> tuple[np.ndarray, TimedTrajectory, np.ndarray, list[TubePiece]]:
+    """
+    Quantised poses, filleted timed reference, level schedule and tube pieces of a route.
+
+    The offline phase's functions do the work on a one-robot scenario of the robot type
+    (:func:`~skidsync_ros.core.offline.pipeline.prepare_references` fillets every corner
+    and times the reference at vD, :func:`~skidsync_ros.core.offline.pipeline.robot_pieces`
+    cuts it), so a route in route mode gets exactly the pieces the same waypoints get in a
+    scenario.
+
+    Raises
+    ------
+    InputError
+        a bad pose (:func:`quantised_route`), a corner that cannot be filleted (naming
+            the waypoint, the turn and the admissible turn), or a tube level above
+            ``tube.corner_level_max``; key ``poses``, the robot and the waypoint index.
+
+    """
+    quantised = quantised_route(robot, poses)
+    scenario = dataclasses.replace(robot_tube.scenario, robots=(RobotPlan(robot, quantised),))
+    try:
+        trajectories, levels = prepare_references(scenario, robot_tube.tube)
+    except InputError as error:
+        raise InputError(error.detail, key=POSES_KEY, robot=robot,
+                         waypoint=error.waypoint) from None
+    trajectory, profile = trajectories[robot], levels[robot]
+    pieces = robot_pieces(trajectory, robot_tube.tube, profile,
+                          intersample_margin(robot_tube.scenario),
+                          stop_margin(robot_tube.scenario))
+    return quantised, trajectory, profile, pieces
+
+
+def _check_grants(robot: str, grants: Sequence[RouteGrant]) -> list[RouteGrant]:
+    """Return the grants of the other robots, refusing duplicates and bad numbers."""
+    seen: set[str] = set()
+    others = []
+    for grant in grants:
+        if grant.robot in seen:
+            raise InputError('two counting grants of one robot: expected at most one each',
+                             robot=grant.robot)
+        seen.add(grant.robot)
+        if not (math.isfinite(grant.gamma) and grant.gamma > 0.0):
+            raise InputError(f'expected a positive, finite gamma, got {grant.gamma!r}',
+                             key='gamma', robot=grant.robot)
+        if not math.isfinite(grant.start):
+            raise InputError(f'expected a finite start, got {grant.start!r}', key='start',
+                             robot=grant.robot)
+        if not grant.pieces:
+            raise InputError('expected the tube pieces of the granted route, got none',
+                             key='pieces', robot=grant.robot)
+        if grant.robot != robot:
+            others.append(grant)
+    return sorted(others, key=lambda grant: grant.robot)
+
+
+def certify_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
+                  robot_tube: RobotTube, request_time: float,
+                  grants: Sequence[RouteGrant], departure_tolerance: float,
+                  mode: str = 'exact') -> CertifiedRoute:
+    """
+    Certify a robot's route against the grants that count and give its earliest start.
+
+    Parameters
+    ----------
+    robot
+        the robot that asks.
+    poses
+        its route, (x, y) poses in the map frame (a ``nav_msgs/Path``'s positions).
+    robot_tube
+        its robot type and tube.
+    request_time
+        ``t_req`` of eq. 39, seconds on the coordinator's clock.
+    grants
+        the grants that still count (and only those); a grant of ``robot`` itself is
+            ignored, as :func:`~skidsync_ros.core.online.scheduler.earliest_start` does.
+    departure_tolerance
+        how late after its grant a robot may depart, seconds: every window is widened
+            by it on both sides (:func:`~skidsync_ros.core.offline.pipeline.widen_windows`).
+    mode
+        ``'exact'``: the union of windows; ``'hull'``: the paper's single interval per
+            pair (eq. 36).
+
+    Returns
+    -------
+        The certificate: the route's digest and pose count, the earliest safe start at or
+        after the request, the windows per other robot, and the route's pieces.
+
+    Raises
+    ------
+    InputError
+        a bad route (:func:`route_reference`), grant, tolerance or mode.
+    NoFeasibleStartError
+        no start at or after the request is outside every window (an unbounded window:
+            the route passes where a granted robot waits, at its start or goal).
+
+    """
+    if mode not in MODES:
+        raise InputError(f'expected a window mode in {MODES}, got {mode!r}', key='mode')
+    tolerance = float(departure_tolerance)
+    if not (math.isfinite(tolerance) and tolerance >= 0.0):
+        raise InputError(f'expected a finite departure tolerance >= 0 s, got '
+                         f'{departure_tolerance!r}', key='departure_tolerance')
+    request_time = float(request_time)
+    if not math.isfinite(request_time):
+        raise InputError(f'expected a finite request time, got {request_time!r}',
+                         robot=robot)
+    others = _check_grants(robot, grants)
+    digest = route_digest(robot, poses)
+    quantised, trajectory, levels, pieces = route_reference(robot, poses, robot_tube)
+    gamma = robot_tube.gamma
+    exact: dict[str, list[Interval]] = {}
+    for grant in others:
+        exact[grant.robot] = pair_windows(grant.pieces, pieces, grant.gamma + gamma,
+                                          method='exact')
+    widened = widen_windows({(other, robot): intervals for other, intervals in exact.items()},
+                            tolerance)
+    windows: dict[str, list[Interval]] = {}
+    for other in exact:
+        intervals = widened[(other, robot)]
+        if mode == 'hull':
+            hull = interval_hull(intervals)
+            intervals = [hull] if hull is not None else []
+        windows[other] = intervals
+
+    def windows_of(first: str, second: str) -> list[Interval]:
+        return list(windows[first]) if second == robot else []
+
+    granted: Mapping[str, float] = {grant.robot: float(grant.start) for grant in others}
+    decision = earliest_start(request_time, granted, robot, windows_of)
+    return CertifiedRoute(robot=robot, route_digest=digest, pose_count=len(quantised),
+                          request_time=request_time, start_time=decision.start_time,
+                          decision=decision, windows=windows, exact_windows=exact,
+                          poses=quantised, trajectory=trajectory, levels=levels,
+                          pieces=tuple(pieces), gamma=gamma)
