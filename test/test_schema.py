@@ -169,6 +169,18 @@ def test_bounds_at_the_edge_pass(bounds: dict[str, Any], value: float) -> None:
     assert SchemaReader(FILE).number(value, 'v', **bounds) == value
 
 
+@pytest.mark.parametrize('value, shown', [
+    ('soon', "'soon'"), (None, 'null (an empty value)'), (math.inf, 'inf'), (math.nan, 'nan'),
+    (-1.0, '-1.0'), (True, 'True')])
+def test_one_message_of_the_callers_for_every_failure(value: Any, shown: str) -> None:
+    reader = SchemaReader('state.json')
+    error = error_of(lambda: reader.number(value, 'grants.a.start_time', nonnegative=True,
+                                           expected='a finite time >= 0 s', robot='a'))
+    assert (error.key, error.robot, error.detail) == (
+        'grants.a.start_time', 'a', f'expected a finite time >= 0 s, got {shown}')
+    assert reader.number(2, 'k', nonnegative=True, expected='a finite time >= 0 s') == 2.0
+
+
 def test_numbers_come_back_as_floats() -> None:
     for value in (3, np.int32(3), np.float32(3.0), 3.0):
         number = SchemaReader().number(value, 'v')

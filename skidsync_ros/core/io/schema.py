@@ -18,7 +18,8 @@ numbers (``true`` is an ``int`` in Python), nor is numeric text (``'0.1'``, or `
 which YAML 1.1 reads as text); NaN is always refused, infinities unless ``finite=False``;
 an integer too large for a float is refused. Bounds: ``positive`` (> 0), ``nonnegative``
 (>= 0), ``minimum``/``maximum`` (inclusive), ``greater_than``/``less_than`` (exclusive),
-checked in that order, the first one violated giving the message. :meth:`integer` takes
+checked in that order, the first one violated giving the message (or, with
+``expected=``, one message of the caller's for every failure). :meth:`integer` takes
 Python and numpy integers (and whole floats such as ``4.0`` with ``whole_floats=True``).
 Booleans (:meth:`boolean`) are ``true``/``false`` only, never 0 or 1.
 
@@ -244,12 +245,24 @@ class SchemaReader:
                nonnegative: bool = False, minimum: Optional[float] = None,
                maximum: Optional[float] = None, greater_than: Optional[float] = None,
                less_than: Optional[float] = None, finite: bool = True,
-               robot: Optional[str] = None, waypoint: Optional[int] = None) -> float:
+               expected: Optional[str] = None, robot: Optional[str] = None,
+               waypoint: Optional[int] = None) -> float:
         """
         Check a real number and its bounds; return it as a float.
 
         NaN is refused; infinities too unless ``finite=False`` (the bounds still apply).
+        With ``expected`` (``'a finite time >= 0 s'``) every failure of this check reads
+        ``expected <expected>, got X`` instead of the check's own words.
         """
+        if expected is not None:
+            try:
+                return self.number(value, key, positive=positive, nonnegative=nonnegative,
+                                   minimum=minimum, maximum=maximum,
+                                   greater_than=greater_than, less_than=less_than,
+                                   finite=finite, robot=robot, waypoint=waypoint)
+            except InputError:
+                raise self.fail(key, f'expected {expected}, got {show(value)}', robot,
+                                waypoint) from None
         if not is_number(value):
             hint = ''
             if (self.yaml_hints and isinstance(value, str)
