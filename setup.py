@@ -12,7 +12,7 @@ CONSOLE_SCRIPTS = [
     'tracker = skidsync_ros.nodes.tracker:main',
     'simulation = skidsync_ros.nodes.simulation:main',
     'monitor = skidsync_ros.nodes.monitor:main',
-    'experiment = skidsync_ros.tools.experiment:console_main',
+    'experiment = skidsync_ros.tools.experiment.cli:console_main',
     'rosutil = skidsync_ros.tools.rosutil:console_main',
 ]
 

@@ -2,33 +2,48 @@
 The experiment's ROS 2 bags: written and read with ``rosbags``, without rclpy.
 
 One bag per run of the experiment (paper Sect. IV; ``docs/experiment.md``). The driver of
-``tools/experiment.py`` records every topic of the run into a :class:`Recording` of plain
-numpy arrays; :func:`write_bag` turns it into a rosbag2 (metadata version 9, MCAP storage by
-default, sqlite3 on request) with rosbags' own message classes of the ROS 2 Jazzy typestore,
-so the bag opens in ``ros2 bag info/play`` and in Foxglove. :func:`read_bag` reads such a
-bag back into a :class:`Recording`.
+``tools/experiment`` subscribes to every topic the system publishes with raw (serialized)
+subscriptions and hands the bytes, as received, to :func:`write_raw_bag`, which writes a
+rosbag2 (metadata version 9, MCAP storage by default, sqlite3 on request) with the QoS
+profiles the publishers offered, so the bag opens in ``ros2 bag info/play`` and in
+Foxglove and holds what was on the wire. :func:`read_bag` reads the numbers the report
+needs back into a :class:`Recording` of numpy arrays. :func:`write_bag` rebuilds a bag from
+such arrays (synthetic recordings in tests): it can fill only the topics of the arrays.
 
-Topics and types (standard messages only; all times are sim time):
+Topics (:func:`topic_types`; names as in the root namespace; ``/clock``, ``/rosout`` and
+``/diagnostics`` are global in every namespace). Latched (reliable, TRANSIENT_LOCAL):
+the plans, the tracker claims, the safety stops, ``/schedule``, ``/safety_alarm`` and
+``/departure_hold``.
 
-=============================  ===============================  =========================
-topic                          type                             recorded as
-=============================  ===============================  =========================
-``/clock``                     rosgraph_msgs/msg/Clock          ``clock`` (ns)
-``/<robot>/pose``              geometry_msgs/msg/PoseStamped    x, y, yaw (true pose)
-``/<robot>/odom``              nav_msgs/msg/Odometry            x, y, yaw, v, w (noisy)
-``/<robot>/cmd_vel``           geometry_msgs/msg/TwistStamped   v, w (commands)
-``/<robot>/tracking_error``    geometry_msgs/msg/Vector3Stamped ex, ey, eth (eqs. 6-7)
-``/<robot>/tube_level``        std_msgs/msg/Float64             xi' P xi / c(t) (eq. 15)
-``/<robot>/plan``              nav_msgs/msg/Path                granted plan (latched)
-``/distances``                 std_msgs/msg/Float64MultiArray   one column per pair
-``/min_distance``              std_msgs/msg/Float64             smallest pair distance
-``/schedule``                  diagnostic_msgs/msg/DiagnosticArray  grants (latched)
-=============================  ===============================  =========================
+=============================  ====================================  ======================
+topic                          type                                  read back as
+=============================  ====================================  ======================
+``/clock``                     rosgraph_msgs/msg/Clock               ``clock`` (ns)
+``/<robot>/pose``              geometry_msgs/msg/PoseStamped         x, y, yaw (true pose)
+``/<robot>/odom``              nav_msgs/msg/Odometry                 x, y, yaw, v, w
+``/<robot>/cmd_vel``           geometry_msgs/msg/TwistStamped        v, w (commands)
+``/<robot>/tracking_error``    geometry_msgs/msg/Vector3Stamped      ex, ey, eth (eqs. 6-7)
+``/<robot>/tube_level``        std_msgs/msg/Float64                  xi' P xi / c(t) (eq. 15)
+``/<robot>/plan``              nav_msgs/msg/Path                     granted plan
+``/<robot>/wheel_speeds``      std_msgs/msg/Float64MultiArray        (not read)
+``/<robot>/tracker_status``    diagnostic_msgs/msg/DiagnosticStatus  (not read)
+``/<robot>/tracker_claim``     std_msgs/msg/String                   (not read)
+``/<robot>/safety_stop``       std_msgs/msg/Bool                     (not read)
+``/distances``                 std_msgs/msg/Float64MultiArray        one column per pair
+``/min_distance``              std_msgs/msg/Float64                  smallest pair distance
+``/schedule``                  diagnostic_msgs/msg/DiagnosticArray   grants
+``/markers``                   visualization_msgs/msg/MarkerArray    (not read)
+``/safety_alarm``              diagnostic_msgs/msg/DiagnosticStatus  (not read)
+``/departure_hold``            std_msgs/msg/String                   (not read)
+``/diagnostics``               diagnostic_msgs/msg/DiagnosticArray   (not read)
+``/rosout``                    rcl_interfaces/msg/Log                (not read)
+=============================  ====================================  ======================
 
-Each message's bag timestamp is the sim time it refers to: its header stamp where it has
-one, the clock value for ``/clock``, and the sim time at which the driver received it for
-the unstamped ``tube_level`` (the stamp of the matching tracking error), ``/distances`` and
-``/min_distance``. Orientation is stored as a yaw quaternion about z (REP 103).
+A message's bag timestamp is the sim time of the instant it belongs to, as chosen by the
+writer (the driver: ``docs/experiment.md``). :func:`read_bag` places stamped messages at
+their header stamp, ``/clock`` at its value and the unstamped ``tube_level``,
+``/distances`` and ``/min_distance`` at their bag timestamp. Orientation is a yaw
+quaternion about z (REP 103).
 """
 
 from __future__ import annotations
@@ -68,6 +83,11 @@ FLOAT = 'std_msgs/msg/Float64'
 ARRAY = 'std_msgs/msg/Float64MultiArray'
 PATH = 'nav_msgs/msg/Path'
 DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
+STATUS = 'diagnostic_msgs/msg/DiagnosticStatus'
+STRING = 'std_msgs/msg/String'
+BOOL = 'std_msgs/msg/Bool'
+MARKERS = 'visualization_msgs/msg/MarkerArray'
+LOG = 'rcl_interfaces/msg/Log'
 
 #: Columns of each per-robot series.
 COLUMNS = {
@@ -78,7 +98,16 @@ COLUMNS = {
     'tube_level': ('level',),
 }
 _ROBOT_TYPES = {'pose': POSE, 'odom': ODOM, 'cmd_vel': TWIST, 'tracking_error': VECTOR,
-                'tube_level': FLOAT}
+                'tube_level': FLOAT, 'plan': PATH, 'wheel_speeds': ARRAY,
+                'tracker_status': STATUS, 'tracker_claim': STRING, 'safety_stop': BOOL}
+#: The fleet's topics (one per fleet, relative names in the nodes).
+_FLEET_TYPES = {'/distances': ARRAY, '/min_distance': FLOAT, '/schedule': DIAGNOSTICS,
+                '/markers': MARKERS, '/safety_alarm': STATUS, '/departure_hold': STRING}
+#: Topics that are global in every namespace (rclpy's clock, the log, diagnostics).
+GLOBAL_TOPICS = {'/clock': CLOCK, '/diagnostics': DIAGNOSTICS, '/rosout': LOG}
+#: Last names of the latched topics (reliable, TRANSIENT_LOCAL, keep last).
+LATCHED_NAMES = ('plan', 'tracker_claim', 'safety_stop', 'schedule', 'safety_alarm',
+                 'departure_hold')
 
 
 @dataclass
@@ -181,14 +210,39 @@ class Recording:
 
 
 def topic_types(robots: Sequence[str]) -> dict[str, str]:
-    """Return the bag's topics and their message types, in a fixed order."""
+    """
+    Return every topic the system publishes and its message type, in a fixed order.
+
+    Names as in the root namespace: ``/clock``, then each robot's topics, then the fleet's,
+    then ``/diagnostics`` and ``/rosout``. Only ``/clock``, ``/diagnostics`` and ``/rosout``
+    are absolute in the nodes; the others are relative (``launch/fleet.launch.py``).
+    """
     topics = {'/clock': CLOCK}
     for robot in robots:
         for kind, msgtype in _ROBOT_TYPES.items():
             topics[f'/{robot}/{kind}'] = msgtype
-        topics[f'/{robot}/plan'] = PATH
-    topics.update({'/distances': ARRAY, '/min_distance': FLOAT, '/schedule': DIAGNOSTICS})
+    topics.update(_FLEET_TYPES)
+    topics.update({name: msgtype for name, msgtype in GLOBAL_TOPICS.items() if name != '/clock'})
     return topics
+
+
+def is_latched(topic: str) -> bool:
+    """Return whether a topic of :func:`topic_types` is latched (TRANSIENT_LOCAL)."""
+    return topic.rsplit('/', 1)[-1] in LATCHED_NAMES
+
+
+@dataclass(frozen=True)
+class BagTopic:
+    """
+    One topic of a recorded bag: its name, type and the QoS its publishers offered.
+
+    ``offered_qos`` holds one profile per publisher seen (empty: none was seen), as
+    ``ros2 bag record`` writes them, so that ``ros2 bag play`` offers the same.
+    """
+
+    name: str
+    msgtype: str
+    offered_qos: tuple[Qos, ...] = ()
 
 
 # ------------------------------------------------------------------------ messages
@@ -275,7 +329,7 @@ def _schedule_message(sample: ScheduleSample) -> Any:
     return _T[DIAGNOSTICS](header=_header(sample.t, ''), status=statuses)
 
 
-def _latched() -> Qos:
+def latched_qos_profile() -> Qos:
     """
     Return the QoS of the latched topics, so that ``ros2 bag play`` latches them too.
 
@@ -314,17 +368,64 @@ def _messages(recording: Recording) -> Iterable[tuple[int, int, str, Any]]:
 def write_bag(path: str | os.PathLike[str], recording: Recording,
               storage: str = 'mcap') -> None:
     """
-    Write ``recording`` as a rosbag2 directory at ``path`` (which must not exist).
+    Write ``recording`` (plain arrays) as a rosbag2 directory at ``path`` (must not exist).
 
-    The bag is written into a temporary directory next to ``path`` and renamed into place
-    when complete, so a failed write leaves nothing behind. ``recording.info`` goes into
-    the metadata's ``custom_data`` under :data:`CUSTOM_KEY` (JSON).
+    The messages are rebuilt from the arrays (rosbags' own classes), for synthetic
+    recordings: zero covariances, and the topics that arrays do not hold (markers, status,
+    log, ...) are declared without messages. A run of the experiment is recorded from the
+    wire instead (:func:`write_raw_bag`). The plans and ``/schedule`` are offered latched.
 
     Raises
     ------
     InputError
         ``path`` exists, or an unknown storage.
 
+    """
+    latched = latched_qos_profile()
+    types = topic_types(recording.robots)
+    topics = [BagTopic(topic, msgtype, (latched,) if is_latched(topic) else ())
+              for topic, msgtype in types.items()]
+    messages = ((t, topic, TYPESTORE.serialize_cdr(message, types[topic]))
+                for t, _, topic, message in sorted(_messages(recording),
+                                                   key=lambda item: (item[0], item[1])))
+    _write_bag_directory(path, topics, messages, recording.info, storage)
+
+
+def write_raw_bag(path: str | os.PathLike[str], topics: Sequence[BagTopic],
+                  messages: Iterable[tuple[int, str, bytes]], info: Mapping[str, Any],
+                  storage: str = 'mcap') -> None:
+    """
+    Write serialized messages, as received, as a rosbag2 directory at ``path``.
+
+    ``messages`` are ``(timestamp ns, topic, CDR bytes)``; they are written in timestamp
+    order (ties in the given order) on the connections of ``topics`` (every topic is
+    declared, also one without messages). ``info`` goes into the metadata's ``custom_data``
+    under :data:`CUSTOM_KEY` (JSON).
+
+    Raises
+    ------
+    InputError
+        ``path`` exists, an unknown storage, a message on an undeclared topic or with a
+        negative timestamp.
+
+    """
+    ordered = sorted(messages, key=lambda item: int(item[0]))
+    declared = {topic.name for topic in topics}
+    for timestamp, topic, _ in ordered:
+        if topic not in declared:
+            raise InputError(f'message on undeclared topic {topic!r}', file=str(path))
+        if int(timestamp) < 0:
+            raise InputError(f'negative timestamp {timestamp} on {topic}', file=str(path))
+    _write_bag_directory(path, topics, ordered, info, storage)
+
+
+def _write_bag_directory(path: str | os.PathLike[str], topics: Sequence[BagTopic],
+                         messages: Iterable[tuple[int, str, bytes]], info: Mapping[str, Any],
+                         storage: str) -> None:
+    """
+    Write a rosbag2 directory atomically: into a temporary directory, then renamed.
+
+    A failed write leaves nothing behind.
     """
     if storage not in STORAGES:
         raise InputError(f'expected a storage in {", ".join(STORAGES)}, got {storage!r}',
@@ -337,20 +438,14 @@ def write_bag(path: str | os.PathLike[str], recording: Recording,
     try:
         bag_dir = scratch / target.name
         plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
-        latched = _latched()
         with Writer(bag_dir, version=9, storage_plugin=plugin) as writer:
-            writer.set_custom_data(CUSTOM_KEY, json.dumps(plain_json(recording.info),
+            writer.set_custom_data(CUSTOM_KEY, json.dumps(plain_json(dict(info)),
                                                           sort_keys=True))
-            connections = {}
-            for topic, msgtype in topic_types(recording.robots).items():
-                qos = ([latched] if topic == '/schedule' or topic.endswith('/plan') else [])
-                connections[topic] = writer.add_connection(
-                    topic, msgtype, typestore=TYPESTORE, offered_qos_profiles=qos)
-            for t, _, topic, message in sorted(_messages(recording),
-                                               key=lambda item: (item[0], item[1])):
-                connection = connections[topic]
-                writer.write(connection, t, TYPESTORE.serialize_cdr(message,
-                                                                    connection.msgtype))
+            connections = {topic.name: writer.add_connection(
+                topic.name, topic.msgtype, typestore=TYPESTORE,
+                offered_qos_profiles=list(topic.offered_qos)) for topic in topics}
+            for timestamp, topic, data in messages:
+                writer.write(connections[topic], int(timestamp), data)
         os.replace(bag_dir, target)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
@@ -392,11 +487,21 @@ def _robot_row(kind: str, message: Any) -> tuple[int, list[float]]:
     return _ns(message.header.stamp), [vector.x, vector.y, vector.z]
 
 
+def _read_back(topic: str) -> bool:
+    """Return whether :func:`read_bag` turns ``topic`` into arrays."""
+    if topic in ('/clock', '/distances', '/min_distance', '/schedule'):
+        return True
+    parts = topic.strip('/').split('/')
+    return len(parts) == 2 and (parts[1] == 'plan' or parts[1] in COLUMNS)
+
+
 def read_bag(path: str | os.PathLike[str]) -> Recording:
     """
-    Read a bag written by :func:`write_bag` back into a :class:`Recording`.
+    Read a run's bag (:func:`write_raw_bag` or :func:`write_bag`) into a :class:`Recording`.
 
     Stamped messages are placed at their header stamp, the others at their bag timestamp.
+    Only the topics of the arrays are deserialized; the others (markers, status, log,
+    ...) are skipped.
 
     Raises
     ------
@@ -426,7 +531,9 @@ def read_bag(path: str | os.PathLike[str]) -> Recording:
                 parts = connection.topic.strip('/').split('/')
                 if len(parts) == 2 and parts[0] not in robots:
                     robots.append(parts[0])
-            for connection, timestamp, raw in reader.messages():
+            wanted = [connection for connection in reader.connections
+                      if _read_back(connection.topic)]
+            for connection, timestamp, raw in reader.messages(connections=wanted):
                 message = TYPESTORE.deserialize_cdr(raw, connection.msgtype)
                 topic = connection.topic
                 parts = topic.strip('/').split('/')
