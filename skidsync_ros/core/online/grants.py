@@ -55,6 +55,7 @@ from typing import Any, Mapping, Optional, Sequence
 from skidsync_ros.core.io.delays import DelaysData
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.io.fileio import atomic_write_text
+from skidsync_ros.core.io.schema import SchemaReader
 from skidsync_ros.core.online.scheduler import (Binding, earliest_start, horizon, MODES,
                                                 windows_for_mode, WindowsOf)
 
@@ -318,6 +319,7 @@ class StateFile:
         self.scenario_name = scenario_name
         #: The trackers' flags read by the last :meth:`load`.
         self.motion: dict[str, GrantMotion] = {}
+        self._reader = SchemaReader(str(self.path))
 
     def check_path(self) -> None:
         """
@@ -391,7 +393,7 @@ class StateFile:
 
     def _fail(self, message: str, key: Optional[str] = None,
               robot: Optional[str] = None) -> InputError:
-        return InputError(message, file=str(self.path), key=key, robot=robot)
+        return self._reader.fail(key or '', message, robot)
 
     def load(self) -> Optional[tuple[dict[str, Grant], int]]:
         """
@@ -437,10 +439,8 @@ class StateFile:
         if document.get('robots') != self.robots:
             raise self._fail(f'state file robots {document.get("robots")!r} differ from the '
                              f'delays file robots {self.robots!r}', key='robots')
-        next_sequence = document.get('next_sequence')
-        if isinstance(next_sequence, bool) or not isinstance(next_sequence, int) \
-                or next_sequence < 1:
-            raise self._fail('expected a positive integer', key='next_sequence')
+        next_sequence = self._reader.integer(document.get('next_sequence'), 'next_sequence',
+                                             minimum=1)
         entries = document.get('grants')
         if not isinstance(entries, dict):
             raise self._fail('expected a mapping robot -> grant', key='grants')
@@ -477,14 +477,9 @@ class StateFile:
             motion[robot] = GrantMotion(**entry)
         return motion
 
-    def _number(self, entry: Mapping[str, Any], name: str, robot: str,
-                finite: bool = True) -> float:
-        value = entry.get(name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value) \
-                or (finite and not math.isfinite(value)):
-            raise self._fail(f'expected a finite number, got {value!r}',
-                             key=f'grants.{robot}.{name}', robot=robot)
-        return float(value)
+    def _number(self, entry: Mapping[str, Any], name: str, robot: str) -> float:
+        return self._reader.number(entry.get(name), f'grants.{robot}.{name}',
+                                   expected='a finite number', robot=robot)
 
     def _grant(self, robot: str, entry: Any) -> Grant:
         key = f'grants.{robot}'
@@ -492,9 +487,8 @@ class StateFile:
             raise self._fail('robot not in the delays file', key=key, robot=robot)
         if not isinstance(entry, dict) or entry.get('robot') != robot:
             raise self._fail('expected a grant object naming this robot', key=key, robot=robot)
-        sequence = entry.get('sequence')
-        if isinstance(sequence, bool) or not isinstance(sequence, int) or sequence < 1:
-            raise self._fail('expected a positive integer', key=key + '.sequence', robot=robot)
+        sequence = self._reader.integer(entry.get('sequence'), key + '.sequence', minimum=1,
+                                        robot=robot)
         request_time = self._number(entry, 'request_time', robot)
         start_time = self._number(entry, 'start_time', robot)
         delay = self._number(entry, 'delay', robot)
@@ -513,12 +507,8 @@ class StateFile:
                     or not isinstance(raw.get('window'), list) or len(raw['window']) != 2:
                 raise self._fail('expected a binding {robot, edge: upper, window: [lo, hi], '
                                  'offset}', key=key + '.binding', robot=robot)
-            window = raw['window']
-            for value in window:
-                if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                        or math.isnan(value):
-                    raise self._fail('expected numbers in window', key=key + '.binding',
-                                     robot=robot)
+            window = self._reader.numbers(raw['window'], key + '.binding.window',
+                                          finite=False, robot=robot)
             binding = Binding(raw['robot'], (float(window[0]), float(window[1])),
                               self._number(raw, 'offset', robot), 'upper')
         return Grant(robot, sequence, request_time, start_time, delay, binding, mode)
@@ -566,12 +556,11 @@ class GrantBook:
         """Build the book and load (or create) its state file."""
         self.robots = list(robots)
         self.departure_tolerance = float(departure_tolerance)
-        self.motion_slack = float(motion_slack)
+        self.motion_slack = SchemaReader().number(motion_slack, nonnegative=True,
+                                                  expected='a finite motion slack >= 0')
         #: Refuse requests below the latest time seen (the node's clock; off for the
         #: offline predictions, which replay requests in any order).
         self.clock_guard = bool(clock_guard)
-        if not (math.isfinite(self.motion_slack) and self.motion_slack >= 0.0):
-            raise InputError(f'expected a finite motion slack >= 0, got {motion_slack}')
         missing = [r for r in self.robots if r not in durations]
         if missing:
             raise InputError(f'missing trajectory durations for {missing}')
@@ -882,8 +871,7 @@ class GrantBook:
         """
         if robot not in self.robots:
             raise InputError('robot not in the delays file', robot=robot)
-        if not math.isfinite(now):
-            raise InputError(f'expected a finite time, got {now}', robot=robot)
+        SchemaReader().number(now, expected='a finite time', robot=robot)
         steady = time.monotonic() if steady is None else steady
         with self._lock:
             if self._watch[robot].contested(steady):

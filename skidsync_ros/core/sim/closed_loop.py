@@ -47,11 +47,14 @@ from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.online.monitoring import minimum_distance, pairwise_distances
 from skidsync_ros.core.sim.physics import FleetSimulator
 from skidsync_ros.core.io.scenario import Scenario
+from skidsync_ros.core.io.schema import SchemaReader
 from skidsync_ros.core.common.trajectory import TimedTrajectory
 
 #: Default run length after the last arrival, seconds: the stale commands of the channel
 #: (tau_max) have long been applied by then.
 DEFAULT_TAIL = 2.0
+#: Checks of the arguments (no file: the errors name the argument).
+_INPUTS = SchemaReader()
 
 
 def seconds_to_nanoseconds(seconds: float) -> int:
@@ -242,10 +245,8 @@ def _check_times(name: str, values: Mapping[str, float], delays: DelaysData) -> 
         if robot not in delays.robots:
             raise InputError(f'unknown robot; the delays file lists {list(delays.robots)}',
                              key=name, robot=robot)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                or not math.isfinite(value) or value < 0.0:
-            raise InputError(f'expected a finite time >= 0 s, got {value!r}', key=name,
-                             robot=robot)
+        _INPUTS.number(value, name, nonnegative=True, expected='a finite time >= 0 s',
+                       robot=robot)
 
 
 def simulate_fleet(delays: DelaysData, scenario: Scenario, starts: Mapping[str, float],
@@ -319,8 +320,7 @@ def simulate_fleet(delays: DelaysData, scenario: Scenario, starts: Mapping[str, 
     if duration is None:
         duration = max(plans[robot][1] + plans[robot][0].duration for robot in robots) \
             + DEFAULT_TAIL
-    if not (math.isfinite(duration) and duration >= 0.0):
-        raise InputError(f'expected a duration >= 0 s, got {duration!r}', key='duration')
+    _INPUTS.number(duration, 'duration', nonnegative=True, expected='a duration >= 0 s')
     period_ns = seconds_to_nanoseconds(delays.sampling_time)
     steps = int(math.ceil(seconds_to_nanoseconds(duration) / period_ns))
     shape = np.asarray(delays.tube.shape_matrix, dtype=float)
