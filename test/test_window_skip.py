@@ -1,5 +1,5 @@
 """
-Tests of the covered-pair skip of the exact windows method (core/offline/windows.py).
+Tests of the covered-pair skip of the exact windows method (core/offline/windows/).
 
 The skip rests on a closed-form outer interval per piece pair. These tests check that:
 
@@ -20,6 +20,8 @@ import numpy as np
 import pytest
 
 from skidsync_ros.core.offline import windows as wmod
+from skidsync_ros.core.offline.windows import fleet as fleet_module, outer as outer_module
+from skidsync_ros.core.offline.windows import pieces as pieces_module
 from skidsync_ros.core.common.trajectory import TimedTrajectory, TubePiece, world_shape
 from skidsync_ros.core.offline.windows import (fleet_windows, pair_windows, piece_pair_window,
                                                solved_piece_pairs)
@@ -88,7 +90,7 @@ def test_disc_extremes_match_cvxpy_and_bound_a_grid() -> None:
     feasible_cases = 0
     for _ in range(150):
         offset, dir_i, dir_j, radius, cost = random_disc_case(rng)
-        found = wmod._disc_extremes(offset, dir_i, dir_j, radius, (cost[0], cost[1]))
+        found = outer_module._disc_extremes(offset, dir_i, dir_j, radius, (cost[0], cost[1]))
         # The closed form pads the radius (OUTER_PAD); the reference solves the padded set.
         padded = radius * (1.0 + wmod.OUTER_PAD) + wmod.OUTER_PAD
         reference = cvxpy_disc_extremes(offset, dir_i, dir_j, padded, cost)
@@ -136,7 +138,8 @@ def test_outer_interval_contains_the_exact_window(kinds: tuple[str, str]) -> Non
     for _ in range(80):
         piece_i, piece_j = random_piece(rng, kinds[0]), random_piece(rng, kinds[1])
         window = piece_pair_window(piece_i, piece_j, SAFETY)
-        outer = wmod._outer_window(wmod._prepare(piece_i), wmod._prepare(piece_j), SAFETY)
+        outer = outer_module.outer_window(pieces_module.prepare_piece(piece_i),
+                                          pieces_module.prepare_piece(piece_j), SAFETY)
         if window is None:
             continue
         conflicts += 1
@@ -180,9 +183,10 @@ def test_skip_on_a_random_fleet_is_exact() -> None:
 
 def test_uncovered_length() -> None:
     union = [(-math.inf, -5.0), (0.0, 2.0), (3.0, 4.0)]
-    assert wmod._uncovered_length((1.0, 1.5), union) == 0.0
-    assert wmod._uncovered_length((1.0, 3.5), union) == pytest.approx(1.0)
-    assert wmod._uncovered_length((-6.0, 5.0), union) == pytest.approx(5.0 + 1.0 + 1.0)
-    assert wmod._uncovered_length((1.0, math.inf), union) == math.inf
-    assert wmod._uncovered_length((-1.0, 1.0), []) == pytest.approx(2.0)
-    assert wmod._covered((0.5, 1.5), union) and not wmod._covered((1.5, 3.5), union)
+    assert fleet_module._uncovered_length((1.0, 1.5), union) == 0.0
+    assert fleet_module._uncovered_length((1.0, 3.5), union) == pytest.approx(1.0)
+    assert fleet_module._uncovered_length((-6.0, 5.0), union) == pytest.approx(5.0 + 1.0 + 1.0)
+    assert fleet_module._uncovered_length((1.0, math.inf), union) == math.inf
+    assert fleet_module._uncovered_length((-1.0, 1.0), []) == pytest.approx(2.0)
+    covered = fleet_module._covered
+    assert covered((0.5, 1.5), union) and not covered((1.5, 3.5), union)

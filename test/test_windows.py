@@ -13,12 +13,17 @@ Three independent references check :mod:`skidsync_ros.core.offline.windows`:
 from __future__ import annotations
 
 import math
+import multiprocessing
 from typing import Optional
 
 import numpy as np
 import pytest
 
 from skidsync_ros.core.offline import windows as wmod
+from skidsync_ros.core.offline.windows import exact as exact_module, fleet as fleet_module
+from skidsync_ros.core.offline.windows.pieces import (check_safety_distance,
+                                                      conflict_threshold, prepare_piece,
+                                                      window_of_times)
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.common.trajectory import TimedTrajectory, TubePiece, world_shape
 from skidsync_ros.core.common.intervals import (interval_hull, interval_union,
@@ -419,14 +424,14 @@ def test_rescue_path_when_the_solver_fails(name: str, monkeypatch: pytest.Monkey
     spec_i, spec_j = BRUTE_CASES[name]
     piece_i, piece_j = make_pieces(**spec_i)[0], make_pieces(**spec_j)[0]
     expected = piece_pair_window(piece_i, piece_j, SAFETY)
-    real_solve = wmod._solve
+    real_solve = exact_module._solve
     calls = {'count': 0}
 
     def flaky(problem: object) -> Optional[bool]:
         calls['count'] += 1
         return None if calls['count'] == 1 else real_solve(problem)
 
-    monkeypatch.setattr(wmod, '_solve', flaky)
+    monkeypatch.setattr(exact_module, '_solve', flaky)
     rescued = piece_pair_window(piece_i, piece_j, SAFETY)
     assert calls['count'] >= 2
     if expected is None:
@@ -547,3 +552,83 @@ def test_windows_matrices_from_one_direction_only() -> None:
 def test_fleet_windows_rejects_bad_jobs() -> None:
     with pytest.raises(InputError):
         fleet_windows(_fleet_pieces(), SAFETY, jobs=0)
+
+
+@pytest.mark.parametrize('start_method', ['spawn', 'forkserver'])
+def test_fleet_windows_with_spawned_workers(start_method: str,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """The pool's workers are importable at module level: spawn and forkserver work too."""
+    if start_method not in multiprocessing.get_all_start_methods():
+        pytest.skip(f'{start_method} is not available on this platform')
+    pieces = _fleet_pieces()
+    serial = fleet_windows(pieces, SAFETY, jobs=1)
+    monkeypatch.setattr(fleet_module, '_pool_context',
+                        lambda: multiprocessing.get_context(start_method))
+    assert fleet_windows(pieces, SAFETY, jobs=2) == serial
+
+
+# --------------------------------------------------------------------------- helpers
+
+def test_window_of_times_maps_fractions_to_offsets() -> None:
+    """Hand-computed windows of eq. 36 from given extremes, for every kind of piece pair."""
+    shape = world_shape(Q_XY, 0.0)
+    moving_i = prepare_piece(TubePiece(np.zeros(2), np.array([1.0, 0.0]), 2.0, 7.0, shape,
+                                       0.0, 0))
+    moving_j = prepare_piece(TubePiece(np.zeros(2), np.array([0.0, 1.0]), 1.0, 4.0, shape,
+                                       0.0, 0))
+    waiting = prepare_piece(TubePiece(np.zeros(2), np.zeros(2), -math.inf, 3.0, shape, 0.0, -1))
+    parked = prepare_piece(TubePiece(np.ones(2), np.ones(2), 10.0, math.inf, shape, 0.0, 1))
+    costs: list[tuple[float, float]] = []
+
+    def extremes(cost_alpha: float, cost_beta: float) -> tuple[float, float]:
+        costs.append((cost_alpha, cost_beta))
+        return (0.25, 0.5) if cost_alpha == 0.0 or cost_beta == 0.0 else (-1.0, 2.0)
+
+    # Two bounded pieces: Delta = (2 + 5 alpha) - (1 + 3 beta) = 1 + cost @ (alpha, beta).
+    assert window_of_times(moving_i, moving_j, extremes) == (0.0, 3.0)
+    assert costs[-1] == (5.0, -3.0)
+    # i waits for t_i in (-inf, 3]; j conflicts for t_j in [1.75, 2.5].
+    assert window_of_times(waiting, moving_j, extremes) == (-math.inf, 3.0 - 1.75)
+    assert costs[-1] == (0.0, 1.0)
+    # j is parked for t_j in [10, inf); i conflicts for t_i in [3.25, 4.5].
+    assert window_of_times(moving_i, parked, extremes) == (3.25 - math.inf, 4.5 - 10.0)
+    assert costs[-1] == (1.0, 0.0)
+    assert window_of_times(waiting, parked, extremes) == (-math.inf, 3.0 - 10.0)
+    assert costs[-1] == (0.0, 0.0)
+    assert window_of_times(moving_i, moving_j, lambda a, b: None) is None
+    assert window_of_times(waiting, parked, lambda a, b: None) is None
+
+
+def test_prepare_piece_factor_reach_and_threshold() -> None:
+    """The square root, capsule radius, displacement and threshold of a prepared piece."""
+    rng = np.random.default_rng(13)
+    for _ in range(50):
+        factor = rng.uniform(-0.5, 0.5, (2, 2))
+        shape = factor @ factor.T
+        margin = float(rng.uniform(0.0, 0.2))
+        start, end = rng.uniform(-3.0, 3.0, 2), rng.uniform(-3.0, 3.0, 2)
+        prepared = prepare_piece(TubePiece(start, end, 0.0, 4.0, shape, margin, 0))
+        assert prepared.root @ prepared.root.T == pytest.approx(shape, abs=1e-12)
+        assert prepared.reach == pytest.approx(math.sqrt(np.linalg.eigvalsh(shape)[-1]),
+                                               abs=1e-9)
+        assert np.array_equal(prepared.displacement, end - start) and prepared.span == 4.0
+        assert conflict_threshold(prepared, prepared, SAFETY) == pytest.approx(
+            SAFETY + 2.0 * margin)
+    shape = world_shape(Q_XY, 0.3)
+    parked = prepare_piece(TubePiece(np.ones(2), np.ones(2), 1.0, math.inf, shape, 0.0, 0))
+    assert not parked.bounded and parked.dwell and np.array_equal(parked.displacement,
+                                                                  np.zeros(2))
+    with pytest.raises(InputError):
+        prepare_piece(TubePiece(np.zeros(2), np.ones(2), 0.0, 1.0, -shape, 0.0, 0))
+    with pytest.raises(InputError):
+        prepare_piece(TubePiece(np.zeros(2), np.ones(2), 0.0, 1.0, shape, -0.1, 0))
+    for bad in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(InputError):
+            check_safety_distance(bad)
+    check_safety_distance(SAFETY)
+
+
+def test_unit_fraction_clips_solver_overshoot() -> None:
+    assert exact_module.unit_fraction(np.array(-1e-9)) == 0.0
+    assert exact_module.unit_fraction(1.0 + 1e-9) == 1.0
+    assert exact_module.unit_fraction(0.375) == 0.375

@@ -1,0 +1,149 @@
+"""
+A closed-form outer interval of a piece pair's exact window, for the covered-pair skip.
+
+In the conflict set of :func:`~skidsync_ros.core.offline.windows.exact.piece_pair_window`
+the centre gap ``c_i(alpha) - c_j(beta)`` lies in the Minkowski sum of both tubes
+(eqs. 24-25) and the threshold ball (eq. 33), hence in one ellipse that contains the sum;
+the extremes of the times over that two-variable set are found in closed form. The result
+contains the exact window (never used as a window itself); the fleet code skips the SOCPs
+of a pair whose outer interval the union already covers (docs/windows.md, "The outer
+bound").
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import numpy as np
+
+from skidsync_ros.core.io.delays import Interval
+from skidsync_ros.core.offline.windows.pieces import (conflict_threshold, PreparedPiece,
+                                                      window_of_times)
+
+#: Relative and absolute padding of the disc radius in :func:`_disc_extremes`, and
+#: the padding (seconds) of the outer interval of :func:`outer_window`. They only widen
+#: the outer bound, so that neither rounding nor the solver's tolerance (the SOCPs'
+#: near-tangent rescue adds
+#: :data:`~skidsync_ros.core.offline.windows.exact.RESCUE_SLACK`) can put a window
+#: outside it.
+OUTER_PAD = 1e-6
+
+
+def _disc_extremes(offset: np.ndarray, dir_i: np.ndarray, dir_j: np.ndarray, radius: float,
+                   cost: tuple[float, float]) -> Optional[tuple[float, float]]:
+    """
+    Min and max of ``cost @ z`` over ``{z in [0, 1]^2: ||offset + M z|| <= radius}``.
+
+    ``M = [dir_i, -dir_j]`` and ``z = (alpha, beta)``: the (transformed) centre gap of two
+    pieces at their fractions alpha and beta is within ``radius``. A two-variable convex
+    problem solved in closed form: an optimum lies at a box vertex inside the disc, where a
+    box edge meets the circle, or (``M`` regular) at the point of the ellipse
+    ``||offset + M z|| = radius`` whose normal is ``cost``. When ``M`` is singular the set
+    is a strip and the optimum over its intersection with the box lies on the box boundary,
+    so the first two kinds suffice. Returns None if no candidate is feasible (the set is
+    empty). Plain floats: this runs for every candidate piece pair, and numpy's per-call
+    overhead would dominate.
+    """
+    ox, oy = float(offset[0]), float(offset[1])
+    columns = ((float(dir_i[0]), float(dir_i[1])), (-float(dir_j[0]), -float(dir_j[1])))
+    limit = radius * (1.0 + OUTER_PAD) + OUTER_PAD
+    limit2 = limit * limit
+    candidates = [(0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)]
+    for axis in (0, 1):             # edges z[axis] = 0 or 1, the other coordinate free
+        fixed_x, fixed_y = columns[axis]
+        slope_x, slope_y = columns[1 - axis]
+        a = slope_x * slope_x + slope_y * slope_y
+        if a <= 0.0:
+            continue
+        for fixed in (0.0, 1.0):
+            base_x, base_y = ox + fixed * fixed_x, oy + fixed * fixed_y
+            b = 2.0 * (base_x * slope_x + base_y * slope_y)
+            c = base_x * base_x + base_y * base_y - limit2
+            disc = b * b - 4.0 * a * c
+            if disc < 0.0:
+                continue
+            for root in ((-b - math.sqrt(disc)) / (2.0 * a), (-b + math.sqrt(disc)) / (2.0 * a)):
+                free = min(max(root, 0.0), 1.0)
+                candidates.append((fixed, free) if axis == 0 else (free, fixed))
+    (m00, m10), (m01, m11) = columns
+    determinant = m00 * m11 - m01 * m10
+    scale = max(abs(m00), abs(m01), abs(m10), abs(m11))
+    if abs(determinant) > 1e-12 * scale * scale and scale > 0.0:
+        # z = M^-1 (y - offset) with ||y|| = limit; cost @ z is largest where y || M^-T cost.
+        inv00, inv01 = m11 / determinant, -m01 / determinant
+        inv10, inv11 = -m10 / determinant, m00 / determinant
+        normal_x = inv00 * cost[0] + inv10 * cost[1]
+        normal_y = inv01 * cost[0] + inv11 * cost[1]
+        length = math.hypot(normal_x, normal_y)
+        if length > 0.0:
+            for sign in (-1.0, 1.0):
+                y_x = sign * limit * normal_x / length - ox
+                y_y = sign * limit * normal_y / length - oy
+                candidates.append((inv00 * y_x + inv01 * y_y, inv10 * y_x + inv11 * y_y))
+    low, high = math.inf, -math.inf
+    for alpha, beta in candidates:
+        if not (-OUTER_PAD <= alpha <= 1.0 + OUTER_PAD and -OUTER_PAD <= beta <= 1.0 + OUTER_PAD):
+            continue
+        gap_x = ox + m00 * alpha + m01 * beta
+        gap_y = oy + m10 * alpha + m11 * beta
+        if gap_x * gap_x + gap_y * gap_y <= limit2 * (1.0 + 1e-9):
+            value = cost[0] * alpha + cost[1] * beta
+            low, high = min(low, value), max(high, value)
+    if low > high:
+        return None
+    return low, high
+
+
+def _outer_metric(piece_i: PreparedPiece, piece_j: PreparedPiece, radius: float) -> np.ndarray:
+    """
+    Return S with ``||S x|| <= 1`` on an ellipse that contains ``E_i + E_j + ball(radius)``.
+
+    ``E(W_i) + E(W_j) + E(r^2 I)`` (Minkowski sum) lies in ``E(sum_k W_k / w_k)`` for any
+    positive weights summing to 1 (support functions and Cauchy-Schwarz; Boyd et al.,
+    LMIs in System and Control Theory, sect. 3.7.4); the weights ``w_k ~ sqrt(tr W_k)``
+    minimise the trace. S is the upper Cholesky factor of the inverse shape.
+    """
+    # Shapes as (xx, xy, yy), plain floats (this runs for every candidate piece pair).
+    shapes = [(float(s[0, 0]), 0.5 * float(s[0, 1] + s[1, 0]), float(s[1, 1]))
+              for s in (piece_i.piece.shape, piece_j.piece.shape)]
+    shapes.append((radius * radius, 0.0, radius * radius))
+    sizes = [math.sqrt(max(xx + yy, 0.0)) for xx, _, yy in shapes]
+    total = sum(sizes)
+    xx = xy = yy = 0.0
+    for (s_xx, s_xy, s_yy), size in zip(shapes, sizes):
+        if size > 0.0:
+            weight = total / size
+            xx, xy, yy = xx + s_xx * weight, xy + s_xy * weight, yy + s_yy * weight
+    determinant = xx * yy - xy * xy     # > 0: the ball term alone is positive definite
+    p, q, r = yy / determinant, -xy / determinant, xx / determinant   # the inverse shape
+    return np.array([[math.sqrt(p), q / math.sqrt(p)], [0.0, math.sqrt(max(r - q * q / p, 0.0))]])
+
+
+def outer_window(piece_i: PreparedPiece, piece_j: PreparedPiece,
+                 safety_distance: float) -> Optional[Interval]:
+    """
+    Return a closed interval that contains the piece pair's exact window (None if empty).
+
+    In the conflict set of
+    :func:`~skidsync_ros.core.offline.windows.exact.piece_pair_window` the centre gap
+    ``c_i(alpha) - c_j(beta)`` lies in the Minkowski sum of both tubes and the threshold
+    ball, hence in the ellipse of :func:`_outer_metric`; :func:`_disc_extremes` gives the
+    extremes of the times over that set in closed form, turned into a window by
+    :func:`~skidsync_ros.core.offline.windows.pieces.window_of_times` and widened by
+    :data:`OUTER_PAD`. Used to skip the SOCPs of a pair whose window the union already
+    covers (the covered-pair skip of
+    :func:`~skidsync_ros.core.offline.windows.fleet.pair_windows`); never used as a window
+    itself.
+    """
+    metric = _outer_metric(piece_i, piece_j,
+                           conflict_threshold(piece_i, piece_j, safety_distance))
+    offset = metric @ (piece_i.start - piece_j.start)
+    dir_i, dir_j = metric @ piece_i.displacement, metric @ piece_j.displacement
+    window = window_of_times(
+        piece_i, piece_j,
+        lambda cost_alpha, cost_beta: _disc_extremes(offset, dir_i, dir_j, 1.0,
+                                                     (cost_alpha, cost_beta)))
+    if window is None:
+        return None
+    return (window[0] - OUTER_PAD, window[1] + OUTER_PAD)

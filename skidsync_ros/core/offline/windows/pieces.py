@@ -1,0 +1,160 @@
+"""
+Tube pieces prepared for the window computations (paper eqs. 16-21, 24-25, 32-35).
+
+:func:`prepare_piece` validates a :class:`~skidsync_ros.core.common.trajectory.TubePiece`
+once and keeps what every method reuses: the square root ``L`` of its world-frame shape
+(``W = L L'``, eqs. 24-25 with the exact shape), its capsule radius and its padded box.
+:func:`conflict_threshold` is eq. 33's 2 gamma plus both margins, and
+:func:`window_of_times` turns extremes over the fractions (alpha, beta) of two pieces into
+a window of ``Delta = start_j - start_i`` with the corrected times (34)-(35) of
+paper-notes 3 (docs/windows.md, "Times and offsets").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.common.trajectory import TubePiece
+from skidsync_ros.core.io.delays import Interval
+
+#: ``extremes(cost_alpha, cost_beta)``: min and max of ``cost_alpha alpha + cost_beta beta``
+#: over a conflict set, None if the set is empty (see :func:`window_of_times`).
+Extremes = Callable[[float, float], Optional[tuple[float, float]]]
+
+
+@dataclass(frozen=True)
+class PreparedPiece:
+    """A validated tube piece with the quantities the pre-checks and SOCPs reuse."""
+
+    piece: TubePiece
+    start: np.ndarray
+    end: np.ndarray
+    root: np.ndarray        # L with L L' = shape
+    reach: float            # sqrt(lambda_max(shape)): the capsule radius
+    low: np.ndarray         # bounding box (margin included)
+    high: np.ndarray
+    bounded: bool           # both time bounds finite
+    dwell: bool             # start == end
+
+    @property
+    def span(self) -> float:
+        """Duration of a bounded piece, seconds."""
+        return self.piece.t_end - self.piece.t_start
+
+    @property
+    def displacement(self) -> np.ndarray:
+        """Return ``end - start``; zero for an unbounded (stationary) piece."""
+        return self.end - self.start if self.bounded else np.zeros(2)
+
+
+def _square_root(shape: np.ndarray) -> tuple[np.ndarray, float]:
+    """
+    Return L with ``L L' = shape`` (symmetric square root) and ``||L||_2``.
+
+    Works for PSD shapes; ``||L||_2 = sqrt(lambda_max(shape))`` is the capsule radius.
+    """
+    matrix = np.asarray(shape, dtype=float)
+    if matrix.shape != (2, 2) or not np.all(np.isfinite(matrix)):
+        raise InputError(f'tube shape must be a finite 2 x 2 matrix, got {matrix.tolist()}')
+    a, b, c = float(matrix[0, 0]), 0.5 * float(matrix[0, 1] + matrix[1, 0]), float(matrix[1, 1])
+    half_gap = math.hypot(0.5 * (a - c), b)
+    largest = 0.5 * (a + c) + half_gap
+    smallest = 0.5 * (a + c) - half_gap
+    if smallest < -1e-12 * max(1.0, abs(largest)):
+        raise InputError(f'tube shape {[[a, b], [b, c]]} is not positive semidefinite')
+    # Closed form for 2 x 2: sqrt(A) = (A + sqrt(det A) I) / sqrt(tr A + 2 sqrt(det A)).
+    root_det = math.sqrt(max(a * c - b * b, 0.0))
+    scale = math.sqrt(max(a + c + 2.0 * root_det, 0.0))
+    if scale == 0.0:
+        return np.zeros((2, 2)), 0.0
+    root = np.array([[a + root_det, b], [b, c + root_det]]) / scale
+    return root, math.sqrt(max(largest, 0.0))
+
+
+def prepare_piece(piece: TubePiece) -> PreparedPiece:
+    """Validate a piece and precompute its factor, capsule radius and bounding box."""
+    if not (piece.t_start <= piece.t_end):
+        raise InputError(f'tube piece of segment {piece.segment} ends before it starts '
+                         f'({piece.t_start} > {piece.t_end})')
+    if not (math.isfinite(piece.margin) and piece.margin >= 0.0):
+        raise InputError(f'tube piece of segment {piece.segment} has margin {piece.margin}; '
+                         'expected a finite value >= 0')
+    start = np.asarray(piece.start, dtype=float).reshape(2)
+    end = np.asarray(piece.end, dtype=float).reshape(2)
+    bounded = math.isfinite(piece.t_start) and math.isfinite(piece.t_end)
+    dwell = bool(piece.is_dwell)
+    if not bounded and not dwell:
+        raise InputError(f'tube piece of segment {piece.segment} has an infinite time '
+                         'bound but moves (only dwell pieces may be unbounded in time)')
+    root, reach = _square_root(piece.shape)
+    low, high = piece.bounding_box()
+    return PreparedPiece(piece, start, end, root, reach, np.asarray(low, float),
+                         np.asarray(high, float), bounded, dwell)
+
+
+class RobotPieces:
+    """One robot's prepared pieces and their bounding boxes as arrays."""
+
+    def __init__(self, pieces: Sequence[TubePiece]) -> None:
+        self.pieces = [prepare_piece(piece) for piece in pieces]
+        self.low = np.array([p.low for p in self.pieces]).reshape(-1, 2)
+        self.high = np.array([p.high for p in self.pieces]).reshape(-1, 2)
+
+
+def check_safety_distance(safety_distance: float) -> None:
+    """Raise :class:`InputError` unless the safety distance (2 gamma) is positive, finite."""
+    if not (math.isfinite(safety_distance) and safety_distance > 0.0):
+        raise InputError(f'safety distance must be positive and finite, got '
+                         f'{safety_distance!r}', key='safety_distance')
+
+
+def conflict_threshold(piece_i: PreparedPiece, piece_j: PreparedPiece,
+                       safety_distance: float) -> float:
+    """Threshold between the two ellipsoids: the margins are balls added to the sets."""
+    return float(safety_distance + piece_i.piece.margin + piece_j.piece.margin)
+
+
+def window_of_times(piece_i: PreparedPiece, piece_j: PreparedPiece,
+                    extremes: Extremes) -> Optional[Interval]:
+    """
+    Turn extremes over a conflict set into the window of ``Delta = start_j - start_i``.
+
+    ``extremes(cost_alpha, cost_beta)`` returns the min and max of
+    ``cost_alpha alpha + cost_beta beta`` over the set (None if it is empty); the exact
+    SOCPs (:func:`~skidsync_ros.core.offline.windows.exact.exact_window`) and the
+    closed-form outer bound (:func:`~skidsync_ros.core.offline.windows.outer.outer_window`)
+    both supply it. Two bounded pieces: ``Delta = t_i - t_j`` with the times affine in
+    alpha and beta. A stationary, unbounded dwell piece has a free time within its bound,
+    so only the other piece's time is optimised and the window is half-infinite; two of
+    them give a static check (docs/windows.md, "Dwell pieces").
+    """
+    times_i = (piece_i.piece.t_start, piece_i.piece.t_end)
+    times_j = (piece_j.piece.t_start, piece_j.piece.t_end)
+    if piece_i.bounded and piece_j.bounded:
+        found = extremes(piece_i.span, -piece_j.span)
+        if found is None:
+            return None
+        base = times_i[0] - times_j[0]
+        return (base + found[0], base + found[1])
+    if piece_j.bounded:     # i is a stationary, unbounded dwell: only j's time matters
+        found = extremes(0.0, 1.0)
+        if found is None:
+            return None
+        t_lo = times_j[0] + found[0] * piece_j.span
+        t_hi = times_j[0] + found[1] * piece_j.span
+        return (times_i[0] - t_hi, times_i[1] - t_lo)
+    if piece_i.bounded:     # j is a stationary, unbounded dwell: only i's time matters
+        found = extremes(1.0, 0.0)
+        if found is None:
+            return None
+        t_lo = times_i[0] + found[0] * piece_i.span
+        t_hi = times_i[0] + found[1] * piece_i.span
+        return (t_lo - times_j[1], t_hi - times_j[0])
+    if extremes(0.0, 0.0) is None:
+        return None
+    return (times_i[0] - times_j[1], times_i[1] - times_j[0])

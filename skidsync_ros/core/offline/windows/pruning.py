@@ -1,0 +1,113 @@
+"""
+Conservative pruning of piece pairs before any solver: padded boxes, then capsules.
+
+Two pieces whose padded bounding boxes, or whose capsules (segment plus the ball of radius
+``sqrt(lambda_max(W)) + margin``, containing the swept set of eqs. 24-25), are farther
+apart than 2 gamma (eq. 33) can never conflict, whatever the times. Both tests can only
+keep a pair that turns out not to conflict, never drop one that does (docs/windows.md,
+"Pruning").
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from skidsync_ros.core.common.trajectory import TubePiece
+from skidsync_ros.core.offline.windows.pieces import (check_safety_distance,
+                                                      conflict_threshold, prepare_piece,
+                                                      PreparedPiece, RobotPieces)
+
+
+def _point_segment_distance(px: float, py: float, ax: float, ay: float, bx: float,
+                            by: float) -> float:
+    dx, dy = bx - ax, by - ay
+    length2 = dx * dx + dy * dy
+    s = 0.0 if length2 == 0.0 else min(max(((px - ax) * dx + (py - ay) * dy) / length2, 0.0),
+                                       1.0)
+    return math.hypot(px - ax - s * dx, py - ay - s * dy)
+
+
+def _orientation(ax: float, ay: float, bx: float, by: float, cx: float, cy: float) -> float:
+    return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+
+
+def segment_distance(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> float:
+    """
+    Exact distance between the 2-D segments [a, b] and [c, d] (0 if they cross).
+
+    Plain floats: it runs for every piece pair past the box test.
+    """
+    ax, ay = float(a[0]), float(a[1])
+    bx, by = float(b[0]), float(b[1])
+    cx, cy = float(c[0]), float(c[1])
+    dx, dy = float(d[0]), float(d[1])
+    if (_orientation(ax, ay, bx, by, cx, cy) * _orientation(ax, ay, bx, by, dx, dy) < 0.0
+            and _orientation(cx, cy, dx, dy, ax, ay) * _orientation(cx, cy, dx, dy, bx, by)
+            < 0.0):
+        return 0.0
+    # Otherwise the minimum is attained at an endpoint of one segment (in 2-D).
+    return min(_point_segment_distance(ax, ay, cx, cy, dx, dy),
+               _point_segment_distance(bx, by, cx, cy, dx, dy),
+               _point_segment_distance(cx, cy, ax, ay, bx, by),
+               _point_segment_distance(dx, dy, ax, ay, bx, by))
+
+
+def _may_conflict(piece_i: PreparedPiece, piece_j: PreparedPiece,
+                  safety_distance: float) -> bool:
+    """
+    Conservative pre-check on prepared pieces: False only if they never conflict.
+
+    1. The bounding boxes (:meth:`TubePiece.bounding_box`, margins included) padded by
+       ``safety_distance`` must meet.
+    2. Each swept set lies in the capsule ``segment + ball(sqrt(lambda_max(W)) + margin)``;
+       the segments must be within the threshold plus both capsule radii.
+    """
+    if (np.any(piece_i.low > piece_j.high + safety_distance)
+            or np.any(piece_j.low > piece_i.high + safety_distance)):
+        return False
+    return _capsules_meet(piece_i, piece_j, safety_distance)
+
+
+def _capsules_meet(piece_i: PreparedPiece, piece_j: PreparedPiece,
+                   safety_distance: float) -> bool:
+    """Test 2 of :func:`_may_conflict` alone (the boxes are tested vectorised)."""
+    reach = (conflict_threshold(piece_i, piece_j, safety_distance)
+             + piece_i.reach + piece_j.reach)
+    return segment_distance(piece_i.start, piece_i.end, piece_j.start, piece_j.end) <= reach
+
+
+def pieces_may_conflict(piece_i: TubePiece, piece_j: TubePiece,
+                        safety_distance: float) -> bool:
+    """
+    Cheap conservative test: False only if the two pieces can never conflict.
+
+    Padded bounding boxes first, then capsules (see :func:`_may_conflict`). It ignores time,
+    so a True answer still needs the SOCPs.
+    """
+    return _may_conflict(prepare_piece(piece_i), prepare_piece(piece_j), safety_distance)
+
+
+def candidate_pairs(robot_i: RobotPieces, robot_j: RobotPieces,
+                    safety_distance: float) -> list[tuple[int, int]]:
+    """Index pairs that pass the pre-check: boxes vectorised, then capsules."""
+    apart = (np.any(robot_i.low[:, None, :] > robot_j.high[None, :, :] + safety_distance,
+                    axis=2)
+             | np.any(robot_j.low[None, :, :] > robot_i.high[:, None, :] + safety_distance,
+                      axis=2))
+    return [(int(a), int(b)) for a, b in np.argwhere(~apart)
+            if _capsules_meet(robot_i.pieces[a], robot_j.pieces[b], safety_distance)]
+
+
+def candidate_piece_pairs(pieces_i: Sequence[TubePiece], pieces_j: Sequence[TubePiece],
+                          safety_distance: float) -> list[tuple[int, int]]:
+    """
+    Return the indices (a, b) of the piece pairs that ``pair_windows`` solves (fleet.py).
+
+    The same conservative pre-check as :func:`pieces_may_conflict`, for diagnostics and
+    benchmarks.
+    """
+    check_safety_distance(safety_distance)
+    return candidate_pairs(RobotPieces(pieces_i), RobotPieces(pieces_j), safety_distance)
