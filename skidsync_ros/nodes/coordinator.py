@@ -15,7 +15,14 @@ namespace gives the absolute names below and a fleet namespace ``/fleet`` gives
   the granted start, pose k is stamped ``start + t_k``, frame ``map``, oriented along its
   segment (the last pose along the last segment);
 * ``/schedule`` (diagnostic_msgs/DiagnosticArray, TRANSIENT_LOCAL): one status per robot,
-  republished on every grant and by a 1 Hz timer on the node clock;
+  republished on every grant and by a 1 Hz timer on the node clock; its value ``clock``
+  (``sim_time`` or ``wall_time``, from ``use_sim_time``) lets each tracker check that it
+  runs on the coordinator's clock;
+* ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, absolute; once per second of the
+  steady clock, :mod:`skidsync_ros.nodes.diagnostics`): ``<node>: grants`` (standing and
+  new grants, pending requests, queue depth, busy answers, ``/clock`` messages dropped by
+  the guard) and ``<node>: state file`` (path, whether the last write succeeded, the last
+  error); levels by :mod:`skidsync_ros.core.online.health`;
 * parameters ``windows_mode`` (``exact`` | ``hull``, changeable at run time),
   ``state_file`` (read-only; empty = no persistence) and ``delays_file`` (read-only; a
   path, or empty to take the ``--params-file`` of the command line);
@@ -60,13 +67,16 @@ from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.online.grants import (format_failure_message, format_grant_message, Grant,
                                              GrantBook, parse_tracker_status, RefusedRequest,
                                              StateWriteError)
+from skidsync_ros.core.online.health import (GrantCounters, grants_health, Health,
+                                             state_file_health)
 from skidsync_ros.core.online.scheduler import MODES, NoFeasibleStartError, SchedulerError
 from skidsync_ros.core.common.trajectory import TimedTrajectory
+from skidsync_ros.nodes.diagnostics import DiagnosticsPublisher, node_clock
 from skidsync_ros.nodes.params import declare_parameters, ParameterSpec
 from skidsync_ros.nodes.rosconv import LATCHED, quaternion_from_yaw, stamp_from_seconds
 from skidsync_ros.nodes.runtime import (
-    DELAYS_FILE, DELAYS_KEYS, delays_from_node, EXIT_BAD_INPUT, guard_clock, params_files,
-    refuse_unknown_parameters, run_node)
+    clock_rejections, DELAYS_FILE, DELAYS_KEYS, delays_from_node, EXIT_BAD_INPUT, guard_clock,
+    params_files, refuse_unknown_parameters, run_node)
 
 NODE_NAME = 'coordinator'
 OWN_PARAMETERS = ('windows_mode', 'state_file', DELAYS_FILE)
@@ -206,6 +216,15 @@ class Coordinator(Node):
         self._contested: set[str] = set()
         self._duplicates_logged: set[tuple[str, str]] = set()
         self._clock_warned = False
+        self._clock_source = node_clock(self)
+        self._state_file = state_file or ''
+        # Diagnostics counters (since start-up) and the state file's last write.
+        self.busy_answers = 0
+        self.grants_given = 0
+        self.queue_depth = 0
+        self._state_write = ''
+        self._state_error = ''
+        self._reported: Optional[GrantCounters] = None
         # Requests are queued at once and answered by the worker, in order.
         self._queue: deque[_Pending] = deque()
         self._queue_lock = threading.Lock()
@@ -223,6 +242,7 @@ class Coordinator(Node):
                                 callback_group=self._services_group)
             for robot in self.data.robots]
         self._timer = self.create_timer(SCHEDULE_PERIOD, self._on_timer)
+        self._diagnostics = DiagnosticsPublisher(self, self._health)
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 
@@ -319,6 +339,7 @@ class Coordinator(Node):
         try:
             outcome = self.book.report(robot, report, self.now())
         except StateWriteError as error:
+            self._state_failed(error)
             self.get_logger().error(f'{robot}: {error}; the tracker flags stay in memory',
                                     throttle_duration_sec=5.0)
             return
@@ -354,6 +375,7 @@ class Coordinator(Node):
                 full = len(self._queue) >= PENDING_MAX
                 if not full:
                     self._queue.append(pending)
+                    self.queue_depth = max(self.queue_depth, len(self._queue))
             if full:
                 return self._busy(pending, f'{PENDING_MAX} requests are queued')
             self._worker.trigger()
@@ -361,6 +383,7 @@ class Coordinator(Node):
         return callback
 
     def _busy(self, pending: _Pending, why: str) -> Trigger.Response:
+        self.busy_answers += 1
         pending.response.success = False
         pending.response.message = format_failure_message(
             'busy', f'the coordinator is saturated ({why}); request again later')
@@ -388,6 +411,7 @@ class Coordinator(Node):
                     full = len(self._queue) >= PENDING_MAX
                     if not full:
                         self._queue.append(pending)
+                        self.queue_depth = max(self.queue_depth, len(self._queue))
                 if full:
                     self._busy(pending, f'{PENDING_MAX} requests are queued')
                     pending.answer()
@@ -441,6 +465,7 @@ class Coordinator(Node):
             self.get_logger().error(str(error))
             return response
         except StateWriteError as error:
+            self._state_failed(error)
             response.success = False
             response.message = format_failure_message(
                 'state_write_failed', f'{error}; no grant was given')
@@ -455,6 +480,9 @@ class Coordinator(Node):
         response.success = True
         response.message = format_grant_message(grant, outcome.new)
         if outcome.new:
+            self.grants_given += 1
+            if self._state_file:
+                self._state_write, self._state_error = 'ok', ''    # stored before answered
             self.get_logger().info(self.describe(grant))
             with self._pending_lock:
                 self._pending.append(grant)
@@ -511,10 +539,39 @@ class Coordinator(Node):
                      ('counting', ('true' if self.book.counts(grant, now) else 'false')
                       if grant else 'false'),
                      ('moving', ('true' if self.book.possibly_moving(grant, now) else 'false')
-                      if grant else 'false')]
+                      if grant else 'false'),
+                     ('clock', self._clock_source)]
             status.values = [KeyValue(key=k, value=v) for k, v in pairs]
             array.status.append(status)
         return array
+
+    # --- diagnostics --------------------------------------------------------------------
+
+    def _state_failed(self, error: StateWriteError) -> None:
+        self._state_write, self._state_error = 'failed', str(error)[:300]
+
+    def grant_counters(self) -> GrantCounters:
+        """Return the counters of the grants status of /diagnostics."""
+        return GrantCounters(
+            standing_grants=len(self.book.grants()), grants_given=self.grants_given,
+            pending_requests=self.queued(), queue_depth=self.queue_depth,
+            queue_limit=PENDING_MAX, busy_answers=self.busy_answers,
+            clock_guard_drops=sum(clock_rejections(self).values()),
+            clock_behind=self.now() < self.book.latest_time,
+            contested=tuple(sorted(self._contested)), clock=self._clock_source)
+
+    def _health(self) -> list[tuple[str, str, Health]]:
+        """Return the /diagnostics statuses: grants (vs. the last report) and state file."""
+        counters = self.grant_counters()
+        grants = grants_health(counters, self._reported)
+        self._reported = counters
+        return [('grants', '', grants),
+                ('state file', '', state_file_health(self._state_file, self._state_write,
+                                                     self._state_error))]
+
+    def diagnostics_message(self) -> DiagnosticArray:
+        """Build (and count as reported) the coordinator's /diagnostics array."""
+        return self._diagnostics.message()
 
     def _on_timer(self) -> None:
         """Once a second: count each robot's trackers again, publish /schedule."""

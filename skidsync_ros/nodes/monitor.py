@@ -73,9 +73,12 @@ Topics (relative names, so that a fleet runs under a namespace: in the root name
 - while ``safety_stop`` is true, publishes zero ``<robot>/cmd_vel`` to every stopped robot
   once per sampling period (the delays file's ``sampling_time`` on the node clock) and at
   once when a stop begins;
-- publishes ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) once per second of the
-  steady clock: the minimum distance of the latest round, the safety distance, the alarm
-  reasons, the stopped and held robots.
+- publishes ``/diagnostics`` (diagnostic_msgs/DiagnosticArray,
+  :mod:`skidsync_ros.nodes.diagnostics`) once per second of the steady clock, status
+  ``<node>: safety``: the minimum distance of the latest round against the safety distance
+  2 gamma, the alarm reasons, the stopped and held robots; ERROR on an alarm or below 2
+  gamma, WARN before the first complete round
+  (:func:`skidsync_ros.core.online.health.monitor_health`).
 
 ``/clock`` is guarded (:func:`skidsync_ros.nodes.runtime.guard_clock`): a negative,
 malformed or backward ``/clock`` is dropped with one warning.
@@ -93,7 +96,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Path
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import (
@@ -102,6 +104,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from skidsync_ros.core.online.control import trajectory_from_stamps
 from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.online.health import Health, monitor_health, MonitorCondition
 from skidsync_ros.core.online.monitoring import (PathDecimator, SameInstantRounds,
                                                  ViolationTracker, footprint_radius,
                                                  minimum_distance, pairwise_distances,
@@ -110,6 +113,7 @@ from skidsync_ros.core.online.safety import (alarm_message, alarm_values, parse_
                                              SafetyDecision, SafetySupervisor, SCOPES,
                                              TrackerBinding)
 from skidsync_ros.core.common.trajectory import TimedTrajectory
+from skidsync_ros.nodes.diagnostics import DiagnosticsPublisher
 from skidsync_ros.nodes.params import declare_parameters, ParameterSpec
 from skidsync_ros.nodes.rosconv import LATCHED, nanoseconds_from_stamp, yaw_from_orientation
 from skidsync_ros.nodes.runtime import (
@@ -140,7 +144,6 @@ SPECS = (
 DEFAULTS: dict[str, Any] = {spec.name: spec.default for spec in SPECS}
 KNOWN_PARAMETERS = (*DEFAULTS, DELAYS_FILE, *DELAYS_KEYS)
 ALARM_NAME = 'skidsync_safety'
-DIAGNOSTICS_PERIOD = 1.0
 PALETTE = [(0.12, 0.47, 0.71), (0.84, 0.15, 0.16), (0.17, 0.63, 0.17), (1.0, 0.5, 0.05),
            (0.58, 0.40, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5)]
 
@@ -240,7 +243,6 @@ class MonitorNode(Node):
         self._markers_pub = self.create_publisher(MarkerArray, 'markers', 10)
         self._alarm_pub = self.create_publisher(DiagnosticStatus, 'safety_alarm', LATCHED)
         self._hold_pub = self.create_publisher(String, 'departure_hold', LATCHED)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._stop_pubs = {robot: self.create_publisher(Bool, f'{robot}/safety_stop',
                                                         LATCHED) for robot in robots}
         self._cmd_pubs: dict[str, Any] = {}
@@ -257,9 +259,7 @@ class MonitorNode(Node):
                                      lambda msg, r=robot: self._on_status(r, msg), 10)
         self._marker_timer = self.create_timer(settings['marker_period'], self._on_markers)
         self._safety_timer = self.create_timer(self._data.sampling_time, self._on_safety_tick)
-        self._diagnostics_timer = self.create_timer(
-            DIAGNOSTICS_PERIOD, self.publish_diagnostics,
-            clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._diagnostics = DiagnosticsPublisher(self, self._health)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
         self._publish_decision(force=True)
@@ -479,30 +479,24 @@ class MonitorNode(Node):
 
     # ------------------------------------------------------------------ diagnostics
 
-    def diagnostics_message(self) -> DiagnosticArray:
-        """Build the monitor's /diagnostics entry: minimum distance and alarms."""
+    def _health(self) -> list[tuple[str, str, Health]]:
+        """Return the monitor's /diagnostics status: minimum distance and alarms."""
         decision = self.decision
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        status = DiagnosticStatus()
-        status.name = f'{self.get_fully_qualified_name()}: safety'
-        status.hardware_id = 'fleet'
-        status.level = DiagnosticStatus.ERROR if decision.alarm else DiagnosticStatus.OK
-        status.message = alarm_message(decision)
-        status.values = [
-            KeyValue(key='min_distance', value=f'{self.min_distance:.6g}'),
-            KeyValue(key='safety_distance', value=f'{self._data.safety_distance:.6g}'),
-            KeyValue(key='rounds', value=str(self.rounds)),
-            KeyValue(key='alarms', value=','.join(decision.reasons)),
-            KeyValue(key='stopped', value=','.join(self._stopping())),
-            KeyValue(key='held', value=','.join(decision.hold)),
-            KeyValue(key='safety_stop', value='true' if self._stop_enabled else 'false')]
-        array.status = [status]
-        return array
+        condition = MonitorCondition(
+            min_distance=self.min_distance, safety_distance=self._data.safety_distance,
+            rounds=self.rounds, alarm=bool(decision.alarm),
+            alarm_message=alarm_message(decision), reasons=tuple(decision.reasons),
+            stopped=tuple(self._stopping()), held=tuple(decision.hold),
+            safety_stop=self._stop_enabled)
+        return [('safety', '', monitor_health(condition))]
+
+    def diagnostics_message(self) -> DiagnosticArray:
+        """Build the monitor's /diagnostics array (safety)."""
+        return self._diagnostics.message()
 
     def publish_diagnostics(self) -> None:
         """Publish /diagnostics (steady-clock timer, 1 Hz)."""
-        self._diagnostics_pub.publish(self.diagnostics_message())
+        self._diagnostics.publish()
 
     # ------------------------------------------------------------------ markers
 

@@ -49,8 +49,14 @@ are global):
 - ``tracker_claim`` (std_msgs/String ``<incarnation> <born>``, reliable, TRANSIENT_LOCAL):
   published at start-up, once per second with ``/diagnostics``, and in answer to a claim
   of another incarnation heard for the first time; see "Two trackers" below;
-- ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) once per second of the steady clock:
-  state, tube level, odometry staleness, incarnation;
+- ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, :mod:`skidsync_ros.nodes.diagnostics`)
+  once per second of the steady clock: ``<node>: tracking`` (mode waiting, tracking,
+  arrived or fault; tube level against its schedule; odometry age and staleness; plan
+  start; incarnation) and ``<node>: clock`` (this node's and the coordinator's clock
+  source); levels by :mod:`skidsync_ros.core.online.health`;
+- subscribes the coordinator's ``schedule`` (DiagnosticArray, TRANSIENT_LOCAL) in the
+  parent namespace (``/fleet/robot1`` reads ``/fleet/schedule``, the layout the plan
+  already relies on) for its value ``clock``, the coordinator's clock source;
 - calls ``request_start`` (std_srvs/Trigger) once per missed departure, asynchronously.
   The call may overtake the ``missed_departure`` status published just before it; the
   coordinator then answers ``error=robot_moving``. An answer of a kind in
@@ -75,8 +81,10 @@ process ended). Limit: until the first tracker's claim has reached it (DDS disco
 the latched sample, the answer to its own claim or the next 1 Hz repetition), a newcomer
 does not know it is one.
 
-Clock check: a plan whose start is more than an hour from the node clock is logged once,
-naming both clocks (the coordinator's plan start and this node's sim or wall time).
+Clock check: a plan whose start is more than an hour from the node clock, or a
+coordinator whose ``/schedule`` value ``clock`` (``sim_time`` or ``wall_time``) is not
+this node's, is logged once (one warning for the process, whichever comes first), naming
+both clocks; the ``clock`` status of ``/diagnostics`` stays WARN while it lasts.
 
 The odometry pose is taken as a pose in ``map``: in the simulator every robot's odom frame
 coincides with ``map`` (design.md, conventions).
@@ -94,7 +102,6 @@ from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry, Path
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
@@ -107,6 +114,10 @@ from skidsync_ros.core.online.control import (ControlOutput, MISSED_DEPARTURE, S
                                               yaw_from_quaternion)
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.online.grants import parse_message
+from skidsync_ros.core.online.health import (clock_health, Health, plan_clock_mismatch,
+                                             source_clock_mismatch, tracker_health,
+                                             TrackerCondition)
+from skidsync_ros.nodes.diagnostics import DiagnosticsPublisher, node_clock
 from skidsync_ros.nodes.params import declare_parameters, ParameterSpec
 from skidsync_ros.nodes.rosconv import format_nanoseconds, LATCHED, nanoseconds_from_stamp
 from skidsync_ros.nodes.runtime import (
@@ -131,11 +142,6 @@ DEPARTURE_TOLERANCE = ParameterSpec(
     minimum=0.0)
 KNOWN_PARAMETERS = (*(spec.name for spec in SPECS), DEPARTURE_TOLERANCE.name, DELAYS_FILE,
                     *DELAYS_KEYS)
-#: A plan start this far (s) from the node clock means the clocks differ.
-CLOCK_MISMATCH = 3600.0
-#: Starts after this (2001-09-09) are taken as wall-clock times in the clock-mismatch warning.
-WALL_EPOCH_NS = 1_000_000_000 * 1_000_000_000
-DIAGNOSTICS_PERIOD = 1.0
 #: Refusals of ``request_start`` that changed nothing and may pass (docs/coordinator.md,
 #: "What the tracker does with the answers"): asked again after the next status.
 RETRY_REFUSALS = frozenset({'robot_moving', 'busy', 'clock_jump', 'duplicate_tracker'})
@@ -243,7 +249,11 @@ class TrackerNode(Node):
         self._request_future: Optional[Future] = None
         self._last_state = ''
         self._last_level = math.nan
+        self._last_tau = math.nan
         self._clock_warned = False
+        self._clock_source = node_clock(self)
+        #: The coordinator's clock source from its /schedule ('' until heard).
+        self.coordinator_clock = ''
         #: The older tracker of this namespace while this one is the newcomer (else None).
         self.duplicate_of: Optional[str] = None
         self._newcomers: set[str] = set()
@@ -256,15 +266,15 @@ class TrackerNode(Node):
         self._wheel_pub = self.create_publisher(Float64MultiArray, 'wheel_speeds', 10)
         self._status_pub = self.create_publisher(DiagnosticStatus, 'tracker_status', 10)
         self._claim_pub = self.create_publisher(String, 'tracker_claim', LATCHED)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._client = self.create_client(Trigger, 'request_start')
         self.create_subscription(Path, 'plan', self._on_plan, LATCHED)
         self.create_subscription(Odometry, 'odom', self._on_odom, 10)
         self.create_subscription(String, 'tracker_claim', self._on_claim, LATCHED)
+        self.create_subscription(DiagnosticArray, self._schedule_topic(), self._on_schedule,
+                                 LATCHED)
         self._watchdog = self.create_timer(self._odom_timeout / 4.0, self._on_watchdog)
-        self._diagnostics_timer = self.create_timer(
-            DIAGNOSTICS_PERIOD, self.publish_diagnostics,
-            clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._diagnostics = DiagnosticsPublisher(self, self._health,
+                                                 on_tick=self.publish_claim)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
         self.publish_claim()
@@ -388,24 +398,34 @@ class TrackerNode(Node):
         self._check_clock(start_ns)
         self._publish_status(WAITING, None)
 
-    def _clock_name(self) -> str:
-        sim = self.get_parameter('use_sim_time').value
-        return 'sim time (/clock)' if sim else 'wall time (use_sim_time false)'
-
     def _check_clock(self, start_ns: int) -> None:
         """Warn once when a plan start is more than an hour from the node clock."""
-        now_ns = self.get_clock().now().nanoseconds
-        if self._clock_warned or abs(start_ns - now_ns) * 1e-9 <= CLOCK_MISMATCH:
+        self._warn_clock(plan_clock_mismatch(start_ns, self.get_clock().now().nanoseconds,
+                                             self._clock_source))
+
+    def _warn_clock(self, warning: Optional[str]) -> None:
+        """Log the first clock mismatch of this process (either kind); later ones not."""
+        if warning is None or self._clock_warned:
             return
         self._clock_warned = True
-        plan_clock = ('wall time, seconds since 1970' if start_ns > WALL_EPOCH_NS
-                      else 'sim time')
-        self.get_logger().warning(
-            f'clock mismatch: the plan starts at {start_ns * 1e-9:.3f} s (the coordinator\'s '
-            f'clock, apparently {plan_clock}) but this tracker\'s clock, '
-            f'{self._clock_name()}, reads '
-            f'{now_ns * 1e-9:.3f} s ({abs(start_ns - now_ns) * 1e-9:.0f} s apart): run the '
-            'coordinator and the trackers with the same use_sim_time')
+        self.get_logger().warning(warning)
+
+    def _schedule_topic(self) -> str:
+        """Return the coordinator's ``schedule`` topic: the parent namespace's."""
+        parent = self.get_namespace().rstrip('/').rsplit('/', 1)[0]
+        return f'{parent}/schedule'
+
+    def _on_schedule(self, msg: DiagnosticArray) -> None:
+        """Take the coordinator's clock source from its ``/schedule`` (value ``clock``)."""
+        clocks = [kv.value for status in msg.status for kv in status.values
+                  if kv.key == 'clock' and status.name == self._robot]
+        clocks = clocks or [kv.value for status in msg.status for kv in status.values
+                            if kv.key == 'clock']
+        if not clocks:
+            return
+        self.coordinator_clock = clocks[0][:32]
+        self._warn_clock(source_clock_mismatch(self.coordinator_clock,
+                                               self._clock_source))
 
     # ------------------------------------------------------------------ odometry
 
@@ -532,6 +552,7 @@ class TrackerNode(Node):
         self._status_pub.publish(status)
         self._last_state = state
         self._last_level = level
+        self._last_tau = math.nan if output is None else output.tau
         if self._retry_after_status:
             # The status is out: a new call cannot overtake it any more.
             self._retry_after_status = False
@@ -545,42 +566,31 @@ class TrackerNode(Node):
 
     # ------------------------------------------------------------------ diagnostics
 
-    def diagnostics_message(self) -> DiagnosticArray:
-        """Build this tracker's /diagnostics entry: state, tube level, odometry staleness."""
-        now = self.get_clock().now()
-        array = DiagnosticArray()
-        array.header.stamp = now.to_msg()
-        status = DiagnosticStatus()
-        status.name = f'{self.get_fully_qualified_name()}: tracking'
-        status.hardware_id = self._robot
+    def _health(self) -> list[tuple[str, str, Health]]:
+        """Return this tracker's /diagnostics statuses: tracking and clock."""
+        now_ns = self.get_clock().now().nanoseconds
         age = (math.nan if self._last_odom_ns is None
-               else (now.nanoseconds - self._last_odom_ns) * 1e-9)
-        state = self._last_state or WAITING
-        stale = self._stale or self._odom_fault != ''
-        if self._odom_fault or self.duplicate_of is not None:
-            status.level = DiagnosticStatus.ERROR
-        elif stale or self._last_level > 1.0 or state == MISSED_DEPARTURE:
-            status.level = DiagnosticStatus.WARN
-        else:
-            status.level = DiagnosticStatus.OK
-        status.message = ('duplicate tracker, not driving' if self.duplicate_of is not None
-                          else f'bad odometry ({self._odom_fault})' if self._odom_fault
-                          else 'no odometry' if self._stale
-                          else 'tube level above 1' if self._last_level > 1.0 else state)
-        status.values = [KeyValue(key='state', value=state),
-                         KeyValue(key='tube_level', value=f'{self._last_level:.6g}'),
-                         KeyValue(key='odom_age_s', value=f'{age:.3f}'),
-                         KeyValue(key='odom_stale', value='true' if stale else 'false'),
-                         KeyValue(key='odom_timeout_s', value=f'{self._odom_timeout:g}'),
-                         KeyValue(key='plan_start', value=self._plan_start()),
-                         KeyValue(key='incarnation', value=self.incarnation)]
-        array.status = [status]
-        return array
+               else (now_ns - self._last_odom_ns) * 1e-9)
+        tau = self._last_tau
+        tracking = TrackerCondition(
+            state=self._last_state or WAITING, tube_level=self._last_level,
+            tube_schedule=(self._data.level_at(self._robot, tau) if math.isfinite(tau)
+                           else math.nan),
+            odom_age=age, odom_timeout=self._odom_timeout, odom_stale=self._stale,
+            odom_fault=self._odom_fault, duplicate_of=self.duplicate_of or '',
+            plan_start=self._plan_start(), incarnation=self.incarnation)
+        start_ns = None if self._plan_key is None else self._plan_key[0]
+        return [('tracking', self._robot, tracker_health(tracking)),
+                ('clock', self._robot, clock_health(
+                    self._clock_source, self.coordinator_clock, start_ns, now_ns))]
+
+    def diagnostics_message(self) -> DiagnosticArray:
+        """Build this tracker's /diagnostics array (tracking, clock)."""
+        return self._diagnostics.message()
 
     def publish_diagnostics(self) -> None:
         """Publish /diagnostics and repeat the claim (steady-clock timer, 1 Hz)."""
-        self._diagnostics_pub.publish(self.diagnostics_message())
-        self.publish_claim()
+        self._diagnostics.publish()
 
     # ------------------------------------------------------------------ watchdog
 
