@@ -5,64 +5,41 @@ Node name ``simulation``. It runs on wall time (``use_sim_time`` is forced to fa
 the source of ``/clock`` for every other node. The physics (skid-steer kinematics with
 sliding coefficients, eqs. 1-5, slip areas, control-chain delay, odometry noise) is
 :class:`skidsync_ros.core.sim.physics.FleetSimulator`; this module only reads parameters,
-converts messages and paces the simulation.
+converts messages (:mod:`skidsync_ros.nodes.rosconv`) and paces the simulation. Why it
+paces and starts as it does: ``docs/simulation.md``.
 
-Every control period Ts (the delays file's ``sampling_time``) it publishes, all stamped with
-the same sim time: ``/clock``, then per robot ``<robot>/odom`` (nav_msgs/Odometry, noisy,
-frame ``<robot>/odom``, child ``<robot>/base_link``, twist = applied velocity) and
-``<robot>/pose`` (geometry_msgs/PoseStamped, true pose, frame ``map``). It subscribes to
-``<robot>/cmd_vel`` (Twist, or TwistStamped with ``cmd_vel_stamped:=true``),
-``<robot>/safety_stop`` (std_msgs/Bool, latched) and ``lockstep_ack`` (std_msgs/Header).
-These names are relative, so a fleet runs under a namespace (``__ns:=/fleet_a``: topics
-``/fleet_a/robot1/odom``...); ``/clock`` stays absolute, as every ROS node reads it there:
-two fleets side by side remap it (``-r /clock:=/fleet_a/clock``, as the launch file does).
+Contract:
 
-Pacing (``docs/design.md``, Lockstep):
+* every control period Ts (the delays file's ``sampling_time``) it publishes ``/clock``,
+  then per robot ``<robot>/odom`` (nav_msgs/Odometry, noisy) and ``<robot>/pose``
+  (geometry_msgs/PoseStamped, true pose, frame ``map``), all with the same stamp; it
+  subscribes to ``<robot>/cmd_vel`` (Twist, or TwistStamped with ``cmd_vel_stamped``),
+  ``<robot>/safety_stop`` (std_msgs/Bool, latched: zero velocity while true) and
+  ``lockstep_ack`` (std_msgs/Header). Names are relative (a fleet runs under a
+  namespace); ``/clock`` is absolute.
+* ``pacing:=lockstep``: the step from t_k to t_k+1 waits for one cmd_vel of every running
+  or discovered tracker and a ``lockstep_ack`` stamped t_k of every
+  ``lockstep_participants`` name; a silent one is dropped after ``lockstep_timeout`` wall
+  seconds. A command answering step k takes effect at t_k + tau_k (seeded): same seed,
+  same poses. ``pacing:=realtime``: one step every Ts / ``real_time_factor`` wall seconds
+  (not reproducible).
+* before the first step it waits up to ``startup_wait`` wall seconds for a tracker of every
+  robot, a ``lockstep_ack`` publisher (with participants) and ``clock_subscribers`` /
+  ``pose_subscribers`` matched subscriptions; with ``end_time > 0`` it stops after the
+  first step at or after ``end_time``.
 
-* ``lockstep``: the step from t_k to t_k+1 happens only when every tracker that is waited
-  for has answered the odom of t_k with one cmd_vel, and every name of
-  ``lockstep_participants`` has published a ``/lockstep_ack`` with stamp t_k. A command
-  answering step k is received at sim time t_k and takes effect at t_k + tau_k (seeded), so
-  the run does not depend on DDS timing: same seed, same poses.
-  A tracker is waited for once it has published a cmd_vel ("running"), and also as soon as
-  it is discovered (a subscriber on its odom and a publisher on its cmd_vel when the odom
-  is published), so that the very first answer is not lost to a race. A tracker (or a
-  participant) that stays silent for ``lockstep_timeout`` wall seconds, or whose cmd_vel
-  publisher disappears, is marked not running with one warning; it is waited for again as
-  soon as it speaks. With nobody to wait for, the simulation runs as fast as it can; then a
-  subscriber that falls more than its history depth behind loses messages (all topics are
-  reliable, KEEP_LAST 10): a node that must see every step is a lockstep participant.
-* ``realtime``: one step every Ts / ``real_time_factor`` wall seconds; commands are received
-  at the current sim time. Not reproducible (DDS timing matters).
-
-Before the first step the node waits up to ``startup_wait`` wall seconds until every
-simulated robot has a tracker (odom subscriber and cmd_vel publisher), with participants
-until ``lockstep_ack`` has a publisher, and until ``/clock`` and every ``<robot>/pose``
-have matched at least ``clock_subscribers`` and ``pose_subscribers`` subscriptions. The
-counts are those of the DDS writers here, so a subscriber counted has matched and receives
-step 0: a node started a moment before the simulation (a monitor, a lockstep driver)
-otherwise misses the first steps to discovery, and in lockstep a participant that waits
-for such a node's answer to step k then waits for a message that never comes, until
-``lockstep_timeout`` drops it. With ``end_time > 0`` it stops after
-publishing the first step at or after ``end_time`` and ``main`` exits with status 0.
-
-Parameters (:data:`SPECS` and :data:`NAME_LISTS`, each declared with a descriptor: meaning,
-admissible values, range): ``scenario_file`` (required), the delays file (``delays_file``,
-a path, or the ``--params-file`` of the command line; read by
+Parameters (:data:`SPECS` and :data:`NAME_LISTS`, each declared read-only with a
+descriptor): ``scenario_file`` (required), the delays file (``delays_file``, a path, or
+the ``--params-file`` of the command line; read by
 :func:`~skidsync_ros.nodes.runtime.delays_from_node`), ``seed``, ``pacing``,
 ``real_time_factor``, ``physics_step``, ``slip_mode``, ``delay_mode``, ``cmd_vel_stamped``,
 ``lockstep_participants``, ``lockstep_timeout``, ``startup_wait``, ``clock_subscribers``,
-``pose_subscribers``, ``end_time``,
-``robot_subset`` and ``executor`` (``auto``: rclpy's EventsExecutor where this rclpy has
-it, else the SingleThreadedExecutor; ``events``; ``single``).
-``robot_subset`` is the optional list of robots to simulate; it cannot be called
-``robots``, because the delays file (applied to ``/**``) already sets ``robots``.
-Every parameter is read-only: the node reads its configuration once into the frozen
-:class:`SimulationConfig`, so a change at run time would be accepted and ignored, and
-changing the seed, the pacing, the physics or the robots mid-run would break the run's
-reproducibility. An override that names no parameter (``-p end_tme:=5.0``) is refused with
-one line naming the nearest known one. Bad parameters log one error line and exit with
-status 2; SIGINT and SIGTERM stop the node with status 0
+``pose_subscribers``, ``end_time``, ``robot_subset`` (the robots to simulate) and
+``executor`` (``auto``, ``events``, ``single``). They are validated by
+:func:`parse_simulation_parameters` with :class:`~skidsync_ros.core.io.schema.SchemaReader`
+into the frozen :class:`SimulationConfig`. An override that names no parameter is refused
+naming the nearest known one; bad parameters log one error line and exit with status 2;
+SIGINT and SIGTERM stop the node with status 0
 (:func:`~skidsync_ros.nodes.runtime.run_node`).
 """
 
@@ -73,7 +50,6 @@ import math
 import time
 from typing import Any, Optional
 
-from builtin_interfaces.msg import Time as TimeMsg
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
@@ -82,14 +58,16 @@ from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool, Header
 
 from skidsync_ros.core.io.delays import DelaysData, parse_delays
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.sim.physics import DELAY_MODES, FleetSimulator, SLIP_MODES
 from skidsync_ros.core.io.scenario import load_scenario, Scenario
+from skidsync_ros.core.io.schema import SchemaReader
 from skidsync_ros.nodes.params import declare_parameters, ParameterSpec
+from skidsync_ros.nodes.rosconv import (LATCHED, nanoseconds_from_stamp, quaternion_from_yaw,
+                                        stamp_from_nanoseconds)
 # make_executor is re-exported: benchmarks and tools build the same executor as main.
 from skidsync_ros.nodes.runtime import (  # noqa: F401
     DELAYS_FILE, DELAYS_KEYS, delays_from_node, events_executor_class, make_executor,
@@ -99,8 +77,6 @@ NODE_NAME = 'simulation'
 PACINGS = ('lockstep', 'realtime')
 #: Executors that ``main`` can spin the node with.
 EXECUTORS = ('auto', 'events', 'single')
-_LATCHED_STOP = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 #: The node's scalar parameters. All read-only (see the module docstring). Exclusive bounds
 #: and finiteness are checked by :func:`parse_simulation_parameters` (rclpy ranges are
@@ -196,37 +172,6 @@ _DEFAULTS: dict[str, Any] = {spec.name: spec.default for spec in SPECS}
 _DEFAULTS.update({name: None for name in NAME_LISTS})
 
 
-def _number(value: Any, key: str, *, positive: bool = False,
-            nonnegative: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(f'expected a number, got {value!r}', key=key)
-    number = float(value)
-    if not math.isfinite(number):
-        raise InputError(f'expected a finite number, got {number}', key=key)
-    if positive and number <= 0.0:
-        raise InputError(f'expected a number > 0, got {number:g}', key=key)
-    if nonnegative and number < 0.0:
-        raise InputError(f'expected a number >= 0, got {number:g}', key=key)
-    return number
-
-
-def _choice(value: Any, key: str, choices: tuple[str, ...]) -> str:
-    if value not in choices:
-        raise InputError(f'expected one of {", ".join(choices)}, got {value!r}', key=key)
-    return str(value)
-
-
-def _names(value: Any, key: str) -> tuple[str, ...]:
-    if value is None:
-        return ()
-    if isinstance(value, str) or not all(isinstance(v, str) and v for v in value):
-        raise InputError(f'expected a list of non-empty names, got {value!r}', key=key)
-    names = tuple(str(v) for v in value)
-    if len(set(names)) != len(names):
-        raise InputError(f'expected unique names, got {list(names)}', key=key)
-    return names
-
-
 def parse_simulation_parameters(values: dict[str, Any],
                                 delays: Optional[DelaysData] = None) -> SimulationConfig:
     """
@@ -243,28 +188,25 @@ def parse_simulation_parameters(values: dict[str, Any],
 
     """
     own = {key: values.get(key, default) for key, default in _DEFAULTS.items()}
+    check = SchemaReader()
     scenario_file = own['scenario_file']
     if not isinstance(scenario_file, str) or not scenario_file:
         raise InputError('expected the path of the scenario YAML file', key='scenario_file')
-    for key in ('seed', 'clock_subscribers', 'pose_subscribers'):
-        value = own[key]
-        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-            raise InputError(f'expected an integer >= 0, got {value!r}', key=key)
-    seed = own['seed']
-    stamped = own['cmd_vel_stamped']
-    if not isinstance(stamped, bool):
-        raise InputError(f'expected true or false, got {stamped!r}', key='cmd_vel_stamped')
+    seed, clock_subscribers, pose_subscribers = (
+        check.integer(own[key], key, minimum=0)
+        for key in ('seed', 'clock_subscribers', 'pose_subscribers'))
+    stamped = check.boolean(own['cmd_vel_stamped'], 'cmd_vel_stamped')
     if delays is None:
         delay_values = {key: value for key, value in values.items()
                         if key not in _DEFAULTS and key not in ROS_PARAMETERS
                         and key != DELAYS_FILE and not key.startswith('qos_overrides.')}
         delays = parse_delays(delay_values, file='<parameters>')
-    subset = _names(own['robot_subset'], 'robot_subset')
+    subset = check.names(own['robot_subset'], 'robot_subset')
     for name in subset:
         if name not in delays.robots:
             raise InputError(f'robot {name!r} is not in the delays file (robots: '
                              f'{", ".join(delays.robots)})', key='robot_subset', robot=name)
-    physics_step = _number(own['physics_step'], 'physics_step', positive=True)
+    physics_step = check.number(own['physics_step'], 'physics_step', positive=True)
     if physics_step > delays.sampling_time:
         raise InputError(f'expected a physics step <= the sampling time '
                          f'{delays.sampling_time:g} s, got {physics_step:g}',
@@ -274,32 +216,27 @@ def parse_simulation_parameters(values: dict[str, Any],
         delays=delays,
         robots=subset or tuple(delays.robots),
         seed=seed,
-        pacing=_choice(own['pacing'], 'pacing', PACINGS),
-        real_time_factor=_number(own['real_time_factor'], 'real_time_factor', positive=True),
+        pacing=check.choice(own['pacing'], 'pacing', PACINGS),
+        real_time_factor=check.number(own['real_time_factor'], 'real_time_factor',
+                                      positive=True),
         physics_step=physics_step,
-        slip_mode=_choice(own['slip_mode'], 'slip_mode', SLIP_MODES),
-        delay_mode=_choice(own['delay_mode'], 'delay_mode', DELAY_MODES),
+        slip_mode=check.choice(own['slip_mode'], 'slip_mode', SLIP_MODES),
+        delay_mode=check.choice(own['delay_mode'], 'delay_mode', DELAY_MODES),
         cmd_vel_stamped=stamped,
-        lockstep_participants=_names(own['lockstep_participants'], 'lockstep_participants'),
-        lockstep_timeout=_number(own['lockstep_timeout'], 'lockstep_timeout', positive=True),
-        startup_wait=_number(own['startup_wait'], 'startup_wait', nonnegative=True),
-        clock_subscribers=own['clock_subscribers'],
-        pose_subscribers=own['pose_subscribers'],
-        end_time=_number(own['end_time'], 'end_time', nonnegative=True),
-        executor=_choice(own['executor'], 'executor', EXECUTORS),
+        lockstep_participants=check.names(own['lockstep_participants'],
+                                          'lockstep_participants'),
+        lockstep_timeout=check.number(own['lockstep_timeout'], 'lockstep_timeout',
+                                      positive=True),
+        startup_wait=check.number(own['startup_wait'], 'startup_wait', nonnegative=True),
+        clock_subscribers=clock_subscribers,
+        pose_subscribers=pose_subscribers,
+        end_time=check.number(own['end_time'], 'end_time', nonnegative=True),
+        executor=check.choice(own['executor'], 'executor', EXECUTORS),
     )
     if config.executor == 'events' and events_executor_class() is None:
         raise InputError('this rclpy has no rclpy.experimental.EventsExecutor; use auto or '
                          'single', key='executor')
     return config
-
-
-def _stamp(nanoseconds: int) -> TimeMsg:
-    return TimeMsg(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
-
-
-def _nanoseconds(stamp: TimeMsg) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 class Simulation(Node):
@@ -401,7 +338,7 @@ class Simulation(Node):
             # actuator takes zero velocity whatever cmd_vel says, as a driver mux would.
             self._stop_sub[robot] = self.create_subscription(
                 Bool, f'{robot}/safety_stop',
-                lambda msg, name=robot: self._on_safety_stop(name, msg), _LATCHED_STOP)
+                lambda msg, name=robot: self._on_safety_stop(name, msg), LATCHED)
         self._ack_sub = self.create_subscription(Header, 'lockstep_ack', self._on_ack, 10,
                                                  event_callbacks=quiet_sub)
         # Free running (nobody to wait for): one step per tick of this timer, so that the
@@ -453,7 +390,7 @@ class Simulation(Node):
             self.not_running.discard(robot)
             self.get_logger().info(f'{robot}: its tracker answers again')
         stale = (isinstance(msg, TwistStamped)
-                 and _nanoseconds(msg.header.stamp) < self.sim_time_ns)
+                 and nanoseconds_from_stamp(msg.header.stamp) < self.sim_time_ns)
         if self.started and not stale:
             self._answered.add(robot)
             self._kick()
@@ -471,7 +408,7 @@ class Simulation(Node):
         name = msg.frame_id
         if self.finished or name not in self.config.lockstep_participants:
             return
-        if _nanoseconds(msg.stamp) != self.sim_time_ns or not self.started:
+        if nanoseconds_from_stamp(msg.stamp) != self.sim_time_ns or not self.started:
             return
         self._acked.add(name)
         key = 'participant:' + name
@@ -591,7 +528,7 @@ class Simulation(Node):
         self._expected = {robot for robot in self.config.robots
                           if robot not in self.not_running
                           and (robot in self._running or self._discovered(robot))}
-        stamp = _stamp(stamp_ns)
+        stamp = stamp_from_nanoseconds(stamp_ns)
         self._clock_pub.publish(Clock(clock=stamp))
         for robot in self.config.robots:
             # the message objects are reused: publish() serialises them at once
@@ -619,8 +556,7 @@ def _fill_pose(pose: Any, q: Any) -> None:
     """Write [x, y, theta] into a geometry_msgs/Pose (yaw as a quaternion about z)."""
     pose.position.x = float(q[0])
     pose.position.y = float(q[1])
-    pose.orientation.z = math.sin(0.5 * float(q[2]))
-    pose.orientation.w = math.cos(0.5 * float(q[2]))
+    pose.orientation = quaternion_from_yaw(q[2])
 
 
 def main(args: Optional[list[str]] = None) -> None:
