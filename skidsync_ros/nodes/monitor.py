@@ -104,6 +104,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from skidsync_ros.core.online.control import trajectory_from_stamps
 from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.io.schema import SchemaReader
 from skidsync_ros.core.online.health import Health, monitor_health, MonitorCondition
 from skidsync_ros.core.online.monitoring import (PathDecimator, SameInstantRounds,
                                                  ViolationTracker, footprint_radius,
@@ -148,9 +149,16 @@ PALETTE = [(0.12, 0.47, 0.71), (0.84, 0.15, 0.16), (0.17, 0.63, 0.17), (1.0, 0.5
            (0.58, 0.40, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5)]
 
 
+#: The checks of the monitor's own parameters (errors name the parameter: no file).
+PARAMETERS = SchemaReader()
+
+
 def check_parameter(name: str, value: Any) -> Any:
     """
     Validate one of the monitor's own parameters and return it with its proper type.
+
+    The checks are :class:`~skidsync_ros.core.io.schema.SchemaReader`'s; other names pass
+    unchecked.
 
     Raises
     ------
@@ -159,29 +167,15 @@ def check_parameter(name: str, value: Any) -> Any:
 
     """
     if name in ('marker_period', 'path_spacing', 'input_timeout'):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise InputError(f'expected a number, got {value!r}', key=name)
-        if not (math.isfinite(float(value)) and float(value) > 0):
-            raise InputError(f'expected a finite number > 0, got {value}', key=name)
-        return float(value)
+        return PARAMETERS.number(value, name, positive=True, expected='a finite number > 0')
     if name == 'path_max_points':
-        if isinstance(value, bool) or not isinstance(value, int) or value < 2:
-            raise InputError(f'expected an integer >= 2, got {value!r}', key=name)
-        return int(value)
+        return PARAMETERS.integer(value, name, minimum=2)
     if name == 'tube_level_limit':
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise InputError(f'expected a number, got {value!r}', key=name)
-        if not (math.isfinite(float(value)) and float(value) >= 1.0):
-            raise InputError(f'expected a finite number >= 1, got {value}', key=name)
-        return float(value)
+        return PARAMETERS.number(value, name, minimum=1.0, expected='a finite number >= 1')
     if name in ('safety_stop', 'cmd_vel_stamped'):
-        if not isinstance(value, bool):
-            raise InputError(f'expected true or false, got {value!r}', key=name)
-        return value
+        return PARAMETERS.boolean(value, name)
     if name == 'stop_scope':
-        if value not in SCOPES:
-            raise InputError(f'expected one of {", ".join(SCOPES)}, got {value!r}', key=name)
-        return str(value)
+        return PARAMETERS.choice(value, name, SCOPES)
     return value
 
 

@@ -113,6 +113,7 @@ from skidsync_ros.core.online.control import (ControlOutput, MISSED_DEPARTURE, S
                                               TrackingController, trajectory_from_stamps, WAITING,
                                               yaw_from_quaternion)
 from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.io.schema import SchemaReader
 from skidsync_ros.core.online.grants import parse_message
 from skidsync_ros.core.online.health import (clock_health, Health, plan_clock_mismatch,
                                              source_clock_mismatch, tracker_health,
@@ -145,27 +146,13 @@ KNOWN_PARAMETERS = (*(spec.name for spec in SPECS), DEPARTURE_TOLERANCE.name, DE
 #: Refusals of ``request_start`` that changed nothing and may pass (docs/coordinator.md,
 #: "What the tracker does with the answers"): asked again after the next status.
 RETRY_REFUSALS = frozenset({'robot_moving', 'busy', 'clock_jump', 'duplicate_tracker'})
-
-
-def positive_seconds(name: str, value: Any, allow_zero: bool) -> float:
-    """
-    Validate a duration parameter: a finite number, > 0 (or >= 0 with allow_zero).
-
-    Raises
-    ------
-    InputError
-        naming the parameter and the expected range.
-
-    """
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(f'expected a number of seconds, got {value!r}', key=name)
-    value = float(value)
-    bound_ok = value >= 0.0 if allow_zero else value > 0.0
-    if not (math.isfinite(value) and bound_ok):
-        relation = '>= 0' if allow_zero else '> 0'
-        raise InputError(f'expected a finite number of seconds {relation}, got {value}',
-                         key=name)
-    return value
+#: The checks of the durations (errors name the parameter: no file, no path).
+PARAMETERS = SchemaReader()
+SECONDS: dict[str, dict[str, Any]] = {
+    'odom_timeout': {'positive': True, 'expected': 'a finite number of seconds > 0'},
+    'departure_tolerance': {'nonnegative': True,
+                            'expected': 'a finite number of seconds >= 0'},
+}
 
 
 def refusal_kind(message: str) -> str:
@@ -223,9 +210,10 @@ class TrackerNode(Node):
             raise InputError('no robot name: set robot_name or run in the namespace /<robot>',
                              key='robot_name')
         self._robot = robot
-        self._odom_timeout = positive_seconds('odom_timeout', values['odom_timeout'], False)
-        tolerance = positive_seconds('departure_tolerance', values['departure_tolerance'],
-                                     True)
+        self._odom_timeout = PARAMETERS.number(values['odom_timeout'], 'odom_timeout',
+                                               **SECONDS['odom_timeout'])
+        tolerance = PARAMETERS.number(values['departure_tolerance'], 'departure_tolerance',
+                                      **SECONDS['departure_tolerance'])
         self._stamped: bool = values['cmd_vel_stamped']
         self._controller = TrackingController(self._data, robot, tolerance)
         self._warn_tolerance(tolerance)
@@ -296,10 +284,8 @@ class TrackerNode(Node):
         """Refuse out-of-range run-time values (read-only ones are refused by rclpy)."""
         for parameter in parameters:
             try:
-                if parameter.name == 'odom_timeout':
-                    positive_seconds(parameter.name, parameter.value, False)
-                elif parameter.name == 'departure_tolerance':
-                    positive_seconds(parameter.name, parameter.value, True)
+                if parameter.name in SECONDS:
+                    PARAMETERS.number(parameter.value, parameter.name, **SECONDS[parameter.name])
             except InputError as error:
                 return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
