@@ -43,7 +43,7 @@ SHIPPED_SCENARIO = ROOT / 'config' / 'paper_scenario.yaml'
 SHIPPED_DELAYS = ROOT / 'config' / 'paper_delays.yaml'
 REGENERATE = ('.venv/bin/offline config/paper_scenario.yaml -o config/paper_delays.yaml '
               '--nonlinear-check warn')
-#: Accuracy of the window SOCPs in seconds (core/offline/windows.py: about 1e-6 s).
+#: Accuracy of the window SOCPs in seconds (core/offline/windows/exact.py: about 1e-6 s).
 SOLVER_TOLERANCE_S = 1e-6
 
 SMALL = small_scenario('small_offline', [
