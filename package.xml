@@ -17,7 +17,9 @@
   <url type="bugtracker">https://example.com/skidsync_ros/issues</url>
 
   <!-- ROS packages released into Jazzy (test/test_package_manifest.py checks that every
-       module the package imports is declared here). -->
+       module the package imports is declared here, and lists where each key was found in
+       ros/rosdistro: jazzy/distribution.yaml for these, rosdep/python.yaml for the python3
+       keys). -->
   <exec_depend>rclpy</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
@@ -44,7 +46,9 @@
        and scs, so Clarabel needs no key of its own. Current cvxpy needs numpy >= 2: on
        Ubuntu 24.04 install it into a venv pinned to apt's numpy (README, Install). -->
   <exec_depend>python3-cvxpy-pip</exec_depend>
-  <!-- rosbags (bag writing of the experiment tool) from PyPI. -->
+  <!-- rosbags (bag writing of the experiment tool) from PyPI. Added to ros/rosdistro by
+       its pull request 37795 but not in the copy of rosdep/python.yaml we could read
+       (README, "What cannot be checked here"). -->
   <exec_depend>python3-rosbags-pip</exec_depend>
 
   <test_depend>ament_flake8</test_depend>

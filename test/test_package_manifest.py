@@ -9,6 +9,12 @@ check walks the imports (``ast``) of the package sources and the launch files ag
 A ROS package is imported under its own name (``rclpy``, ``std_msgs``...). The other
 modules map to rosdep keys of ros/rosdistro ``rosdep/python.yaml`` through
 :data:`PYTHON_MODULE_KEYS` (module -> key); a module in neither is undeclared.
+
+``rosdep install`` also stops at a key it cannot resolve, and rosdep cannot run here. So
+every key of package.xml is listed in :data:`VERIFIED_KEYS` with where it was found in
+ros/rosdistro (the commits read are named there), or in :data:`UNVERIFIED_KEYS` with why
+it could not be found; the README names the unverified ones. Names that are no keys
+(:data:`NOT_KEYS`, looked up in the same files) are refused.
 """
 
 from __future__ import annotations
@@ -44,6 +50,53 @@ PYTHON_MODULE_KEYS = {
 #: not dependencies, with the reason.
 OPTIONAL_TEST_MODULES = {
     'ament_copyright': 'test_lint.py skips it: the sources carry no copyright headers',
+    'mcap': 'test_bag_recording.py skips its second reader without it: the MCAP Python '
+            'reader has no key in rosdep/python.yaml (NOT_KEYS)',
+}
+
+#: Where each key of package.xml was found in ros/rosdistro, read with the repository
+#: search of the development machine:
+#: - ROS packages: jazzy/distribution.yaml at commit
+#:   0006cdad667d515a8328dae16964acbaf8fe1ad7 (``release: packages`` of the repository);
+#: - system keys: rosdep/python.yaml at commit 000730dc5f916eb05b15d3f183bd1c17bf1b4722.
+VERIFIED_KEYS = {
+    'rclpy': 'distribution.yaml, repository rclpy (7.1.6-1)',
+    'rcl_interfaces': 'distribution.yaml, repository rcl_interfaces',
+    'builtin_interfaces': 'distribution.yaml, repository rcl_interfaces',
+    'rosgraph_msgs': 'distribution.yaml, repository rcl_interfaces',
+    'ament_index_python': 'distribution.yaml, repository ament_index',
+    'std_msgs': 'distribution.yaml, repository common_interfaces',
+    'std_srvs': 'distribution.yaml, repository common_interfaces',
+    'geometry_msgs': 'distribution.yaml, repository common_interfaces',
+    'nav_msgs': 'distribution.yaml, repository common_interfaces',
+    'diagnostic_msgs': 'distribution.yaml, repository common_interfaces',
+    'visualization_msgs': 'distribution.yaml, repository common_interfaces',
+    'launch': 'distribution.yaml, repository launch',
+    'launch_ros': 'distribution.yaml, repository launch_ros',
+    'ament_flake8': 'distribution.yaml, repository ament_lint',
+    'ament_pep257': 'distribution.yaml, repository ament_lint',
+    'python3-numpy': 'python.yaml, ubuntu: [python3-numpy]',
+    'python3-scipy': 'python.yaml, ubuntu: [python3-scipy]',
+    'python3-yaml': 'python.yaml, ubuntu: [python3-yaml]',
+    'python3-matplotlib': 'python.yaml, ubuntu: [python3-matplotlib]',
+    'python3-pytest': 'python.yaml, ubuntu: [python3-pytest]',
+    'python3-hypothesis': 'python.yaml, ubuntu: [python3-hypothesis]',
+    # An alias of the legacy python-cvxpy-pip (anchor migrate_eol_2025_04_30_python3_cvxpy_pip).
+    'python3-cvxpy-pip': 'python.yaml, alias of python-cvxpy-pip: ubuntu pip packages [cvxpy]',
+}
+#: Keys of package.xml that the files above do not contain, with what is known of them.
+UNVERIFIED_KEYS = {
+    'python3-rosbags-pip': 'not in that copy of rosdep/python.yaml; ros/rosdistro pull '
+                           'request 37795 "Add python3-rosbags-pip" was merged',
+}
+#: Names that are no rosdep keys in the same files (package.xml must not use them).
+NOT_KEYS = {
+    'python3-cvxpy': 'cvxpy has no Debian or Ubuntu package; only python3-cvxpy-pip exists',
+    'python3-clarabel-pip': 'no key; the cvxpy distribution requires clarabel (cvxpy 1.9.3: '
+                            "'clarabel>=0.5.0' in importlib.metadata.requires('cvxpy'))",
+    'python3-clarabel': 'no key',
+    'python3-mcap': 'no key (the ROS package mcap_vendor is the C++ library)',
+    'python3-mcap-pip': 'no key',
 }
 
 
@@ -149,6 +202,32 @@ def test_an_undeclared_import_is_reported_with_its_key() -> None:
     keys = declared_keys(manifest, ('exec_depend',))
     modules = third_party(imported_top_level('import cvxpy\nimport tf2_ros\nimport numpy\n'))
     assert undeclared(modules, keys) == {'cvxpy': 'python3-cvxpy-pip', 'tf2_ros': 'tf2_ros'}
+
+
+def test_every_declared_key_was_looked_up() -> None:
+    """Each key of package.xml is verified or explained, and no entry is stale."""
+    declared = declared_keys(PACKAGE_XML, ('depend', 'exec_depend', 'build_depend',
+                                           'test_depend', 'buildtool_depend'))
+    listed = set(VERIFIED_KEYS) | set(UNVERIFIED_KEYS)
+    assert not set(VERIFIED_KEYS) & set(UNVERIFIED_KEYS)
+    assert declared - listed == set(), 'keys never looked up in ros/rosdistro'
+    assert listed - declared == set(), 'looked-up keys package.xml no longer declares'
+    assert not declared & set(NOT_KEYS), {key: NOT_KEYS[key] for key in declared & set(NOT_KEYS)}
+
+
+def test_the_module_map_uses_looked_up_keys_only() -> None:
+    """The module -> key map never names a key that is not in the lists above."""
+    listed = set(VERIFIED_KEYS) | set(UNVERIFIED_KEYS)
+    assert set(PYTHON_MODULE_KEYS.values()) <= listed
+    assert not set(PYTHON_MODULE_KEYS.values()) & set(NOT_KEYS)
+
+
+def test_readme_names_the_unverified_keys() -> None:
+    """The README's "What cannot be checked here" names every key we could not verify."""
+    readme = (ROOT / 'README.md').read_text(encoding='utf-8')
+    section = readme.split('### What cannot be checked here', 1)[1].split('\n## ', 1)[0]
+    for key in UNVERIFIED_KEYS:
+        assert f'`{key}`' in section, key
 
 
 def test_license_and_urls() -> None:
