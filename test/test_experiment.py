@@ -1,12 +1,12 @@
 """
-End-to-end test of the ``experiment`` tool (tools/experiment.py) on a small scenario.
+End-to-end test of the ``experiment`` tool (tools/experiment/) on a small scenario.
 
 A short experiment (1 run, two robots whose 4 m paths cross, so one must wait for the
 other) goes through the real nodes over DDS in their own processes, in lockstep sim time,
 in domains 86-87. The test then checks every artefact, re-reads the bag with core/bagio
 and recomputes the numbers of summary.json from it, checks the grants against the pure
-scheduler and that a second run with the same seed gives the same bag. Bad input exits
-with status 2 without a traceback.
+scheduler, that the bag holds what was on the wire, and that a second run with the same
+seed gives the same bag. Bad input exits with status 2 without a traceback.
 """
 
 from __future__ import annotations
@@ -25,9 +25,10 @@ from typing import Any
 from matplotlib import image
 import numpy as np
 import pytest
+from rosbags.rosbag2 import Reader
 import yaml
 
-from skidsync_ros.core.io.bagio import bag_topics, read_bag, topic_types
+from skidsync_ros.core.io.bagio import bag_topics, read_bag, topic_types, TYPESTORE
 from skidsync_ros.core.io.delays import load_delays, write_delays
 from skidsync_ros.core.online.grants import GrantBook
 from skidsync_ros.core.offline.pipeline import run_offline
@@ -151,6 +152,45 @@ def test_bag_holds_the_run_in_lockstep(setup: dict[str, Any]) -> None:
         assert len(rec.plans[robot]) == 1
     assert np.array_equal(rec.distances.t, ticks) and np.array_equal(rec.min_distance.t, ticks)
     assert topics['/schedule'][1] >= 2
+
+
+def test_bag_holds_what_was_on_the_wire(setup: dict[str, Any]) -> None:
+    """Recorded, not rebuilt: covariances, markers, statuses, the log; latched QoS offered."""
+    out = only_child(setup['root'] / 'out')
+    bag = out / 'bags' / 'run_01'
+    topics = bag_topics(bag)
+    ticks = len(read_bag(bag).clock)
+    for robot in ('r1', 'r2'):
+        assert topics[f'/{robot}/tracker_status'][1] >= ticks
+        assert topics[f'/{robot}/wheel_speeds'][1] >= 1
+    assert topics['/markers'][1] >= 1 and topics['/rosout'][1] >= 1
+    plans_logged = []
+    covariances = []
+    with Reader(bag) as reader:
+        wanted = [c for c in reader.connections if c.topic in ('/rosout', '/r1/odom')]
+        for connection, _, data in reader.messages(connections=wanted):
+            message = TYPESTORE.deserialize_cdr(data, connection.msgtype)
+            if connection.topic == '/rosout' and message.msg.startswith('plan received'):
+                plans_logged.append(message.name)
+            elif connection.topic == '/r1/odom':
+                covariances.append(float(message.pose.covariance[0]))
+    assert sorted(plans_logged) == ['r1.tracker', 'r2.tracker']
+    assert covariances and min(covariances) > 0.0          # the simulation's, not zeros
+    metadata = (bag / 'metadata.yaml').read_text(encoding='utf-8')
+    entries = yaml.safe_load(metadata)['rosbag2_bagfile_information'][
+        'topics_with_message_count']
+    offered = {e['topic_metadata']['name']: e['topic_metadata']['offered_qos_profiles']
+               for e in entries}
+    for topic in ('/schedule', '/r1/plan'):
+        profiles = offered[topic]
+        profiles = yaml.safe_load(profiles) if isinstance(profiles, str) else profiles
+        assert [p['durability'] for p in profiles] == ['transient_local'], topic
+    # the simulation waited for every /clock and pose subscription (clock_subscribers,
+    # pose_subscribers), and every tracker confirmed its plan by tracker_status
+    log = (out / 'logs' / 'run_01' / 'simulation.log').read_text(encoding='utf-8')
+    assert 'too few subscriptions' not in log
+    summary = json.loads((out / 'summary.json').read_text(encoding='utf-8'))
+    assert not [n for n in summary['runs'][0]['notes'] if 'did not confirm' in n]
 
 
 def test_summary_agrees_with_the_bag(setup: dict[str, Any]) -> None:
