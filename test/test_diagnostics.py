@@ -284,3 +284,43 @@ def test_tracker_on_another_clock_than_the_coordinator_warns_once(fleet) -> None
     assert len(mismatch) == 1
     assert 'wall time (use_sim_time false)' in mismatch[0]
     assert 'sim time (/clock)' in mismatch[0]
+
+
+def test_two_fleets_report_apart_and_each_tracker_reads_its_own_schedule(fleet) -> None:
+    """
+    /fleet_a's coordinator on wall time, /fleet_b's on sim time, a sim-time tracker in each.
+
+    The status names carry the namespace on the one global /diagnostics; each tracker reads
+    the schedule of its parent namespace only: the tracker of fleet_a warns (once, naming
+    both clocks), that of fleet_b never hears fleet_a's wall clock.
+    """
+    rig = fleet()
+    cli_args = ['--ros-args', '--params-file', str(rig.delays)]
+    for name, sim_time in (('fleet_a', False), ('fleet_b', True)):
+        rig.add(Coordinator(context=rig.context, namespace=name, cli_args=cli_args,
+                            parameter_overrides=[Parameter('use_sim_time', value=sim_time)]),
+                sim_time=sim_time)
+        rig.add(TrackerNode(context=rig.context, namespace=f'{name}/robot1', cli_args=cli_args,
+                            parameter_overrides=[Parameter('use_sim_time', value=True)]),
+                sim_time=True)
+    rig.set_clock(10.0)
+
+    def heard(status: DiagnosticStatus) -> bool:
+        return values_of(status)['coordinator_clock'] != ''
+    _, clock_a = rig.wait_status('/fleet_a/robot1/tracker: clock', heard)
+    _, clock_b = rig.wait_status('/fleet_b/robot1/tracker: clock', heard)
+    rig.wait_status('/fleet_a/coordinator: grants', lambda s: values_of(s)['clock']
+                    == 'wall_time')
+    rig.wait_status('/fleet_b/coordinator: grants', lambda s: values_of(s)['clock']
+                    == 'sim_time')
+    assert level(clock_a) == DiagnosticStatus.WARN
+    assert values_of(clock_a)['coordinator_clock'] == 'wall_time'
+    assert level(clock_b) == DiagnosticStatus.OK and clock_b.message == 'clocks agree'
+    rig.drain()
+    assert {values_of(s)['coordinator_clock'] for array in rig.arrays for s in array.status
+            if s.name == '/fleet_b/robot1/tracker: clock'} == {'sim_time'}
+    assert not any(s.name.startswith('/robot1/') or s.name.startswith('/coordinator')
+                   for array in rig.arrays for s in array.status)
+    mismatch = [log for log in rig.logs if log.level == Log.WARN
+                and 'clock mismatch' in log.msg]
+    assert [log.name for log in mismatch] == ['fleet_a.robot1.tracker']

@@ -45,7 +45,7 @@ DOMAIN_RANGES: dict[str, tuple[int, ...]] = {
     'test_monitor_node': (*range(100, 105), 121),
     'test_faults': tuple(range(105, 114)),
     'test_ros_harness': (180,),
-    'test_diagnostics': tuple(range(210, 214)),
+    'test_diagnostics': tuple(range(210, 215)),
 }
 #: Largest DDS domain id ROS 2 accepts.
 DOMAIN_ID_MAX = 232
