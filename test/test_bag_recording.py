@@ -9,17 +9,24 @@ recorder exists). The experiment's :class:`TopicRecorder` subscribes raw to ever
 :func:`write_raw_bag` writes what it received, and the bag is opened twice, with rosbags
 and with the independent ``mcap`` reader (skipped, with its reason, where the ``mcap``
 package is not installed): the topics, message counts and types must be those published,
-the bytes those that were on the wire, and the latched topics offered as latched.
+the messages those that were on the wire, and the latched topics offered as latched.
+
+The experiment's :class:`Driver` (the recorder's host) among stand-ins of the nodes: it
+acknowledges an instant only after the tracker's ``tracker_status`` carries the granted
+``plan_start`` and only once its ``lockstep_ack`` publisher has matched the simulation, and
+its bag places the unstamped tube levels and distances at the instant they belong to.
+Domain ids 200-201 (``DOMAIN_RANGES``).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Optional
 
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PoseStamped, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry, Path as PathMsg
 import pytest
 from rcl_interfaces.msg import Log
@@ -27,6 +34,9 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.rosbag2 import Reader
 from rosgraph_msgs.msg import Clock
+from std_msgs.msg import (Float64, Float64MultiArray, Header, MultiArrayDimension,
+                          MultiArrayLayout)
+from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 import yaml
 
@@ -34,6 +44,7 @@ from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.io.bagio import (BagTopic, read_bag, topic_types, TYPESTORE,
                                         write_raw_bag)
 from skidsync_ros.nodes.rosconv import LATCHED, stamp_from_nanoseconds
+from skidsync_ros.tools.experiment.driver import Driver
 from skidsync_ros.tools.experiment.recorder import TopicRecorder
 from support.ros_harness import closing_factory, domain_id, RosHarness
 
@@ -301,3 +312,166 @@ def test_write_raw_bag_refuses_what_it_cannot_place(tmp_path: Path) -> None:
     with Reader(tmp_path / 'c') as reader:
         assert [t for _, t, _ in reader.messages()] == [1, 5]
     assert sorted(p.name for p in tmp_path.iterdir()) == ['c']
+
+
+# ------------------------------------------------------------------------ the driver
+
+
+class FleetStandIn:
+    """Stand-ins of the nodes around the driver: what it waits for at each instant."""
+
+    def __init__(self, harness: RosHarness) -> None:
+        """Create the publishers, subscriptions and the request_start service."""
+        context = harness.context
+        self.harness = harness
+        self.simulation = harness.add(Node('simulation', context=context))
+        self.tracker = harness.add(Node('tracker', namespace='/r1', context=context))
+        self.monitor = harness.add(Node('monitor', context=context))
+        self.coordinator = harness.add(Node('coordinator', context=context))
+        self.clock = self.simulation.create_publisher(Clock, '/clock', 10)
+        self.pose = self.simulation.create_publisher(PoseStamped, 'r1/pose', 10)
+        self.odom = self.simulation.create_publisher(Odometry, 'r1/odom', 10)
+        self.cmd = self.tracker.create_publisher(TwistStamped, 'cmd_vel', 10)
+        self.error = self.tracker.create_publisher(Vector3Stamped, 'tracking_error', 10)
+        self.level = self.tracker.create_publisher(Float64, 'tube_level', 10)
+        self.status = self.tracker.create_publisher(DiagnosticStatus, 'tracker_status', 10)
+        self.distances = self.monitor.create_publisher(Float64MultiArray, 'distances', 10)
+        self.minimum = self.monitor.create_publisher(Float64, 'min_distance', 10)
+        self.plan = self.coordinator.create_publisher(PathMsg, 'r1/plan', LATCHED)
+        self.schedule = self.coordinator.create_publisher(DiagnosticArray, 'schedule',
+                                                          LATCHED)
+        # the monitor's and the tracker's subscriptions the driver checks before the start
+        self.tracker.create_subscription(Odometry, 'odom', lambda msg: None, 10)
+        self.monitor.create_subscription(PoseStamped, 'r1/pose', lambda msg: None, 10)
+        self.requests: list[str] = []
+        self.coordinator.create_service(Trigger, 'r1/request_start', self._on_request)
+        self.acks: list[Header] = []
+
+    def _on_request(self, request: Trigger.Request, response: Trigger.Response) -> Any:
+        self.requests.append('r1')
+        response.success = True
+        response.message = ('request_time=0.000000000 start_time=0.200000000 '
+                            'delay=0.200000000 binding=none')
+        return response
+
+    def listen_to_acks(self) -> None:
+        """Subscribe the simulation to lockstep_ack (as the real one does from its start)."""
+        self.simulation.create_subscription(Header, 'lockstep_ack', self.acks.append, 10)
+
+    def instant(self, k: int, status: str = '') -> None:
+        """Publish what every node publishes at instant k (the tube level: see tests)."""
+        t = time_msg(k * TS_NS)
+        self.clock.publish(Clock(clock=t))
+        self.step_messages(k, status)
+
+    def step_messages(self, k: int, plan_start: str = '') -> None:
+        """Publish instant k's pose, odometry, command, status and distances."""
+        t = time_msg(k * TS_NS)
+        pose = PoseStamped()
+        pose.header.stamp = t
+        self.pose.publish(pose)
+        odom = Odometry()
+        odom.header.stamp = t
+        self.odom.publish(odom)
+        command = TwistStamped()
+        command.header.stamp = t
+        self.cmd.publish(command)
+        self.status_with(plan_start)
+        layout = MultiArrayLayout(dim=[MultiArrayDimension(label='r1-r2', size=1, stride=1)])
+        self.distances.publish(Float64MultiArray(layout=layout, data=[1.0]))
+        self.minimum.publish(Float64(data=1.0))
+
+    def status_with(self, plan_start: str) -> None:
+        """Publish a tracker_status whose plan_start is ``plan_start``."""
+        self.status.publish(DiagnosticStatus(name='r1', message='waiting', values=[
+            KeyValue(key='state', value='waiting'), KeyValue(key='plan_start',
+                                                             value=plan_start)]))
+
+    def tracking(self, k: int) -> None:
+        """Publish the tracking error stamped at instant k."""
+        error = Vector3Stamped()
+        error.header.stamp = time_msg(k * TS_NS)
+        self.error.publish(error)
+
+    def granted_plan(self) -> None:
+        """Publish the plan of the grant (start 0.2 s)."""
+        plan = PathMsg()
+        plan.header.stamp = time_msg(2 * TS_NS)
+        for k in range(2):
+            pose = PoseStamped()
+            pose.header.stamp = time_msg(2 * TS_NS + k * 10 ** 9)
+            pose.pose.position.x = float(k)
+            plan.poses.append(pose)
+        self.plan.publish(plan)
+
+
+def spin_driver(harness: RosHarness, driver: Driver, condition: Any) -> None:
+    """Spin, letting the driver advance as the run loop does, until ``condition()``."""
+    def advanced() -> bool:
+        driver.advance()
+        return bool(condition())
+    harness.spin_until(advanced)
+
+
+def drain_driver(harness: RosHarness, driver: Driver) -> None:
+    """Spin a while, letting the driver advance, so that whatever it would do is done."""
+    for _ in range(30):
+        harness.drain(1)
+        driver.advance()
+
+
+@pytest.mark.ros
+def test_driver_waits_for_plan_start_and_a_matched_ack(tmp_path: Path) -> None:
+    """
+    Acknowledge t_0 after the tracker's plan_start and the ack's match; stamp by instant.
+
+    The driver acknowledges t_0 only after the tracker reports the granted plan_start and
+    the simulation has matched lockstep_ack; its bag places the unstamped messages at their
+    instant, not at the instant they happened to arrive.
+    """
+    data = SimpleNamespace(robots=['r1'], sampling_time=TS_NS * 1e-9)
+    with closing_factory(lambda: RosHarness(domain_id(__file__))) as make:
+        harness = make()
+        fleet = FleetStandIn(harness)
+        driver = Driver(harness.context, data, {'r1': (0, 0.0)}, 50 * TS_NS)
+        harness.add(driver.node)
+        harness.spin_until(lambda: not driver.nodes_ready())
+        driver.arm()
+        fleet.instant(0)
+        fleet.tracking(0)
+        fleet.level.publish(Float64(data=0.5))
+        spin_driver(harness, driver, lambda: fleet.requests == ['r1'])
+        fleet.granted_plan()
+        spin_driver(harness, driver, lambda: driver.plans['r1'] == [2 * TS_NS])
+        fleet.status_with('')                       # a status without the plan
+        drain_driver(harness, driver)
+        assert driver.acked is None
+        assert driver.waiting_for() == 'the tracker of r1 to confirm its plan'
+        fleet.status_with('0.200000000')            # the tracker holds the plan
+        spin_driver(harness, driver, lambda: driver.confirmed['r1'] == [2 * TS_NS])
+        drain_driver(harness, driver)
+        assert driver.acked is None                 # nobody listens to lockstep_ack yet
+        assert driver.waiting_for() == 'the simulation to match lockstep_ack'
+        fleet.listen_to_acks()
+        spin_driver(harness, driver, lambda: len(fleet.acks) == 1)
+        assert (fleet.acks[0].stamp.sec, fleet.acks[0].stamp.nanosec) == (0, 0)
+        assert fleet.acks[0].frame_id == 'driver' and driver.acked == 0
+        assert driver.state.grants['r1'].start_time == 0.2
+        # instant 1; its tube level and distances arrive only after the clock of instant 2
+        fleet.instant(1)
+        fleet.tracking(1)
+        spin_driver(harness, driver, lambda: len(driver.error_stamps['r1']) == 2)
+        fleet.clock.publish(Clock(clock=time_msg(2 * TS_NS)))
+        spin_driver(harness, driver, lambda: driver.tick == 2 * TS_NS)
+        fleet.level.publish(Float64(data=0.25))
+        spin_driver(harness, driver, lambda: len(driver.level_indices['r1']) == 2
+                    and driver.recorder.counts['/distances'] == 2)
+        topics, messages = driver.finish()
+    write_raw_bag(tmp_path / 'bag', topics, messages, {})
+    rec = read_bag(tmp_path / 'bag')
+    assert rec.tracking_error['r1'].t.tolist() == [0, TS_NS]
+    assert rec.tube_level['r1'].t.tolist() == [0, TS_NS]
+    assert rec.tube_level['r1'].values[:, 0].tolist() == [0.5, 0.25]
+    assert rec.distances.t.tolist() == [0, TS_NS]
+    assert rec.clock.tolist() == [0, TS_NS, 2 * TS_NS]
+    assert [plan.t for plan in rec.plans['r1']] == [2 * TS_NS]
