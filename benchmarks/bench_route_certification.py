@@ -17,10 +17,11 @@ Routes are seeded random walks of 10-20 segments (1.8-3.5 m each, turns up to 45
 inside a 40 m x 40 m area; a walk whose corners the tube cannot absorb is drawn again.
 For each number N of counting grants, N grant routes are cut into tube pieces
 (:func:`skidsync_ros.core.online.routes.route_reference`) with starts drawn from the
-request time to 1200 s after it (none has departed: every grant counts), and ``--repeats`` new routes are certified against them
-at request time 600 s (:func:`skidsync_ros.core.online.routes.certify_route`, pure: no service, no ROS);
-each call is timed whole (digest, fillet, timing, pieces, windows, scheduler). A request
-that no start can serve (its route crosses a granted robot's start or goal, an unbounded
+request time to 1200 s after it (none has departed: every grant counts), and
+``--repeats`` new routes are certified against them at request time 600 s
+(:func:`skidsync_ros.core.online.routes.certify_route`, pure: no service, no ROS); each
+call is timed whole (digest, fillet, timing, pieces, windows, scheduler). A request that no
+start can serve (its route crosses a granted robot's start or goal, an unbounded
 window) is timed too and counted as refused.
 
 Side by side, in the same run, the offline phase's windows stage is timed for the same
@@ -87,8 +88,8 @@ def random_walk(rng: np.random.Generator, segments: int) -> np.ndarray:
     while len(points) <= segments:
         for _ in range(100):
             turn = heading + rng.uniform(-math.pi / 4.0, math.pi / 4.0)
-            candidate = points[-1] + rng.uniform(1.8, 3.5) * np.array([math.cos(turn),
-                                                                        math.sin(turn)])
+            step = rng.uniform(1.8, 3.5)
+            candidate = points[-1] + step * np.array([math.cos(turn), math.sin(turn)])
             if np.all(candidate >= 0.0) and np.all(candidate <= AREA):
                 points.append(candidate)
                 heading = turn

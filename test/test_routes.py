@@ -352,13 +352,27 @@ def test_a_too_sharp_corner_is_refused_naming_the_waypoint(
         shipped: tuple[DelaysData, RobotTube, dict[str, np.ndarray]]) -> None:
     """A corner whose arc does not fit, and a near U-turn: waypoint and admissible angle."""
     _, paper, _ = shipped
-    tight = [[0.0, 0.0], [4.0, 0.0], [4.0, 0.5], [8.0, 0.5]]
+
+    def bend(degrees: float) -> list[list[float]]:
+        """Turn by ``degrees`` 10 m after the start, 1 m before a collinear waypoint."""
+        turn = math.radians(degrees)
+        return [[0.0, 0.0], [10.0, 0.0], [10.0 + math.cos(turn), math.sin(turn)],
+                [10.0 + 11.0 * math.cos(turn), 11.0 * math.sin(turn)]]
+
     with pytest.raises(InputError) as caught:
-        certify_route('robot9', tight, paper, 0.0, [], 1.0)
+        certify_route('robot9', bend(90.0), paper, 0.0, [], 1.0)
     assert caught.value.waypoint == 1 and caught.value.robot == 'robot9'
     message = str(caught.value)
     assert "key 'poses', robot 'robot9', waypoint 1" in message
-    assert 'turn of 90.0 deg' in message and 'admissible turn here' in message
+    assert 'turn of 90.0 deg' in message and 'admissible turn here: 54.5 deg' in message
+    with pytest.raises(InputError, match='turn of 54.6 deg cannot be absorbed'):
+        certify_route('robot9', bend(54.6), paper, 0.0, [], 1.0)
+    # The admissible turn's arc fits; the level cap is a separate check (the arc ends where
+    # the reference stops turning, a transient the cap of 3 does not admit here).
+    with pytest.raises(InputError) as caught:
+        certify_route('robot9', bend(54.5), paper, 0.0, [], 1.0)
+    assert caught.value.waypoint is None and 'tube.corner_level_max = 3' in str(caught.value)
+    assert certify_route('robot9', bend(20.0), paper, 0.0, [], 1.0).pose_count == 4
     u_turn = [[0.0, 0.0], [6.0, 0.0], [12.0, 0.0], [6.0, 0.3]]
     with pytest.raises(InputError) as caught:
         certify_route('robot9', u_turn, paper, 0.0, [], 1.0)
