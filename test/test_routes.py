@@ -52,9 +52,12 @@ GRID_STEP = 0.05
 EDGE_ACCURACY_M = 1e-7
 
 # The small mixed case: robot 'a' of the paper's type crosses the route of robot 'b', a
-# larger robot (0.7 x 0.9 m footprint) with the same tracks, hence the same tube.
+# larger robot (0.7 x 0.9 m footprint) with the same tracks, hence the same tube (the
+# footprint enters only gamma).
 ROUTE_A = [[1.0, 5.0], [6.0, 5.0], [11.0, 6.0]]
 ROUTE_B = [[6.0, 1.0], [6.5, 8.0], [9.0, 10.0]]
+# A third route, of the larger type, crossing ROUTE_B's first segment north of ROUTE_A.
+ROUTE_C = [[2.0, 8.5], [12.0, 8.0]]
 
 
 @pytest.fixture(scope='module')
@@ -318,6 +321,32 @@ def test_adversarial_closest_approach_at_the_granted_start(
     assert early < safety
 
 
+def test_two_grants_chain_and_the_start_clears_both(
+        mixed: tuple[RobotTube, RobotTube]) -> None:
+    """Two windows that overlap in absolute time push the start past both; search each pair."""
+    paper, large = mixed
+    tolerance = 0.5
+    first = certify_route('a', ROUTE_A, paper, 0.0, [], tolerance)
+    crossing = certify_route('c', ROUTE_C, large, 30.0, [first.grant()], tolerance)
+    assert crossing.start_time == 30.0 and crossing.windows == {'a': []}
+    grants = [first.grant(), crossing.grant()]
+    second = certify_route('b', ROUTE_B, paper, 0.0, grants, tolerance)
+    (lo_a, hi_a), = second.windows['a']
+    (lo_c, hi_c), = second.windows['c']
+    # a's window ends inside c's (absolute times): the start is c's right end.
+    assert lo_c + 30.0 < hi_a < hi_c + 30.0
+    # (The scheduler rounds an absolute end outwards by ulps, so that the offset clears hi.)
+    assert second.start_time == pytest.approx(hi_c + 30.0, abs=1e-12)
+    assert second.start_time - 30.0 >= hi_c and second.decision.binding.robot == 'c'
+    for granted, start in ((first, 0.0), (crossing, 30.0)):
+        distance, offset, t = closest_approach(granted, second, second.start_time - start,
+                                               tolerance, seed=3)
+        safety = granted.gamma + second.gamma
+        assert distance >= safety - EDGE_ACCURACY_M, \
+            f'{granted.robot}: offset {offset:.6f} s, time {t:.6f} s: {distance:.12f} m'
+    assert distance <= safety + 1e-3    # c binds: its sets touch at the start
+
+
 def test_a_larger_robot_waits_longer(mixed: tuple[RobotTube, RobotTube]) -> None:
     """The pair's safety distance is gamma_a + gamma_b: a larger 'b' has a wider window."""
     paper, large = mixed
@@ -408,6 +437,19 @@ def test_bad_grants_and_parameters_are_refused(
     for grants, tolerance, mode, expected in cases:
         with pytest.raises(InputError, match=expected):
             certify_route('robot2', routes['robot2'], paper, 0.0, grants, tolerance, mode)
+
+
+def test_a_tube_of_another_robot_type_is_refused(
+        shipped: tuple[DelaysData, RobotTube, dict[str, np.ndarray]]) -> None:
+    """tube_from_delays refuses a delays file whose loop or robot differ from the type's."""
+    data, paper, _ = shipped
+    faster = dataclasses.replace(paper.scenario, nominal_speed=0.3)
+    with pytest.raises(InputError, match="key 'nominal_speed'"):
+        tube_from_delays(data, faster)
+    larger = dataclasses.replace(paper.scenario, geometry=dataclasses.replace(
+        paper.scenario.geometry, footprint_width=0.7))
+    with pytest.raises(InputError, match="key 'gamma'"):
+        tube_from_delays(data, larger)
 
 
 def test_the_digest_is_stable_below_its_resolution() -> None:
