@@ -30,8 +30,9 @@ from skidsync_ros.core.common.trajectory import TubePiece
 from skidsync_ros.core.io.delays import DelaysData, load_delays
 from skidsync_ros.core.io.scenario import load_scenario
 from skidsync_ros.core.online.routes import (certify_route, CertifiedRoute, quantised_route,
-                                             ROUTE_RESOLUTION_M, route_digest, RobotTube,
-                                             RouteGrant, tube_from_delays)
+                                             ROUTE_RESOLUTION_M, route_digest,
+                                             route_grant, RobotTube, RouteGrant,
+                                             tube_from_delays)
 from skidsync_ros.core.online.scheduler import (earliest_start, NoFeasibleStartError,
                                                 windows_for_mode)
 
@@ -413,6 +414,7 @@ def test_a_too_sharp_corner_is_refused_naming_the_waypoint(
     ([[0.0, 0.0], [1.0, math.nan]], 1, 'finite coordinates'),
     ([[0.0, 0.0], [3.0, 0.0], [3.0 + 2e-5, 0.0]], 2, 'repeats pose 1'),
     ([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], None, 'shape (2, 3)'),
+    ([[0.0, 0.0], [1.0, 2e7]], 1, 'within +-1e+07 m'),
 ])
 def test_a_bad_route_is_refused_precisely(
         shipped: tuple[DelaysData, RobotTube, dict[str, np.ndarray]],
@@ -437,6 +439,8 @@ def test_bad_grants_and_parameters_are_refused(
     for grants, tolerance, mode, expected in cases:
         with pytest.raises(InputError, match=expected):
             certify_route('robot2', routes['robot2'], paper, 0.0, grants, tolerance, mode)
+    with pytest.raises(InputError, match='ROS name token'):
+        certify_route('robot/2', routes['robot2'], paper, 0.0, [], 1.0)
 
 
 def test_a_tube_of_another_robot_type_is_refused(
@@ -484,3 +488,11 @@ def test_a_grant_names_its_route(
     assert grant.route_digest == certified.route_digest
     assert grant.pieces == certified.pieces and grant.start == 3.0
     assert grant.gamma == paper.gamma
+    rebuilt = route_grant('robot1', routes['robot1'], paper, 3.0)
+    assert rebuilt.route_digest == grant.route_digest and rebuilt.start == grant.start
+    assert len(rebuilt.pieces) == len(grant.pieces)
+    for mine, theirs in zip(rebuilt.pieces, grant.pieces):
+        np.testing.assert_array_equal(mine.shape, theirs.shape)
+        np.testing.assert_array_equal(mine.start, theirs.start)
+        assert (mine.t_start, mine.t_end, mine.margin) == (theirs.t_start, theirs.t_end,
+                                                           theirs.margin)

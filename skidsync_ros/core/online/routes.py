@@ -48,7 +48,8 @@ from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.common.intervals import interval_hull
 from skidsync_ros.core.common.trajectory import TimedTrajectory, TubePiece
 from skidsync_ros.core.io.delays import DelaysData, Interval
-from skidsync_ros.core.io.scenario import COORDINATE_LIMIT_M, RobotPlan, Scenario
+from skidsync_ros.core.io.scenario import (COORDINATE_LIMIT_M, RobotPlan, Scenario,
+                                           valid_robot_name)
 from skidsync_ros.core.offline.pipeline import (intersample_margin, prepare_references,
                                                 robot_pieces, stop_margin, widen_windows)
 from skidsync_ros.core.offline.tube import noise_input_bound, scenario_model, Tube
@@ -294,11 +295,15 @@ def route_reference(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
     Raises
     ------
     InputError
-        a bad pose (:func:`quantised_route`), a corner that cannot be filleted (naming
+        a robot name that is no ROS name token, a bad pose (:func:`quantised_route`), a
+            corner that cannot be filleted (naming
             the waypoint, the turn and the admissible turn), or a tube level above
             ``tube.corner_level_max``; key ``poses``, the robot and the waypoint index.
 
     """
+    if not valid_robot_name(robot):
+        raise InputError(f'expected a ROS name token as the robot name, got {robot!r}',
+                         key='robot')
     quantised = quantised_route(robot, poses)
     scenario = dataclasses.replace(robot_tube.scenario, robots=(RobotPlan(robot, quantised),))
     try:
@@ -311,6 +316,21 @@ def route_reference(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
                           intersample_margin(robot_tube.scenario),
                           stop_margin(robot_tube.scenario))
     return quantised, trajectory, profile, pieces
+
+
+def route_grant(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
+                robot_tube: RobotTube, start: float) -> RouteGrant:
+    """
+    Return the grant of a route granted earlier, rebuilt from its poses and its start.
+
+    A grant's tube pieces follow from its route and its robot type alone
+    (:func:`route_reference` is deterministic), so a durable record of a grant needs only
+    the poses, the robot type and the start: after a restart the pieces are rebuilt and
+    no window is computed again. The same :class:`InputError` as :func:`route_reference`.
+    """
+    _, _, _, pieces = route_reference(robot, poses, robot_tube)
+    return RouteGrant(robot, tuple(pieces), float(start), robot_tube.gamma,
+                      route_digest(robot, poses))
 
 
 def _check_grants(robot: str, grants: Sequence[RouteGrant]) -> list[RouteGrant]:
