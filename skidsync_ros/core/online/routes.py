@@ -57,7 +57,7 @@ from skidsync_ros.core.offline.windows import pair_windows
 from skidsync_ros.core.online.scheduler import earliest_start, MODES, StartDecision
 
 #: Resolution of a route's poses, metres: they are rounded to the nearest multiple of it
-#: before the digest is taken and before the route is certified.
+#: (ties to even) before the digest is taken and before the route is certified.
 ROUTE_RESOLUTION_M = 1.0e-4
 #: Integer steps per metre of :data:`ROUTE_RESOLUTION_M` (rounded poses are ``n / scale``,
 #: so a pose given with at most four decimals is certified bit for bit as given).
@@ -296,9 +296,9 @@ def route_reference(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
     ------
     InputError
         a robot name that is no ROS name token, a bad pose (:func:`quantised_route`), a
-            corner that cannot be filleted (naming
-            the waypoint, the turn and the admissible turn), or a tube level above
-            ``tube.corner_level_max``; key ``poses``, the robot and the waypoint index.
+            corner that cannot be filleted (naming the waypoint, the turn and the
+            admissible turn), or a tube level above ``tube.corner_level_max``; key
+            ``poses``, the robot and the waypoint index.
 
     """
     if not valid_robot_name(robot):
