@@ -358,14 +358,14 @@ class FleetStandIn:
         """Subscribe the simulation to lockstep_ack (as the real one does from its start)."""
         self.simulation.create_subscription(Header, 'lockstep_ack', self.acks.append, 10)
 
-    def instant(self, k: int, status: str = '') -> None:
-        """Publish what every node publishes at instant k (the tube level: see tests)."""
+    def instant(self, k: int, status: bool = True) -> None:
+        """Publish what the nodes publish at instant k (tube level and error: see tests)."""
         t = time_msg(k * TS_NS)
         self.clock.publish(Clock(clock=t))
         self.step_messages(k, status)
 
-    def step_messages(self, k: int, plan_start: str = '') -> None:
-        """Publish instant k's pose, odometry, command, status and distances."""
+    def step_messages(self, k: int, status: bool) -> None:
+        """Publish instant k's pose, odometry, command, distances and (or not) status."""
         t = time_msg(k * TS_NS)
         pose = PoseStamped()
         pose.header.stamp = t
@@ -376,7 +376,8 @@ class FleetStandIn:
         command = TwistStamped()
         command.header.stamp = t
         self.cmd.publish(command)
-        self.status_with(plan_start)
+        if status:
+            self.status_with('0.200000000' if k > 0 else '')
         layout = MultiArrayLayout(dim=[MultiArrayDimension(label='r1-r2', size=1, stride=1)])
         self.distances.publish(Float64MultiArray(layout=layout, data=[1.0]))
         self.minimum.publish(Float64(data=1.0))
@@ -426,8 +427,9 @@ def test_driver_waits_for_plan_start_and_a_matched_ack(tmp_path: Path) -> None:
     Acknowledge t_0 after the tracker's plan_start and the ack's match; stamp by instant.
 
     The driver acknowledges t_0 only after the tracker reports the granted plan_start and
-    the simulation has matched lockstep_ack; its bag places the unstamped messages at their
-    instant, not at the instant they happened to arrive.
+    the simulation has matched lockstep_ack; that status (published when the tracker takes
+    the plan) does not stand for the status of t_1, which the driver waits for. Its bag
+    places the unstamped messages at their instant, not at the instant they arrived.
     """
     data = SimpleNamespace(robots=['r1'], sampling_time=TS_NS * 1e-9)
     with closing_factory(lambda: RosHarness(domain_id(__file__))) as make:
@@ -457,10 +459,17 @@ def test_driver_waits_for_plan_start_and_a_matched_ack(tmp_path: Path) -> None:
         assert (fleet.acks[0].stamp.sec, fleet.acks[0].stamp.nanosec) == (0, 0)
         assert fleet.acks[0].frame_id == 'driver' and driver.acked == 0
         assert driver.state.grants['r1'].start_time == 0.2
-        # instant 1; its tube level and distances arrive only after the clock of instant 2
-        fleet.instant(1)
+        # instant 1, first without the tracker's status; its tube level and distances
+        # arrive only after the clock of instant 2
+        fleet.instant(1, status=False)
         fleet.tracking(1)
-        spin_driver(harness, driver, lambda: len(driver.error_stamps['r1']) == 2)
+        spin_driver(harness, driver, lambda: len(driver.error_stamps['r1']) == 2
+                    and driver.recorder.counts['/min_distance'] == 2)
+        drain_driver(harness, driver)
+        assert driver.acked == 0 and driver.waiting_for() == 'tracker_status of r1'
+        fleet.status_with('0.200000000')
+        spin_driver(harness, driver, lambda: len(fleet.acks) == 2)
+        assert (fleet.acks[1].stamp.sec, fleet.acks[1].stamp.nanosec) == (0, TS_NS)
         fleet.clock.publish(Clock(clock=time_msg(2 * TS_NS)))
         spin_driver(harness, driver, lambda: driver.tick == 2 * TS_NS)
         fleet.level.publish(Float64(data=0.25))

@@ -283,15 +283,10 @@ def test_same_seed_same_run(setup: dict[str, Any]) -> None:
         for robot in ('r1', 'r2'):
             a, b = first.series(kind, robot), second.series(kind, robot)
             assert np.array_equal(a.t, b.t) and np.array_equal(a.values, b.values), kind
-    # The grants are identical; 'departure_time' and 'arrival_time' are when the driver
-    # *observed* the tracker's asynchronous status, which may land one control period
-    # apart (the motion itself is compared bit for bit above).
-    observed = ('departure_time', 'arrival_time')
-
-    def grants(info: dict[str, Any]) -> list[dict[str, Any]]:
-        return [{k: v for k, v in grant.items() if k not in observed}
-                for grant in info['grants']]
-    assert grants(first.info) == grants(second.info)
+    # The grants are identical, also 'departure_time' and 'arrival_time': the instants at
+    # which the driver saw the tracker's status change, since it holds each instant until
+    # it has every tracker's status of that instant.
+    assert first.info['grants'] == second.info['grants']
 
 
 def test_interrupt_stops_every_node(setup: dict[str, Any]) -> None:

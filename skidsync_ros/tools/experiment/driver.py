@@ -238,8 +238,11 @@ class Driver:
     def _on_status(self, robot: str, msg: Any, index: int) -> None:
         # One status per odometry, published after the command (the driver holds each
         # instant until it has every robot's status), and one at once when the tracker
-        # takes a new plan, with that plan's start in plan_start.
-        self._status_count[robot] += 1
+        # takes a new plan, with that plan's start in plan_start. The latter arrives between
+        # a request and the acknowledgement, when no tracker has odometry to answer (the
+        # simulation waits for the ack): such a status is not one of the instant's.
+        if not self.requesting():
+            self._status_count[robot] += 1
         values = {kv.key: kv.value for kv in msg.values}
         start = plan_start_nanoseconds(values.get('plan_start', ''))
         if start is not None and start not in self.confirmed[robot]:
@@ -295,6 +298,11 @@ class Driver:
                                     f'{msg.message}')
 
     # -------------------------------------------------------------- lockstep
+
+    def requesting(self) -> bool:
+        """Return whether a request of this instant is under way (made, not confirmed)."""
+        return (self._in_flight is not None or self._awaiting_plan is not None
+                or self._confirm is not None)
 
     def _instant_complete(self, tick: int) -> bool:
         for robot in self.robots:
