@@ -72,7 +72,8 @@ def test_the_rule_covers_the_docs_and_the_package() -> None:
     """The walk sees the files the rule is about (it cannot pass by checking nothing)."""
     files = checked_files()
     for name in ('README.md', 'docs/design.md', 'docs/paper-errata.md', 'docs/test-vectors.md',
-                 'config/examples/minimal_scenario.yaml', 'skidsync_ros/core/offline/windows/__init__.py',
+                 'config/examples/minimal_scenario.yaml',
+                 'skidsync_ros/core/offline/windows/__init__.py',
                  'launch/fleet.launch.py', 'rviz/fleet.rviz', 'package.xml'):
         assert name in files
     assert set(PENDING) <= set(files)
