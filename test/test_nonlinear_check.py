@@ -238,3 +238,13 @@ def test_search_beats_brute_force_sampling() -> None:
     (searched,) = adversarial_check(tube, [1.0], starts=6, seed=5, iterations=120)
     assert searched.worst >= sampled, (searched.worst, sampled)
     assert searched.worst > 1.0, searched.summary()
+
+
+def test_levels_in_two_processes_give_the_same_verdicts() -> None:
+    """``jobs=2`` searches the levels in a pool: the same worst cases as in one process."""
+    tube = linear_only_tube()
+    levels = [1.0, tube.level_max]
+    serial = adversarial_check(tube, levels, starts=2, seed=4, iterations=20)
+    pooled = adversarial_check(tube, levels, starts=2, seed=4, iterations=20, jobs=2)
+    assert [r.worst for r in serial] == [r.worst for r in pooled]
+    assert [r.holds for r in serial] == [r.holds for r in pooled]

@@ -397,3 +397,37 @@ def test_curvature_injection_bounds_the_stale_feed_forward() -> None:
             largest = max(largest, math.sqrt(state @ p @ state))
     assert largest <= bound
     assert largest > 0.5 * bound
+
+
+# --------------------------------------------------------------------------- processes
+
+def test_synthesis_in_two_processes_gives_the_same_tube(tube: Tube, scenario: Scenario) -> None:
+    """``jobs=2`` solves each round's lambdas in a pool: the same K, P and lambda as one."""
+    parallel = synthesize_tube(scenario, jobs=2)
+    assert parallel.contraction == tube.contraction
+    np.testing.assert_array_equal(parallel.gain, tube.gain)
+    np.testing.assert_array_equal(parallel.shape_matrix, tube.shape_matrix)
+
+
+def test_solve_lambdas_reports_every_lambda_in_grid_order(scenario: Scenario) -> None:
+    """The pool path and the in-process path answer each lambda alike, in grid order."""
+    model = tube_module.scenario_model(scenario)
+    arguments = (model, list(scenario.limits.error_box), tube_module._input_box(scenario),
+                 initial_corner_states(model, scenario.initial_error),
+                 scenario.tube.corner_level_max,
+                 departure_states(model, scenario.initial_error),
+                 tube_module.scenario_lmi_models(scenario))
+    grid = [0.2, 0.96]     # 0.2: too fast a contraction (infeasible); 0.96 feasible
+    lines: list[str] = []
+    serial = tube_module.solve_lambdas(arguments, grid, None, 'a', lines.append, 'serial')
+    context = tube_module.pool_context()
+    with tube_module.ProcessPoolExecutor(2, mp_context=context) as pool:
+        pooled = tube_module.solve_lambdas(arguments, grid, pool, 'b', lines.append, 'pool', 2)
+    assert [t is None for t in serial] == [True, False]
+    assert [t is None for t in pooled] == [True, False]
+    np.testing.assert_array_equal(serial[1].gain, pooled[1].gain)
+    assert [line for line in lines if 'solving' not in line] == [
+        'serial: lambda = 0.200: infeasible',
+        f'serial: lambda = 0.960: trace(Q_xy) = {serial[1].objective:.4f} m^2',
+        'pool: lambda = 0.200: infeasible',
+        f'pool: lambda = 0.960: trace(Q_xy) = {pooled[1].objective:.4f} m^2']

@@ -562,8 +562,20 @@ def test_fleet_windows_with_spawned_workers(start_method: str,
         pytest.skip(f'{start_method} is not available on this platform')
     pieces = _fleet_pieces()
     serial = fleet_windows(pieces, SAFETY, jobs=1)
-    monkeypatch.setattr(fleet_module, '_pool_context',
+    monkeypatch.setattr(fleet_module, 'pool_context',
                         lambda: multiprocessing.get_context(start_method))
+    assert fleet_windows(pieces, SAFETY, jobs=2) == serial
+
+
+def test_fleet_windows_in_a_pool_after_a_solve_in_this_process() -> None:
+    """
+    The default start method survives a Clarabel solve in the parent.
+
+    Regression: with ``fork`` the workers forked after a solve here waited forever on a lock
+    of the solver's runtime (core/offline/pools.py); the forkserver's workers do not.
+    """
+    pieces = _fleet_pieces()
+    serial = fleet_windows(pieces, SAFETY, jobs=1)     # solves in this process first
     assert fleet_windows(pieces, SAFETY, jobs=2) == serial
 
 

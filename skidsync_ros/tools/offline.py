@@ -49,7 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help='exact: two SOCPs per piece pair (default); paper: the '
                         "paper's alpha grid (eqs. 20-31), for cross-checks")
     parser.add_argument('--jobs', type=int, default=1,
-                        help='robot pairs computed in parallel (default 1)')
+                        help='processes for the lambdas of the tube synthesis, the levels of '
+                        'the nonlinear check and the robot pairs of the windows (default 1; '
+                        'the output does not depend on it)')
     parser.add_argument('--departure-tolerance', type=float, default=None, metavar='S',
                         help='seconds a robot may depart after its grant; the windows are '
                         'widened by it (default: derived from the windows, >= Ts)')

@@ -41,6 +41,7 @@ searches the K, P, lambda stored in a delays file and prints one line per level.
 from __future__ import annotations
 
 import argparse
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 import math
 import time
@@ -49,7 +50,8 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 from scipy.optimize import minimize
 
-from skidsync_ros.core.offline.tube import Tube
+from skidsync_ros.core.offline.pools import pool_context
+from skidsync_ros.core.offline.tube import heartbeat, Tube
 from skidsync_ros.core.offline.verification import random_arrivals, step_map, tube_from_delays
 
 #: Slip grid of the simulator (:class:`skidsync_ros.core.sim.physics.FleetSimulator`), s.
@@ -480,10 +482,50 @@ class LevelResult:
                 f'{self.turn_rate:.4f} rad/s, e = {np.round(self.xi[:3], 4).tolist()})')
 
 
+def check_level(tube: Tube, bounds: PlantBounds, level: float, starts: int, seed: int,
+                iterations: int, progress: Optional[Progress] = None) -> LevelResult:
+    """
+    Search one level's boundary (see :func:`adversarial_check`); seeded by seed and level.
+
+    ``progress`` is called with the iteration count at most every 2 s.
+    """
+    say = progress or (lambda message: None)
+    clock = {'last': time.monotonic(), 'iteration': 0}
+
+    def tick(_: np.ndarray) -> None:
+        clock['iteration'] += 1
+        if time.monotonic() - clock['last'] > 2.0:
+            say(f'nonlinear check, level {level:g}: iteration {clock["iteration"]}/'
+                f'{iterations}')
+            clock['last'] = time.monotonic()
+
+    rng = np.random.default_rng([seed, int(round(level * 1e6))])
+    objective = _Objective(tube, bounds, level)
+    promise = 1.0 + tube.contraction * (level - 1.0)
+    initial = linear_worst_start(tube, bounds, level, 8, rng)
+    initial += [objective.layout.random(rng) for _ in range(starts)]
+    say(f'nonlinear check, level {level:g}: {len(initial)} starts (L-BFGS-B, '
+        f'{iterations} iterations), promise {promise:.6f}')
+    found = minimize(objective.negative_with_gradient, np.concatenate(initial), jac=True,
+                     method='L-BFGS-B', bounds=objective.layout.box * len(initial),
+                     options={'maxiter': iterations, 'maxfun': 4 * iterations},
+                     callback=tick)
+    candidates = np.vstack([found.x.reshape(len(initial), -1), np.asarray(initial)])
+    values = objective.values(candidates)
+    best = int(np.argmax(values))
+    best_value, best_x = float(values[best]), candidates[best]
+    parts = objective.unpack(best_x[None, :])
+    return LevelResult(
+        level=float(level), promise=promise, worst=best_value, xi=parts['xi'][0],
+        command=parts['command'][0], arrival=parts['arrival'][0],
+        slip_right=parts['mu_r'][0], slip_left=parts['mu_l'][0],
+        turn_rate=float(parts['w_d'][0]), starts=len(initial))
+
+
 def adversarial_check(tube: Tube, levels: Sequence[float], *, starts: int = 16, seed: int = 0,
                       max_delay: Optional[float] = None,
                       slip_step: float = SIMULATOR_SLIP_STEP, iterations: int = 200,
-                      progress: Optional[Progress] = None) -> list[LevelResult]:
+                      progress: Optional[Progress] = None, jobs: int = 1) -> list[LevelResult]:
     """
     Maximise ``xi+' P xi+`` on each level's boundary over the uncertainty (module docstring).
 
@@ -505,44 +547,25 @@ def adversarial_check(tube: Tube, levels: Sequence[float], *, starts: int = 16, 
         L-BFGS-B iterations per start.
     progress
         called with a line at least every few seconds.
+    jobs
+        levels searched at once, each in its own process (the same results as one: each
+            level has its own seed).
 
     """
     bounds = tube_bounds(tube, max_delay, slip_step)
     say = progress or (lambda message: None)
-    results = []
-    lam = tube.contraction
-    clock = {'last': time.monotonic(), 'level': 1.0, 'iteration': 0}
-
-    def tick(_: np.ndarray) -> None:
-        clock['iteration'] += 1
-        if time.monotonic() - clock['last'] > 2.0:
-            say(f'nonlinear check, level {clock["level"]:g}: iteration '
-                f'{clock["iteration"]}/{iterations}')
-            clock['last'] = time.monotonic()
-
-    for level in levels:
-        clock['level'], clock['iteration'] = float(level), 0
-        rng = np.random.default_rng([seed, int(round(level * 1e6))])
-        objective = _Objective(tube, bounds, level)
-        promise = 1.0 + lam * (level - 1.0)
-        initial = linear_worst_start(tube, bounds, level, 8, rng)
-        initial += [objective.layout.random(rng) for _ in range(starts)]
-        say(f'nonlinear check, level {level:g}: {len(initial)} starts (L-BFGS-B, '
-            f'{iterations} iterations), promise {promise:.6f}')
-        found = minimize(objective.negative_with_gradient, np.concatenate(initial), jac=True,
-                         method='L-BFGS-B', bounds=objective.layout.box * len(initial),
-                         options={'maxiter': iterations, 'maxfun': 4 * iterations},
-                         callback=tick)
-        candidates = np.vstack([found.x.reshape(len(initial), -1), np.asarray(initial)])
-        values = objective.values(candidates)
-        best = int(np.argmax(values))
-        best_value, best_x = float(values[best]), candidates[best]
-        parts = objective.unpack(best_x[None, :])
-        results.append(LevelResult(
-            level=float(level), promise=promise, worst=best_value, xi=parts['xi'][0],
-            command=parts['command'][0], arrival=parts['arrival'][0],
-            slip_right=parts['mu_r'][0], slip_left=parts['mu_l'][0],
-            turn_rate=float(parts['w_d'][0]), starts=len(initial)))
+    workers = max(1, min(int(jobs), len(levels)))
+    if workers == 1:
+        return [check_level(tube, bounds, float(level), starts, seed, iterations, say)
+                for level in levels]
+    listed = ', '.join(f'{float(level):g}' for level in levels)
+    with ProcessPoolExecutor(workers, mp_context=pool_context()) as pool:
+        futures = [pool.submit(check_level, tube, bounds, float(level), starts, seed,
+                               iterations) for level in levels]
+        results = []
+        for future in futures:
+            with heartbeat(say, f'nonlinear check: levels {listed} in {workers} processes'):
+                results.append(future.result())
     return results
 
 

@@ -600,12 +600,13 @@ def nonlinear_levels(tube: Tube, levels: dict[str, np.ndarray]) -> list[float]:
 
 def check_nonlinear(scenario: Scenario, tube: Tube, levels: dict[str, np.ndarray],
                     mode: str, say: Progress, starts: int = 12,
-                    seed: int = 0, cache: Optional[TubeCache] = None) -> list[LevelResult]:
+                    seed: int = 0, cache: Optional[TubeCache] = None,
+                    jobs: int = 1) -> list[LevelResult]:
     """
     Search the tube's levels on the exact nonlinear plant (:mod:`nonlinear_check`).
 
     The verdicts are cached with the tube (:class:`TubeCache`) under the searched levels,
-    the number of starts and the seed.
+    the number of starts and the seed; ``jobs`` levels are searched at once.
 
     Raises
     ------
@@ -626,7 +627,8 @@ def check_nonlinear(scenario: Scenario, tube: Tube, levels: dict[str, np.ndarray
         say(f'nonlinear check: cached verdicts of levels {searched}')
     else:
         results = adversarial_check(tube, searched, starts=starts, seed=seed,
-                                    max_delay=scenario.control.max_delay, progress=say)
+                                    max_delay=scenario.control.max_delay, progress=say,
+                                    jobs=jobs)
         if cache is not None:
             cache.store_check(scenario, key, results)
     for result in results:
@@ -672,11 +674,12 @@ def run_offline(scenario: Scenario, method: str = 'exact', jobs: int = 1,
                 f'{tube.contraction:.3f}); no synthesis')
     if tube is None:
         tube = synthesize_tube(scenario, progress=say, nonlinear=nonlinear_lmi,
-                               diagnosis_budget=diagnosis_budget)
+                               diagnosis_budget=diagnosis_budget, jobs=jobs)
         if cache is not None:
             cache.store(scenario, tube)
     trajectories, levels = prepare_references(scenario, tube)
-    nonlinear = check_nonlinear(scenario, tube, levels, nonlinear_check, say, cache=cache)
+    nonlinear = check_nonlinear(scenario, tube, levels, nonlinear_check, say, cache=cache,
+                                jobs=jobs)
     margin = intersample_margin(scenario)
     stop = stop_margin(scenario)
     pieces = {name: robot_pieces(trajectory, tube, levels[name], margin, stop)

@@ -40,17 +40,19 @@ whose bound depends on K, so the synthesis iterates until the assumed bound cove
 from __future__ import annotations
 
 import contextlib
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 import math
 import threading
 import time
-from typing import Callable, Iterator, Optional, Sequence
+from typing import Any, Callable, Iterator, Optional, Sequence
 import warnings
 
 import cvxpy as cp
 import numpy as np
 
 from skidsync_ros.core.common.errors import SynthesisError
+from skidsync_ros.core.offline.pools import pool_context
 from skidsync_ros.core.offline.lmi import (Certificate, CERTIFICATE_TOLERANCE, inverse_root,
                                            lmi_certificate)
 from skidsync_ros.core.common.model import (AugmentedErrorModel, build_error_model, SignalBounds,
@@ -270,6 +272,60 @@ def _certificate_holds(tube: Tube) -> bool:
                            tube.contraction).holds(CERTIFICATE_TOLERANCE)
 
 
+#: The synthesizer of the current round in a worker process (built on its first task).
+_WORKER_SYNTHESIZER: dict[str, TubeSynthesizer] = {}
+
+
+def _solve_in_worker(round_key: str, arguments: tuple[Any, ...], lam: float
+                     ) -> Optional[Tube]:
+    """Solve one lambda in a pool worker (module level, so every start method can call it)."""
+    synthesizer = _WORKER_SYNTHESIZER.get(round_key)
+    if synthesizer is None:
+        _WORKER_SYNTHESIZER.clear()
+        model, box, inputs, initial, level_max, departure, lmi_models = arguments
+        synthesizer = TubeSynthesizer(model, box, inputs, initial, level_max, departure,
+                                      lmi_models=lmi_models)
+        _WORKER_SYNTHESIZER[round_key] = synthesizer
+    return synthesizer.solve(lam)
+
+
+def solve_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
+                  pool: Optional[ProcessPoolExecutor], round_key: str,
+                  say: Callable[[str], None], label: str, workers: int = 1
+                  ) -> list[Optional[Tube]]:
+    """
+    Solve the LMIs for each lambda, in ``pool`` when given, in this process otherwise.
+
+    ``arguments`` are :class:`TubeSynthesizer`'s. The answers do not depend on the pool
+    (each solve starts from scratch); the progress lines say what is being solved at least
+    every :data:`HEARTBEAT_PERIOD` seconds and report each lambda in grid order.
+    """
+    results: list[Optional[Tube]] = []
+    if pool is None:
+        model, box, inputs, initial, level_max, departure, lmi_models = arguments
+        synthesizer = TubeSynthesizer(model, box, inputs, initial, level_max, departure,
+                                      lmi_models=lmi_models)
+        for lam in lambdas:
+            with heartbeat(say, f'{label}: lambda = {lam:.3f}: solving the LMIs '
+                           f'({len(synthesizer.lmi_models)} slip corners)'):
+                results.append(synthesizer.solve(lam))
+            say(f'{label}: lambda = {lam:.3f}: {_status(results[-1])}')
+        return results
+    futures = [pool.submit(_solve_in_worker, round_key, arguments, float(lam))
+               for lam in lambdas]
+    grid = ', '.join(f'{lam:.3f}' for lam in lambdas)
+    for lam, future in zip(lambdas, futures):
+        with heartbeat(say, f'{label}: lambda = {grid}: solving the LMIs in '
+                       f'{workers} processes'):
+            results.append(future.result())
+        say(f'{label}: lambda = {lam:.3f}: {_status(results[-1])}')
+    return results
+
+
+def _status(tube: Optional[Tube]) -> str:
+    return 'infeasible' if tube is None else f'trace(Q_xy) = {tube.objective:.4f} m^2'
+
+
 def initial_corner_states(model: AugmentedErrorModel,
                           initial_error: Sequence[float]) -> list[np.ndarray]:
     """Corners of the admissible initial error box, with an empty command history."""
@@ -418,7 +474,8 @@ def synthesize_tube(scenario: Scenario,
                     progress: Optional[Callable[[str], None]] = None,
                     max_noise_rounds: int = 6,
                     nonlinear: bool = False,
-                    diagnosis_budget: Optional[float] = None) -> Tube:
+                    diagnosis_budget: Optional[float] = None,
+                    jobs: int = 1) -> Tube:
     """
     Co-design K and P for a scenario (eqs. 9-15), scanning lambda.
 
@@ -426,7 +483,9 @@ def synthesize_tube(scenario: Scenario,
     their objective and the best one that ``accept`` approves (for example: every corner
     of every trajectory can be absorbed) is kept. The odometry-noise command bound is
     then recomputed from its K; while it exceeds the bound assumed, the synthesis is
-    repeated with the larger bound.
+    repeated with the larger bound (every round scans the whole grid: the noise bound can
+    change which lambda is best). With ``jobs`` > 1 the lambdas of a round are solved in
+    that many processes (:func:`solve_lambdas`); the result is the same as with one.
 
     The input box bounds ``K xi`` of the true state, not the command ``K (xi + N n)``: the
     tracker saturates the command to Table I, and since ``K xi`` lies inside the box,
@@ -457,59 +516,56 @@ def synthesize_tube(scenario: Scenario,
     signals: Optional[SignalBounds] = None
     if nonlinear:
         first = synthesize_tube(scenario, accept, progress, max_noise_rounds,
-                                diagnosis_budget=diagnosis_budget)
+                                diagnosis_budget=diagnosis_budget, jobs=jobs)
         assumed = first.model.input_noise
         signals = _enlarged(signal_bounds(first), signal_bounds(first))
         say(f'tube synthesis with the nonlinear terms: assumed |dv| <= '
             f'{signals.speed_deviation:.4f} m/s, |dw| <= {signals.yaw_deviation:.4f} rad/s, '
             f'|e_theta| <= {math.degrees(signals.heading):.2f} deg')
-    for round_index in range(max_noise_rounds):
-        model = scenario_model(scenario, assumed)
-        lmi_models = scenario_lmi_models(scenario, assumed)
-        if signals is not None:
-            lmi_models = with_nonlinear_terms(lmi_models, signals)
-        synthesizer = TubeSynthesizer(model, box, inputs,
-                                      initial_corner_states(model, scenario.initial_error),
-                                      scenario.tube.corner_level_max,
-                                      departure_states(model, scenario.initial_error),
-                                      lmi_models=lmi_models)
-        feasible: list[Tube] = []
-        for lam in scenario.tube.lambda_grid:
-            with heartbeat(say, f'tube synthesis round {round_index + 1}: lambda = {lam:.3f}: '
-                           f'solving the LMIs ({len(synthesizer.lmi_models)} slip corners)'):
-                tube = synthesizer.solve(lam)
-            status = ('infeasible' if tube is None
-                      else f'trace(Q_xy) = {tube.objective:.4f} m^2')
-            say(f'tube synthesis round {round_index + 1}: lambda = {lam:.3f}: {status}')
-            if tube is not None:
-                feasible.append(tube)
-        if not feasible and signals is not None:
-            raise SynthesisError(
-                'the tube LMIs with the nonlinear terms are infeasible (assumed |dv| <= '
-                f'{signals.speed_deviation:.4f} m/s, |dw| <= {signals.yaw_deviation:.4f} '
-                f'rad/s, |e_theta| <= {math.degrees(signals.heading):.2f} deg over the tube)',
-                file=scenario.source, key='control.slip_band')
-        if not feasible:
-            if round_index == 0:
-                key, message = _diagnose_infeasible(scenario, say, diagnosis_budget)
-                raise SynthesisError(message, file=scenario.source, key=key)
-            raise SynthesisError(
-                'the tube LMIs become infeasible once the odometry noise is accounted for '
-                f'(command disturbance {assumed[0]:.4f} m/s, {assumed[1]:.4f} rad/s)',
-                file=scenario.source, key='control.odometry_noise_xy_m')
-        feasible.sort(key=lambda candidate: candidate.objective)
-        chosen = next((tube for tube in feasible if accept is None or accept(tube)), None)
-        if chosen is None:
-            raise SynthesisError('no feasible tube absorbs every corner', file=scenario.source)
-        needed = noise_input_bound(chosen.gain, control.noise_xy, control.noise_theta)
-        covered = signals is None or _covers(signals, signal_bounds(chosen))
-        if all(n <= a + 1e-12 for n, a in zip(needed, assumed)) and covered:
-            say(f'tube synthesis: lambda = {chosen.contraction:.3f} accepted; noise command '
-                f'bound {needed[0]:.4f} m/s, {needed[1]:.4f} rad/s is covered')
-            return chosen
-        assumed = tuple(max(n, a) * 1.15 for n, a in zip(needed, assumed))
-        if signals is not None:
-            signals = _enlarged(signals, signal_bounds(chosen))
+    grid = [float(lam) for lam in scenario.tube.lambda_grid]
+    workers = max(1, min(int(jobs), len(grid)))
+    with contextlib.ExitStack() as stack:
+        pool = (stack.enter_context(ProcessPoolExecutor(workers, mp_context=pool_context()))
+                if workers > 1 else None)
+        for round_index in range(max_noise_rounds):
+            model = scenario_model(scenario, assumed)
+            lmi_models = scenario_lmi_models(scenario, assumed)
+            if signals is not None:
+                lmi_models = with_nonlinear_terms(lmi_models, signals)
+            arguments = (model, box, inputs, initial_corner_states(model, scenario.initial_error),
+                         scenario.tube.corner_level_max,
+                         departure_states(model, scenario.initial_error), lmi_models)
+            label = f'tube synthesis round {round_index + 1}'
+            tubes = solve_lambdas(arguments, grid, pool, label, say, label, workers)
+            feasible = [tube for tube in tubes if tube is not None]
+            if not feasible and signals is not None:
+                raise SynthesisError(
+                    'the tube LMIs with the nonlinear terms are infeasible (assumed |dv| <= '
+                    f'{signals.speed_deviation:.4f} m/s, |dw| <= {signals.yaw_deviation:.4f} '
+                    f'rad/s, |e_theta| <= {math.degrees(signals.heading):.2f} deg over the '
+                    'tube)', file=scenario.source, key='control.slip_band')
+            if not feasible:
+                if round_index == 0:
+                    key, message = _diagnose_infeasible(scenario, say, diagnosis_budget)
+                    raise SynthesisError(message, file=scenario.source, key=key)
+                raise SynthesisError(
+                    'the tube LMIs become infeasible once the odometry noise is accounted for '
+                    f'(command disturbance {assumed[0]:.4f} m/s, {assumed[1]:.4f} rad/s)',
+                    file=scenario.source, key='control.odometry_noise_xy_m')
+            feasible.sort(key=lambda candidate: candidate.objective)
+            chosen = next((tube for tube in feasible if accept is None or accept(tube)), None)
+            if chosen is None:
+                raise SynthesisError('no feasible tube absorbs every corner',
+                                     file=scenario.source)
+            needed = noise_input_bound(chosen.gain, control.noise_xy, control.noise_theta)
+            covered = signals is None or _covers(signals, signal_bounds(chosen))
+            if all(n <= a + 1e-12 for n, a in zip(needed, assumed)) and covered:
+                say(f'tube synthesis: lambda = {chosen.contraction:.3f} accepted; noise '
+                    f'command bound {needed[0]:.4f} m/s, {needed[1]:.4f} rad/s is covered')
+                return chosen
+            assumed = tuple(max(n, a) * 1.15 for n, a in zip(needed, assumed))
+            if signals is not None:
+                signals = _enlarged(signals, signal_bounds(chosen))
     raise SynthesisError('the odometry-noise command bound did not settle; reduce the '
                          'odometry noise bound',
                          file=scenario.source, key='control.odometry_noise_xy_m')
@@ -547,7 +603,8 @@ def _diagnose_infeasible(scenario: Scenario, say: Callable[[str], None] = lambda
     Progress goes to ``say`` (at least every few seconds, :func:`heartbeat`). With a
     ``budget`` (seconds; None: none) the search gives up when it is spent, between two
     solves, and says so: the answer then depends on the machine's speed, which is why the
-    default has no budget and only the command line sets one.
+    default has no budget and only the command line sets one. The search runs in this
+    process, solve after solve, so that the budget can stop it between two solves.
 
     Returns
     -------

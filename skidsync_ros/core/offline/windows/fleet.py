@@ -17,14 +17,12 @@ from __future__ import annotations
 
 from concurrent.futures import as_completed, ProcessPoolExecutor
 import math
-import multiprocessing
-import multiprocessing.context
-import threading
 from typing import Callable, Optional, Sequence
 
 import numpy as np
 
 from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.offline.pools import pool_context
 from skidsync_ros.core.common.intervals import interval_hull, interval_union, negate_intervals
 from skidsync_ros.core.common.trajectory import TubePiece
 from skidsync_ros.core.io.delays import Interval
@@ -201,21 +199,6 @@ def _worker_pair(first: str, second: str) -> tuple[str, str, list[Interval]]:
     return first, second, _robot_pair_windows(robots[first], robots[second], *options)
 
 
-def _pool_context() -> multiprocessing.context.BaseContext:
-    """
-    Start method for the worker pool.
-
-    ``fork`` when the platform has it and this process runs a single Python thread: the
-    workers then inherit the imported modules (and any built problems) at no cost.
-    Otherwise ``spawn``, which is always safe but re-imports cvxpy in every worker. The
-    results do not depend on the choice (each solve starts from scratch).
-    """
-    if ('fork' in multiprocessing.get_all_start_methods()
-            and threading.active_count() == 1):
-        return multiprocessing.get_context('fork')
-    return multiprocessing.get_context('spawn')
-
-
 def fleet_windows(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: float,
                   method: str = 'exact', jobs: int = 1,
                   progress: Optional[ProgressCallback] = None,
@@ -231,9 +214,9 @@ def fleet_windows(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: 
     pair is present; a pair that never conflicts maps to ``[]`` (the delays file omits it).
 
     With ``jobs > 1`` the robot pairs run in a pool of ``jobs`` worker processes
-    (:func:`_pool_context`); every solve starts from scratch, so the result is identical
-    to ``jobs = 1``. ``progress``, if given, is called in this process as
-    ``progress(done_pairs, total_pairs, 'first-second')`` after each pair.
+    (:func:`skidsync_ros.core.offline.pools.pool_context`); every solve starts from scratch,
+    so the result is identical to ``jobs = 1``. ``progress``, if given, is called in this
+    process as ``progress(done_pairs, total_pairs, 'first-second')`` after each pair.
     ``skip_covered`` is passed on to :func:`pair_windows`.
     """
     check_safety_distance(safety_distance)
@@ -261,7 +244,7 @@ def fleet_windows(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: 
             _WORKER_STATE.clear()
     else:
         with ProcessPoolExecutor(max_workers=min(jobs, len(pairs)),
-                                 mp_context=_pool_context(), initializer=_init_worker,
+                                 mp_context=pool_context(), initializer=_init_worker,
                                  initargs=state) as pool:
             futures = [pool.submit(_worker_pair, first, second) for first, second in pairs]
             for future in as_completed(futures):
