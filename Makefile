@@ -29,7 +29,7 @@ demo: $(STAMP)
 ## breaks it (docs/paper-deviations.md), so the check warns here instead of refusing.
 offline: $(STAMP)
 	$(VENV)/bin/offline config/paper_scenario.yaml -o config/paper_delays.yaml \
-		--nonlinear-check warn
+		--nonlinear-check warn --jobs 2
 
 ## The test suite (core tests without ROS, node tests on rclpy executors, lint).
 test: $(STAMP)
