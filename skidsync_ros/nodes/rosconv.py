@@ -32,6 +32,8 @@ from builtin_interfaces.msg import Time as TimeMsg
 from geometry_msgs.msg import Quaternion
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from skidsync_ros.core.common.orientation import quaternion_of_yaw, yaw_of_quaternion
+
 NANOSECONDS_PER_SECOND = 1_000_000_000
 #: The range of ``builtin_interfaces/Time.sec`` (int32).
 SEC_MIN = -2 ** 31
@@ -126,15 +128,14 @@ def yaw_from_orientation(orientation: Any) -> float:
     must refuse both, uses the checked
     :func:`skidsync_ros.core.online.control.yaw_from_quaternion` on the same formula.
     """
-    x, y = float(orientation.x), float(orientation.y)
-    z, w = float(orientation.z), float(orientation.w)
-    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
+    return yaw_of_quaternion(float(orientation.x), float(orientation.y),
+                             float(orientation.z), float(orientation.w))
 
 
 def quaternion_from_yaw(yaw: float) -> Quaternion:
     """Return the orientation quaternion of a rotation by ``yaw`` (rad) about z."""
-    half = 0.5 * float(yaw)
-    return Quaternion(x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))
+    x, y, z, w = quaternion_of_yaw(yaw)
+    return Quaternion(x=x, y=y, z=z, w=w)
 
 
 # ------------------------------------------------------------------------ QoS

@@ -65,6 +65,7 @@ from rosbags.typesys import get_typestore, Stores
 import yaml
 
 from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.common.orientation import quaternion_of_yaw, yaw_of_quaternion
 
 #: The message definitions of ROS 2 Jazzy, as shipped with rosbags.
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -264,15 +265,14 @@ def _header(ns: int, frame: str) -> Any:
 
 def _pose(x: float, y: float, yaw: float) -> Any:
     point = _T['geometry_msgs/msg/Point'](x=float(x), y=float(y), z=0.0)
-    quaternion = _T['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=math.sin(0.5 * yaw),
-                                                    w=math.cos(0.5 * yaw))
+    qx, qy, qz, qw = quaternion_of_yaw(yaw)
+    quaternion = _T['geometry_msgs/msg/Quaternion'](x=qx, y=qy, z=qz, w=qw)
     return _T['geometry_msgs/msg/Pose'](position=point, orientation=quaternion)
 
 
 def _yaw(pose: Any) -> float:
     q = pose.orientation
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), q.w * q.w + q.x * q.x - q.y * q.y
-                      - q.z * q.z)
+    return yaw_of_quaternion(q.x, q.y, q.z, q.w)
 
 
 def _vector(x: float, y: float, z: float) -> Any:

@@ -55,6 +55,7 @@ import numpy as np
 from skidsync_ros.core.io.delays import DelaysData
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.common.model import motor_speeds
+from skidsync_ros.core.common.orientation import yaw_of_quaternion
 from skidsync_ros.core.common.trajectory import TimedTrajectory, rotation, wrap_angle
 
 WAITING = 'waiting'
@@ -94,7 +95,7 @@ def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
     if not math.isfinite(norm) or norm <= 0.0:
         raise InputError(f'expected a non-zero finite orientation quaternion, got '
                          f'({x}, {y}, {z}, {w})')
-    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
+    return yaw_of_quaternion(x, y, z, w)
 
 
 def tracking_error(trajectory: TimedTrajectory, tau: float,
