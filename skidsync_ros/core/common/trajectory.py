@@ -15,6 +15,7 @@ fraction alpha of a segment is at time ``t_start + alpha * duration`` (paper-not
 from __future__ import annotations
 
 from dataclasses import dataclass
+import functools
 import math
 
 import numpy as np
@@ -85,10 +86,32 @@ class TimedTrajectory:
         index = int(np.searchsorted(self.times, t, side='right')) - 1
         return min(max(index, 0), self.segment_count - 1)
 
+    @functools.cached_property
+    def segment_durations(self) -> tuple[float, ...]:
+        """
+        Duration of each segment, seconds: ``np.diff(times)``, computed once.
+
+        A cache: the trajectory is frozen and its arrays must not be changed in place.
+        """
+        return tuple(float(d) for d in np.diff(self.times))
+
     def blend_half_width(self, vertex: int) -> float:
         """Half-width (s) of the heading blend around interior waypoint ``vertex``."""
-        durations = np.diff(self.times)
-        return 0.5 * float(min(durations[vertex - 1], durations[vertex]))
+        durations = self.segment_durations
+        return 0.5 * min(durations[vertex - 1], durations[vertex])
+
+    def position_at(self, t: float) -> np.ndarray:
+        """
+        Desired position at time t after departure: :meth:`reference_at`'s, alone.
+
+        The same arithmetic as :meth:`reference_at` (so the same bits), without the
+        blended heading, for callers that need only the point.
+        """
+        segment = self.segment_at(t)
+        t0, t1 = self.times[segment], self.times[segment + 1]
+        fraction = min(max((t - t0) / (t1 - t0), 0.0), 1.0)
+        a, b = self.waypoints[segment], self.waypoints[segment + 1]
+        return a + fraction * (b - a)
 
     def heading_and_rate_at(self, t: float) -> tuple[float, float]:
         """
@@ -189,8 +212,19 @@ class TubePiece:
 
     @property
     def is_dwell(self) -> bool:
-        """Return True for a stationary piece (before departure or after arrival)."""
-        return bool(np.allclose(self.start, self.end))
+        """
+        Return True for a stationary piece (before departure or after arrival).
+
+        The test of ``np.allclose(start, end)`` (default tolerances) on plain floats: every
+        coordinate equal (infinities included) or, both finite, within
+        ``atol + rtol |end|``; NaN is never close. ``np.allclose`` itself took most of the
+        time of preparing pieces for the window solvers.
+        """
+        start = np.asarray(self.start, dtype=float).ravel().tolist()
+        end = np.asarray(self.end, dtype=float).ravel().tolist()
+        if len(start) != len(end):
+            return bool(np.allclose(self.start, self.end))
+        return all(_close(a, b) for a, b in zip(start, end))
 
     def centre_at(self, t: float) -> np.ndarray:
         """Return reference position at time t inside the piece."""
@@ -205,6 +239,20 @@ class TubePiece:
         low = np.minimum(self.start, self.end) - half
         high = np.maximum(self.start, self.end) + half
         return low, high
+
+
+#: ``np.isclose``'s default tolerances, used by :attr:`TubePiece.is_dwell`.
+_CLOSE_RTOL = 1e-5
+_CLOSE_ATOL = 1e-8
+
+
+def _close(a: float, b: float) -> bool:
+    """``np.isclose(a, b)`` with the default tolerances, on two floats."""
+    if a == b:
+        return True
+    if not (math.isfinite(a) and math.isfinite(b)):
+        return False
+    return abs(a - b) <= _CLOSE_ATOL + _CLOSE_RTOL * abs(b)
 
 
 def world_shape(segment_shape: np.ndarray, heading: float) -> np.ndarray:

@@ -298,20 +298,21 @@ def robot_pieces(trajectory: TimedTrajectory, tube: Tube, levels: np.ndarray,
         if not group:
             return
         t0, t1 = group[0][0], group[-1][1]
-        start = trajectory.reference_at(t0)[0]
-        end = trajectory.reference_at(t1)[0]
+        start = trajectory.position_at(t0)
+        end = trajectory.position_at(t1)
         deviation = 0.0
         for atom in group:
             for t in (atom[0], atom[1]):
                 chord_point = start + (t - t0) / (t1 - t0) * (end - start)
                 deviation = max(deviation, float(np.linalg.norm(
-                    trajectory.reference_at(t)[0] - chord_point)))
+                    trajectory.position_at(t) - chord_point)))
         angles = heading_set(group)
         offsets = [wrap_angle(a - angles[0]) for a in angles]
         middle = angles[0] + 0.5 * (max(offsets) + min(offsets))
         level = group[0][3]
-        base = world_shape(level * tube.xy_shape, middle)
-        factor = _contain_factor(base, [world_shape(level * tube.xy_shape, a) for a in angles])
+        level_shape = level * tube.xy_shape
+        base = world_shape(level_shape, middle)
+        factor = _contain_factor(base, [world_shape(level_shape, a) for a in angles])
         pieces.append(TubePiece(start=start, end=end, t_start=t0, t_end=t1,
                                 shape=factor * base, margin=margin + deviation,
                                 segment=group[0][2]))

@@ -40,6 +40,7 @@ whose bound depends on K, so the synthesis iterates until the assumed bound cove
 from __future__ import annotations
 
 import contextlib
+import functools
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 import math
@@ -95,20 +96,24 @@ class Tube:
     objective: float
     certificate: Optional[Certificate] = field(default=None, compare=False, repr=False)
 
-    @property
+    @functools.cached_property
     def q_matrix(self) -> np.ndarray:
-        """``Q = P^-1``: the shape of Gamma_0."""
-        return np.linalg.inv(self.shape_matrix)
+        """``Q = P^-1``: the shape of Gamma_0 (inverted once, returned read-only)."""
+        q = np.linalg.inv(self.shape_matrix)
+        q.setflags(write=False)
+        return q
 
     def projection(self, indices: Sequence[int]) -> np.ndarray:
         """Exact shape of the shadow of Gamma_0 on the given components: ``E Q E'``."""
         index = np.asarray(indices)
         return self.q_matrix[np.ix_(index, index)]
 
-    @property
+    @functools.cached_property
     def xy_shape(self) -> np.ndarray:
-        """Segment-frame shape of the (ex, ey) shadow at level 1, m^2."""
-        return self.projection([0, 1])
+        """Segment-frame shape of the (ex, ey) shadow at level 1, m^2 (once, read-only)."""
+        shape = self.projection([0, 1])
+        shape.setflags(write=False)
+        return shape
 
     def level(self, xi: np.ndarray) -> float:
         """``xi' P xi`` (eq. 15): at most 1 inside Gamma_0."""
