@@ -21,6 +21,7 @@ file.
 from __future__ import annotations
 
 import argparse
+from importlib.util import module_from_spec, spec_from_file_location
 import json
 import os
 from pathlib import Path
@@ -32,13 +33,19 @@ import time
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / 'test'))
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+# The test helpers (test/support) by their path, with sys.path unchanged: test/ is not a
+# package and the standard library owns the name ``test`` (test/support/__init__.py).
+_SUPPORT = spec_from_file_location('support', ROOT / 'test' / 'support' / '__init__.py')
+sys.modules['support'] = module_from_spec(_SUPPORT)
+_SUPPORT.loader.exec_module(sys.modules['support'])
 
-from fixtures import make_delays  # noqa: E402
 from skidsync_ros.core.io.delays import DelaysData, write_delays  # noqa: E402
+from support.fixtures import make_delays  # noqa: E402
 
-DOMAIN = 147
+#: DDS domain of the runs: outside the test files' ranges (DOMAIN_RANGES in
+#: test/support/ros_harness.py) and the experiment tool's default 80-89.
+DOMAIN = 197
 
 CLIENT = r'''
 import json, sys, time

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+from importlib.util import module_from_spec, spec_from_file_location
 import os
 from pathlib import Path
 import subprocess
@@ -38,14 +39,21 @@ os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / 'test'))
+# The test helpers (test/support) by their path, with sys.path unchanged: test/ is not a
+# package and the standard library owns the name ``test`` (test/support/__init__.py).
+_SUPPORT = spec_from_file_location('support', ROOT / 'test' / 'support' / '__init__.py')
+sys.modules['support'] = module_from_spec(_SUPPORT)
+_SUPPORT.loader.exec_module(sys.modules['support'])
 
-from fixtures import make_delays  # noqa: E402
 from skidsync_ros.core.io.delays import DelaysData, load_delays, write_delays  # noqa: E402
 from skidsync_ros.core.online.grants import GrantBook, parse_message  # noqa: E402
 from skidsync_ros.core.online.scheduler import (  # noqa: E402
     earliest_start, earliest_start_lp, earliest_start_rule, windows_for_mode)
+from support.fixtures import make_delays  # noqa: E402
+from support.ros_harness import ThreadedRosHarness  # noqa: E402
 
+#: DDS domains of the latency runs: outside the test files' ranges (DOMAIN_RANGES in
+#: test/support/ros_harness.py) and the experiment tool's default 80-89.
 DOMAIN_IN_PROCESS = 38
 DOMAIN_CROSS_PROCESS = 39
 
@@ -116,51 +124,20 @@ def bench_solve(samples: int) -> None:
 
 # --- 2. service latency -----------------------------------------------------------------
 
-class ClientSide:
+class ClientSide(ThreadedRosHarness):
     """A client node (and a /clock publisher) in its own context, spun in a thread."""
 
     def __init__(self, domain: int) -> None:
-        """Create the context on ``domain`` and start spinning."""
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.node import Node
-        from rosgraph_msgs.msg import Clock
-        self.rclpy = rclpy
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.node = Node('bench_client', context=self.context)
-        self.clock_publisher = self.node.create_publisher(Clock, '/clock', 10)
-        self.executor.add_node(self.node)
-        self.extra: list[Any] = []
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _spin(self) -> None:
-        try:
-            self.executor.spin()
-        except Exception:  # noqa: BLE001 - shutdown race
-            pass
-
-    def add(self, node: Any) -> None:
-        """Spin another node (the in-process coordinator) in the same executor."""
-        self.extra.append(node)
-        self.executor.add_node(node)
+        """Create the context on ``domain``, start spinning, add the client node."""
+        super().__init__(domain)
+        self.node = self.add_tester('bench_client')
 
     def publish_clock(self, seconds: float) -> None:
         """Publish /clock at a whole number of seconds."""
         from rosgraph_msgs.msg import Clock
         message = Clock()
         message.clock.sec = int(seconds)
-        self.clock_publisher.publish(message)
-
-    def close(self) -> None:
-        """Stop spinning, destroy the nodes and shut the context down."""
-        self.executor.shutdown(timeout_sec=5.0)
-        self.thread.join(timeout=5.0)
-        for node in self.extra + [self.node]:
-            node.destroy_node()
-        self.rclpy.shutdown(context=self.context)
+        self.clock_pub.publish(message)
 
 
 def timed_call(client: Any) -> tuple[float, Any]:

@@ -8,7 +8,7 @@ Usage::
         [--seed S] [--domain-id D]
 
 Fleet: N robots on parallel straight lines 2 m apart (20 m each, vD = 0.2 m/s, Ts = 0.1 s,
-tau_max = 0.4 s, two slip areas), delays data from ``test/fixtures.make_delays`` (a
+tau_max = 0.4 s, two slip areas), delays data from ``test/support/fixtures.make_delays`` (a
 proportional gain; the real time factor does not depend on the gain). Every robot gets a
 plan (``/<robot>/plan``) that departs at t = 1 s, so the trackers really track.
 
@@ -34,6 +34,7 @@ Target: lockstep real time factor >= 20 for 3 robots.
 from __future__ import annotations
 
 import argparse
+from importlib.util import module_from_spec, spec_from_file_location
 import math
 import os
 from pathlib import Path
@@ -52,10 +53,18 @@ from skidsync_ros.core.io.delays import (  # noqa: E402
 from skidsync_ros.core.sim.physics import FleetSimulator  # noqa: E402
 from skidsync_ros.core.io.scenario import load_scenario, Scenario  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / 'test'))
-from fixtures import make_delays  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
+# The test helpers (test/support) by their path, with sys.path unchanged: test/ is not a
+# package and the standard library owns the name ``test`` (test/support/__init__.py).
+_SUPPORT = spec_from_file_location('support', ROOT / 'test' / 'support' / '__init__.py')
+sys.modules['support'] = module_from_spec(_SUPPORT)
+_SUPPORT.loader.exec_module(sys.modules['support'])
+from support.fixtures import make_delays  # noqa: E402
+from support.ros_harness import RosHarness  # noqa: E402
 
+#: DDS domain of the ROS cases: outside the test files' ranges (DOMAIN_RANGES in
+#: test/support/ros_harness.py) and the experiment tool's default 80-89.
+DOMAIN = 198
 SPEED = 0.2
 START = 1.0
 SAMPLING_TIME = 0.1
@@ -130,36 +139,18 @@ def flat_parameters(delays: DelaysData) -> dict[str, Any]:
     return out
 
 
-class RosCase:
+class RosCase(RosHarness):
     """A context on its own domain with one executor, torn down by close()."""
+
+    spin_timeout = 0.05
 
     def __init__(self, domain_id: int, executor: str = 'single') -> None:
         """Initialise rclpy on ``domain_id`` with a 'single' or 'events' executor."""
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
-        self.rclpy = rclpy
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
         if executor == 'events':
-            from rclpy.experimental import EventsExecutor
-            self.executor = EventsExecutor(context=self.context)
+            from rclpy.experimental import EventsExecutor as executor_type
         else:
-            self.executor = SingleThreadedExecutor(context=self.context)
-        self.nodes: list[Any] = []
-
-    def add(self, node: Any) -> Any:
-        """Spin ``node`` in the executor."""
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def close(self) -> None:
-        """Destroy every node and shut the context down."""
-        for node in self.nodes:
-            self.executor.remove_node(node)
-            node.destroy_node()
-        self.executor.shutdown()
-        self.rclpy.shutdown(context=self.context)
+            from rclpy.executors import SingleThreadedExecutor as executor_type
+        super().__init__(domain_id, executor_type)
 
 
 def plan_node(case: RosCase, delays: DelaysData) -> Any:
@@ -248,10 +239,10 @@ def bench_inprocess(scenario_path: Path, delays: DelaysData, seconds: float, see
         sim = case.add(Simulation(context=case.context, parameter_overrides=[
             Parameter(k, value=v) for k, v in values.items()]))
         while not sim.started:
-            case.executor.spin_once(timeout_sec=0.05)
+            case.spin_once()
         begin, cpu = time.perf_counter(), time.process_time()
         while not sim.finished:
-            case.executor.spin_once(timeout_sec=0.05)
+            case.spin_once()
         wall = time.perf_counter() - begin
         per_step = (time.process_time() - cpu) / sim.step * 1e3
         x = sim.simulator.true_pose(delays.robots[0])[0]
@@ -295,7 +286,7 @@ def bench_split(scenario_path: Path, delays_path: Path, delays: DelaysData, seco
         end_ns = int(round(seconds * 1e9))
         cpu: list[tuple[float, float]] = []   # (simulation, this process) at the first step
         while process.poll() is None or not clocks or clocks[-1][0] < end_ns:
-            case.executor.spin_once(timeout_sec=0.05)
+            case.spin_once()
             if clocks and not cpu:
                 cpu.append((process_cpu(process.pid), time.process_time()))
             if clocks and clocks[-1][0] >= end_ns and len(cpu) == 1:
@@ -338,7 +329,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument('--modes', nargs='+', default=['physics', 'echo', 'inprocess', 'split'],
                         choices=['physics', 'echo', 'inprocess', 'split'])
     parser.add_argument('--seed', type=int, default=2026)
-    parser.add_argument('--domain-id', type=int, default=59)
+    parser.add_argument('--domain-id', type=int, default=DOMAIN,
+                        help=f'DDS domain of the ROS cases (default {DOMAIN})')
     parser.add_argument('--executor', choices=['single', 'events'], default='single',
                         help='executor of every process (the simulation node\'s main picks '
                              'events where available); default single')

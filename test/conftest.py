@@ -10,15 +10,30 @@ Markers (``-m`` selects by them):
   tracker); slower, and the first to suffer on a loaded machine.
 
 A test may carry both ``ros`` and ``multiprocess``.
+
+Imports. ``test/`` has no ``__init__.py``: pytest's default ``prepend`` import mode puts the
+first directory above a test file without one (``test/`` itself) at the front of
+``sys.path``, so every test imports the shared helpers as ``support.<module>``
+(``test/support``: harnesses, fixtures, regression files, stand-ins) and no test edits
+``sys.path``.
 """
 
 import os
+import signal
 
 import pytest
 
 # Set before rclpy is imported anywhere: DDS must never send traffic off this machine.
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('MPLBACKEND', 'Agg')
+
+# A run started in the background by a non-interactive shell (``pytest ... &`` in a script,
+# as scripts/stress_tests.sh does) inherits SIGINT ignored, and so would every process a
+# test starts: a tool that stops on SIGINT through Python's KeyboardInterrupt (rosutil echo)
+# would never stop. Python's own handler again: a process started from here then begins
+# with the default action, as from a terminal.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 MARKERS = {
     'pure': 'no rclpy Context, no node, no DDS (core code, conversions of messages)',

@@ -11,16 +11,17 @@ Pure part (:mod:`skidsync_ros.core.sim.closed_loop`, no ROS):
   starts granted by the scheduler at the edge of the exact windows keep them >= 2 gamma
   apart, an offset in the middle of a window does not.
 
-ROS part (domains 90-92, or 160-163 while another run holds those): the same two robots
-with the real coordinator granting through its service, the simulation in lockstep, two
-trackers and the monitor, first in-process on one executor (twice: the runs are identical,
-and equal to the pure closed loop with the same seed and grants), then each node in its own
-process over DDS on loopback.
+ROS part (each run on the first free of two or three ids of the file's ``DOMAIN_RANGES``
+entry in test/support/ros_harness.py): the same two robots with the real coordinator
+granting through its service, the simulation in lockstep, two trackers and the monitor,
+first in-process on one executor (twice: the runs are identical, and equal to the pure
+closed loop with the same seed and grants), then each node in its own process over DDS on
+loopback.
 
-Every ROS run claims its domain exclusively (:func:`claimed_domain`, the same lock file as
-the experiment tool's), because with loopback discovery every process of the machine in
-one domain is a peer: two runs of this suite at once (two CI clones) would otherwise share
-domain 92, and the other run's driver, also a lockstep participant named ``driver``,
+Every ROS run claims its domain exclusively (``support.ros_harness.claimed_domain``, the
+same lock file as the experiment tool's), because with loopback discovery every process of
+the machine in one domain is a peer: two runs of this suite at once (two CI clones) would
+otherwise share a domain, and the other run's driver, also a lockstep participant named ``driver``,
 would acknowledge this run's steps before this driver has seen them (its recorded /clock
 then misses ticks).
 
@@ -33,7 +34,6 @@ sim times, each tracker follows its grant from t_k+1 on, and every period is obs
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import math
 import os
@@ -41,7 +41,6 @@ from pathlib import Path
 import signal
 import subprocess
 import sys
-import time
 from typing import Any, Callable, Iterator, Optional
 
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -49,8 +48,6 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path as PathMsg
 import numpy as np
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -71,9 +68,10 @@ from skidsync_ros.core.online.scheduler import earliest_start, windows_for_mode
 from skidsync_ros.core.common.trajectory import TimedTrajectory
 from skidsync_ros.nodes.coordinator import Coordinator
 from skidsync_ros.nodes.monitor import MonitorNode
+from skidsync_ros.nodes.rosconv import nanoseconds_from_stamp
 from skidsync_ros.nodes.simulation import Simulation
 from skidsync_ros.nodes.tracker import TrackerNode
-from skidsync_ros.tools.experiment import claim_domain
+from support.ros_harness import claimed_domain, domain_ids, RosHarness
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_SCENARIO = ROOT / 'config' / 'paper_scenario.yaml'
@@ -84,8 +82,6 @@ LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
 #: Requests of the ROS runs (sim time, s): robot2 asks inside robot1's window.
 REQUESTS = {'robot1': 0.5, 'robot2': 2.0}
 SEED = 2027
-#: Wall seconds a ROS run waits for a free domain (another run of the suite may hold them).
-DOMAIN_WAIT = 600.0
 
 
 # ------------------------------------------------------------------------------ fixtures
@@ -264,26 +260,6 @@ def parameters(delays: DelaysData, **own: Any) -> list[Parameter]:
     return [Parameter(key, value=value) for key, value in values.items()]
 
 
-@contextlib.contextmanager
-def claimed_domain(*domain_ids: int) -> Iterator[int]:
-    """
-    Hold the first free ROS domain of ``domain_ids`` for one run (an exclusive lock).
-
-    The lock is :func:`skidsync_ros.tools.experiment.claim_domain`'s, so a test run, another
-    run of the suite and an experiment never share a domain; waits up to DOMAIN_WAIT.
-    """
-    domain_id, lock = claim_domain(list(domain_ids), 0, time.monotonic() + DOMAIN_WAIT)
-    try:
-        yield domain_id
-    finally:
-        lock.close()
-
-
-def stamp_ns(stamp: Any) -> int:
-    """Nanoseconds of a builtin_interfaces/Time."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def expected_run(crossing: Crossing) -> tuple[dict[str, float], float]:
     """Grants the coordinator will give for REQUESTS (the pure scheduler), and end_time."""
     delays = crossing.delays
@@ -352,11 +328,11 @@ class Driver(Node):
                                      lambda msg, r=robot: self._on_status(r, msg), 100)
 
     def _on_clock(self, msg: Clock) -> None:
-        self.clock_ns = stamp_ns(msg.clock)
+        self.clock_ns = nanoseconds_from_stamp(msg.clock)
 
     def _on_pose(self, robot: str, msg: PoseStamped) -> None:
         pose = msg.pose
-        self.poses[robot].append((stamp_ns(msg.header.stamp), pose.position.x,
+        self.poses[robot].append((nanoseconds_from_stamp(msg.header.stamp), pose.position.x,
                                   pose.position.y, pose.orientation.z, pose.orientation.w))
 
     def _on_status(self, robot: str, msg: DiagnosticStatus) -> None:
@@ -365,15 +341,15 @@ class Driver(Node):
 
     def _on_plan(self, robot: str, msg: PathMsg) -> None:
         if msg.poses:
-            self.plans[robot] = stamp_ns(msg.header.stamp)
+            self.plans[robot] = nanoseconds_from_stamp(msg.header.stamp)
             self.plan_messages[robot] = msg
 
     def reference(self, robot: str) -> tuple[TimedTrajectory, float]:
         """Rebuild the timed reference and start from the plan, as the tracker does."""
         msg = self.plan_messages[robot]
-        start = stamp_ns(msg.header.stamp)
+        start = nanoseconds_from_stamp(msg.header.stamp)
         positions = [(p.pose.position.x, p.pose.position.y) for p in msg.poses]
-        offsets = [(stamp_ns(p.header.stamp) - start) * 1e-9 for p in msg.poses]
+        offsets = [(nanoseconds_from_stamp(p.header.stamp) - start) * 1e-9 for p in msg.poses]
         return trajectory_from_stamps(positions, offsets, self.nominal_speed), start * 1e-9
 
     def _ensure_ack_publisher(self) -> bool:
@@ -477,63 +453,70 @@ def pure_pose_table(run: FleetTrace, robot: str) -> np.ndarray:
 
 # ------------------------------------------------------------------------------ ROS in-process
 
-def run_in_process(crossing: Crossing, domain_id: int, end_time: float) -> dict[str, Any]:
-    """One lockstep run with every node on one executor; return what the driver saw."""
-    delays = crossing.delays
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=domain_id)
-    executor = SingleThreadedExecutor(context=context)
-    nodes: list[Node] = []
-    try:
-        def add(node: Node) -> Any:
-            nodes.append(node)
-            executor.add_node(node)
-            return node
+class InProcessRun(RosHarness):
+    """Every node of one lockstep run on the harness's executor; the driver polls each spin."""
 
-        coordinator = add(Coordinator(context=context, parameter_overrides=parameters(
+    guard = 120.0                # only turns a hang into a failure
+    spin_timeout = 0.05
+
+    def __init__(self, crossing: Crossing, domain: int, end_time: float) -> None:
+        """Add the coordinator, the trackers, the monitor, the driver and the simulation."""
+        super().__init__(domain)
+        delays = crossing.delays
+        context = self.context
+        self.coordinator = self.add(Coordinator(context=context, parameter_overrides=parameters(
             delays, use_sim_time=True)))
         for robot in ROBOTS:
-            add(TrackerNode(context=context, namespace=f'/{robot}',
-                            parameter_overrides=parameters(delays, use_sim_time=True)))
-        monitor = add(MonitorNode(context=context, parameter_overrides=parameters(
+            self.add(TrackerNode(context=context, namespace=f'/{robot}',
+                                 parameter_overrides=parameters(delays, use_sim_time=True)))
+        self.monitor = self.add(MonitorNode(context=context, parameter_overrides=parameters(
             delays, use_sim_time=True)))
-        driver = add(Driver(delays, REQUESTS, True, context=context))
-        sim = add(Simulation(context=context, parameter_overrides=parameters(
+        self.driver = self.add(Driver(delays, REQUESTS, True, context=context))
+        self.sim = self.add(Simulation(context=context, parameter_overrides=parameters(
             delays, scenario_file=str(crossing.scenario_file), seed=SEED, end_time=end_time,
             lockstep_participants=['driver'], lockstep_timeout=60.0, startup_wait=30.0)))
 
-        def coordinator_at(t: int) -> bool:
-            return coordinator.get_clock().now().nanoseconds == t
+    def coordinator_at(self, t: int) -> bool:
+        """Return whether the coordinator's clock reads ``t`` (ns)."""
+        return self.coordinator.get_clock().now().nanoseconds == t
 
+    def spin_once(self) -> None:
+        """Spin once, then let the driver request and acknowledge."""
+        super().spin_once()
+        self.driver.poll(self.coordinator_at)
+
+    def describe(self) -> str:
+        """Return the driver's state."""
+        return f': {self.driver.describe()}'
+
+
+def run_in_process(crossing: Crossing, domain_id: int, end_time: float) -> dict[str, Any]:
+    """One lockstep run with every node on one executor; return what the driver saw."""
+    run = InProcessRun(crossing, domain_id, end_time)
+    try:
+        sim, driver = run.sim, run.driver
         end_ns = int(round(end_time * 1e9))
-        deadline = time.monotonic() + 120.0       # only turns a hang into a failure
-        while not (sim.finished and driver.acked and driver.acked[-1] == end_ns):
-            assert time.monotonic() < deadline, driver.describe()
-            executor.spin_once(timeout_sec=0.05)
-            driver.poll(coordinator_at)
+        run.spin_until(lambda: sim.finished and driver.acked and driver.acked[-1] == end_ns,
+                       what='the end of the lockstep run')
         assert sim.not_running == set()
-        grants = coordinator.book.grants()
+        grants = run.coordinator.book.grants()
         return {'poses': {robot: driver.pose_table(robot) for robot in ROBOTS},
                 'starts': {robot: grants[robot].start_time for robot in ROBOTS},
                 'requests': {robot: grants[robot].request_time for robot in ROBOTS},
-                'matched': list(driver.matched), 'rounds': monitor.rounds,
+                'matched': list(driver.matched), 'rounds': run.monitor.rounds,
                 'acked': list(driver.acked)}
     finally:
-        for node in nodes:
-            executor.remove_node(node)
-            node.destroy_node()
-        executor.shutdown()
-        rclpy.shutdown(context=context)
+        run.close()
 
 
 def test_coordinator_grants_keep_two_gamma_in_lockstep(crossing: Crossing) -> None:
     """Real coordinator, simulation, trackers and monitor on one executor, twice."""
     delays = crossing.delays
     expected_starts, end_time = expected_run(crossing)
-    with claimed_domain(90, 162) as domain_id:
-        first = run_in_process(crossing, domain_id, end_time)
-    with claimed_domain(91, 163) as domain_id:
-        second = run_in_process(crossing, domain_id, end_time)
+    with claimed_domain(domain_ids(__file__, 2)) as domain:
+        first = run_in_process(crossing, domain, end_time)
+    with claimed_domain(domain_ids(__file__, 2)) as domain:
+        second = run_in_process(crossing, domain, end_time)
     # The coordinator granted what the pure scheduler gives for the same requests.
     assert first['requests'] == {robot: int(round(t * 1e9)) * 1e-9
                                  for robot, t in REQUESTS.items()}
@@ -585,11 +568,74 @@ def node_command(module: str, delays_file: Path, *arguments: str) -> list[str]:
             '--params-file', str(delays_file), *arguments]
 
 
+class ProcessRun(RosHarness):
+    """The driver in this process, every other node in its own process logging to a file."""
+
+    guard = 180.0                # only turns a hang into a failure
+    spin_timeout = 0.05
+
+    def __init__(self, delays: DelaysData, domain: int, directory: Path,
+                 env: dict[str, str]) -> None:
+        """Add the driver; the processes (:meth:`start`) log to ``directory``/NAME.log."""
+        super().__init__(domain)
+        self.driver = self.add(Driver(delays, REQUESTS, False, context=self.context))
+        self.directory = directory
+        self.env = env
+        self.processes: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Any] = {}
+
+    def start(self, name: str, command: list[str]) -> None:
+        """Start the process ``name``."""
+        self.logs[name] = open(self.directory / f'{name}.log', 'w', encoding='utf-8')
+        self.processes[name] = subprocess.Popen(command, env=self.env, stdout=self.logs[name],
+                                                stderr=subprocess.STDOUT)
+
+    def output(self) -> str:
+        """Return the last lines of every process's log."""
+        text = []
+        for name, log in self.logs.items():
+            log.flush()
+            lines = Path(log.name).read_text(encoding='utf-8', errors='replace').splitlines()
+            text.append(f'--- {name} (rc {self.processes[name].poll()})\n'
+                        + '\n'.join(lines[-15:]))
+        return '\n'.join(text)
+
+    def spin_once(self) -> None:
+        """Check that the processes run and are alone in the domain; spin; let the driver act."""
+        assert all(p.poll() in (None, 0) for p in self.processes.values()), self.output()
+        # Only this run's simulation and driver: a second one in the domain would drive or
+        # acknowledge this run's steps.
+        for topic in ('/clock', '/lockstep_ack'):
+            assert self.driver.count_publishers(topic) <= 1, (
+                f'{self.driver.count_publishers(topic)} publishers of {topic} in domain '
+                f'{self.domain_id}: another run shares it')
+        super().spin_once()
+        self.driver.poll()
+
+    def describe(self) -> str:
+        """Return the driver's state and the processes' logs."""
+        return f': {self.driver.describe()}\n{self.output()}'
+
+    def stop_processes(self) -> None:
+        """SIGINT every process still running (SIGKILL after 15 s); close the logs."""
+        for process in self.processes.values():
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+        for process in self.processes.values():
+            try:
+                process.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        for log in self.logs.values():
+            log.close()
+
+
 @pytest.fixture
 def process_domain() -> Iterator[int]:
     """Hold a domain for the multi-process run, for as long as the test runs."""
-    with claimed_domain(92, 160, 161) as domain_id:
-        yield domain_id
+    with claimed_domain(domain_ids(__file__, 3)) as domain:
+        yield domain
 
 
 def test_nodes_in_separate_processes_keep_two_gamma(crossing: Crossing, tmp_path: Path,
@@ -617,71 +663,27 @@ def test_nodes_in_separate_processes_keep_two_gamma(crossing: Crossing, tmp_path
         # monitor would otherwise miss the first periods, and the driver, which waits for
         # its /min_distance from the first request on, would wait for it in vain).
         '-p', 'clock_subscribers:=5', '-p', 'pose_subscribers:=2')
-    processes: dict[str, subprocess.Popen] = {}
-    logs: dict[str, Any] = {}
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=domain_id)
-    executor = SingleThreadedExecutor(context=context)
-    driver = Driver(delays, REQUESTS, False, context=context)
-    executor.add_node(driver)
-
-    def output() -> str:
-        text = []
-        for name, log in logs.items():
-            log.flush()
-            lines = Path(log.name).read_text(encoding='utf-8', errors='replace').splitlines()
-            text.append(f'--- {name} (rc {processes[name].poll()})\n' + '\n'.join(lines[-15:]))
-        return '\n'.join(text)
-
-    def start(name: str, command: list[str]) -> None:
-        logs[name] = open(tmp_path / f'{name}.log', 'w', encoding='utf-8')
-        processes[name] = subprocess.Popen(command, env=env, stdout=logs[name],
-                                           stderr=subprocess.STDOUT)
-
-    def spin_until(condition: Callable[[], bool], what: str) -> None:
-        deadline = time.monotonic() + 180.0       # only turns a hang into a failure
-        while not condition():
-            assert time.monotonic() < deadline, f'{what}: {driver.describe()}\n{output()}'
-            assert all(p.poll() in (None, 0) for p in processes.values()), output()
-            # Only this run's simulation and driver: a second one in the domain would
-            # drive or acknowledge this run's steps.
-            for topic in ('/clock', '/lockstep_ack'):
-                assert driver.count_publishers(topic) <= 1, (
-                    f'{driver.count_publishers(topic)} publishers of {topic} in domain '
-                    f'{domain_id}: another run shares it')
-            executor.spin_once(timeout_sec=0.05)
-            driver.poll()
-
+    run = ProcessRun(delays, domain_id, tmp_path, env)
+    driver = run.driver
     try:
         for name, command in commands.items():
-            start(name, command)
-        spin_until(lambda: all(client.service_is_ready() for client in driver.clients_.values())
-                   and driver.count_publishers('/min_distance') > 0
-                   and all(driver.count_subscribers(f'/{r}/pose') >= 2
-                           and driver.count_publishers(f'/{r}/cmd_vel') >= 1 for r in ROBOTS),
-                   'the nodes did not come up')
-        start('simulation', simulation)
+            run.start(name, command)
+        run.spin_until(lambda: all(client.service_is_ready()
+                                   for client in driver.clients_.values())
+                       and driver.count_publishers('/min_distance') > 0
+                       and all(driver.count_subscribers(f'/{r}/pose') >= 2
+                               and driver.count_publishers(f'/{r}/cmd_vel') >= 1
+                               for r in ROBOTS),
+                       what='the nodes coming up')
+        run.start('simulation', simulation)
         end_ns = int(round(end_time * 1e9))
-        spin_until(lambda: processes['simulation'].poll() is not None
-                   and bool(driver.acked) and driver.acked[-1] >= end_ns - driver.period_ns,
-                   'the lockstep run did not finish')
-        assert processes['simulation'].returncode == 0, output()
+        run.spin_until(lambda: run.processes['simulation'].poll() is not None
+                       and bool(driver.acked) and driver.acked[-1] >= end_ns - driver.period_ns,
+                       what='the end of the lockstep run')
+        assert run.processes['simulation'].returncode == 0, run.output()
     finally:
-        for process in processes.values():
-            if process.poll() is None:
-                process.send_signal(signal.SIGINT)
-        for process in processes.values():
-            try:
-                process.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
-        for log in logs.values():
-            log.close()
-        executor.remove_node(driver)
-        driver.destroy_node()
-        executor.shutdown()
-        rclpy.shutdown(context=context)
+        run.stop_processes()
+        run.close()
     period_ns = driver.period_ns
     simulation_log = (tmp_path / 'simulation.log').read_text(encoding='utf-8')
     # Every reader had matched before the first step, and the driver was never dropped.

@@ -2,43 +2,42 @@
 Tests of the coordinator node over real rclpy services and topics.
 
 In-process tests put the coordinator and a client node in one rclpy Context (own domain id)
-spun by a Single- or MultiThreadedExecutor in a background thread; sim time through /clock
+spun by a Single- or MultiThreadedExecutor in a background thread
+(``support.coordinator_harness``); sim time through /clock
 sets every request time exactly. One test runs the coordinator in its own process and
-calls it over DDS. Domain ids 20-29.
+calls it over DDS. Domain ids: ``DOMAIN_RANGES`` in test/support/ros_harness.py.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path as FilePath
-import subprocess
-import sys
-import threading
-import time
-from typing import Any, Callable
 
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Path
 import numpy as np
 import pytest
-import rclpy
 from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 
 from skidsync_ros.core.io.delays import DelaysData, write_delays
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.online.grants import parse_message, StateFile
 from skidsync_ros.core.online.scheduler import earliest_start_rule, windows_for_mode
-from skidsync_ros.nodes.coordinator import Coordinator, LATCHED
+from skidsync_ros.nodes.coordinator import LATCHED
 
-sys.path.insert(0, os.path.dirname(__file__))
-from fixtures import make_delays  # noqa: E402
+from support.coordinator_harness import (
+    call, coordinator, coordinator_process, CoordinatorHarness, SimClock, stop, TIMEOUT,
+    wait_for)
+from support.fixtures import make_delays
+from support.ros_harness import domain_id
 
-TIMEOUT = 15.0
+#: The shared harness under the name that test_protocol_adversarial imports from here.
+Harness = CoordinatorHarness
+#: The names the other coordinator tests import from here.
+__all__ = ['call', 'coordinator', 'coordinator_process', 'Harness', 'random_fleet',
+           'SimClock', 'stop', 'TIMEOUT', 'wait_for']
 
 
 def random_fleet(seed: int, count: int) -> DelaysData:
@@ -64,82 +63,6 @@ def random_fleet(seed: int, count: int) -> DelaysData:
     return make_delays(waypoints, windows=windows)
 
 
-class Harness:
-    """One rclpy Context with an executor spinning in a background thread."""
-
-    def __init__(self, domain_id: int, executor_type: type = SingleThreadedExecutor) -> None:
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.executor = executor_type(context=self.context)
-        self.nodes: list[Node] = []
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _spin(self) -> None:
-        try:
-            self.executor.spin()
-        except Exception:  # noqa: BLE001 - shutdown races end the spin
-            pass
-
-    def add(self, node: Node) -> Node:
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def node(self, name: str) -> Node:
-        return self.add(Node(name, context=self.context))
-
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=5.0)
-        self.thread.join(timeout=5.0)
-        for node in self.nodes:
-            node.destroy_node()
-        rclpy.shutdown(context=self.context)
-
-
-def wait_for(condition: Callable[[], Any], timeout: float = TIMEOUT, what: str = '') -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.01)
-    raise AssertionError(f'timed out waiting for {what or condition}')
-
-
-def call(client: Any, timeout: float = TIMEOUT) -> Trigger.Response:
-    assert client.wait_for_service(timeout_sec=timeout), f'no service {client.srv_name}'
-    future = client.call_async(Trigger.Request())
-    wait_for(future.done, timeout, f'answer of {client.srv_name}')
-    return future.result()
-
-
-def coordinator(harness: Harness, delays_file: FilePath, **parameters: Any) -> Coordinator:
-    overrides = [Parameter(k, value=v) for k, v in parameters.items()]
-    return harness.add(Coordinator(context=harness.context, parameter_overrides=overrides,
-                                   cli_args=['--ros-args', '--params-file', str(delays_file)]))
-
-
-class SimClock:
-    """Publishes /clock and waits until the coordinator's clock reads the new time."""
-
-    def __init__(self, harness: Harness, target: Coordinator) -> None:
-        self.node = harness.node('test_clock')
-        self.publisher = self.node.create_publisher(Clock, '/clock', 10)
-        self.target = target
-
-    def set(self, seconds: float) -> int:
-        nanoseconds = int(round(seconds * 1e9))
-        message = Clock()
-        message.clock.sec, message.clock.nanosec = divmod(nanoseconds, 1_000_000_000)
-
-        def reached() -> bool:
-            self.publisher.publish(message)
-            return self.target.get_clock().now().nanoseconds == nanoseconds
-        wait_for(reached, what=f'sim time {seconds}')
-        return nanoseconds
-
-
 @pytest.fixture
 def delays_file(tmp_path: FilePath) -> tuple[DelaysData, FilePath]:
     data = random_fleet(7, 5)
@@ -149,13 +72,13 @@ def delays_file(tmp_path: FilePath) -> tuple[DelaysData, FilePath]:
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize('mode, seed, domain, executor_type', [
-    ('exact', 11, 20, SingleThreadedExecutor),
-    ('hull', 12, 21, MultiThreadedExecutor),
-    ('exact', 13, 22, MultiThreadedExecutor),
+@pytest.mark.parametrize('mode, seed, executor_type', [
+    ('exact', 11, SingleThreadedExecutor),
+    ('hull', 12, MultiThreadedExecutor),
+    ('exact', 13, MultiThreadedExecutor),
 ])
 def test_service_grants_equal_pure_scheduler(tmp_path: FilePath, mode: str, seed: int,
-                                             domain: int, executor_type: type) -> None:
+                                             executor_type: type) -> None:
     """Random request order and sim times: the service answers what the rule computes."""
     data = random_fleet(seed, 5)
     path = tmp_path / 'delays.yaml'
@@ -163,7 +86,7 @@ def test_service_grants_equal_pure_scheduler(tmp_path: FilePath, mode: str, seed
     rng = np.random.default_rng(seed)
     order = list(rng.permutation(data.robots))
     times = np.sort(rng.uniform(0.0, 60.0, len(order)).round(3))
-    harness = Harness(domain, executor_type)
+    harness = CoordinatorHarness(domain_id(__file__), executor_type)
     try:
         node = coordinator(harness, path, windows_mode=mode, use_sim_time=True)
         clock = SimClock(harness, node)
@@ -194,7 +117,7 @@ def test_service_grants_equal_pure_scheduler(tmp_path: FilePath, mode: str, seed
 @pytest.mark.ros
 def test_idempotent_request_and_service_names(delays_file) -> None:
     data, path = delays_file
-    harness = Harness(23)
+    harness = CoordinatorHarness(domain_id(__file__))
     try:
         node = coordinator(harness, path)
         client_node = harness.node('test_client')
@@ -223,7 +146,7 @@ def test_idempotent_request_and_service_names(delays_file) -> None:
 @pytest.mark.ros
 def test_latched_plan_and_schedule_reach_late_subscriber(delays_file) -> None:
     data, path = delays_file
-    harness = Harness(24)
+    harness = CoordinatorHarness(domain_id(__file__))
     try:
         node = coordinator(harness, path, use_sim_time=True)
         clock = SimClock(harness, node)
@@ -281,7 +204,7 @@ def test_latched_plan_and_schedule_reach_late_subscriber(delays_file) -> None:
 @pytest.mark.ros
 def test_parameter_callback_rejects_bad_values(delays_file) -> None:
     _, path = delays_file
-    harness = Harness(25)
+    harness = CoordinatorHarness(domain_id(__file__))
     try:
         node = coordinator(harness, path)
         assert node.get_parameter('windows_mode').value == 'exact'
@@ -306,7 +229,7 @@ def test_parameter_callback_rejects_bad_values(delays_file) -> None:
 def test_unwritable_state_file_refuses_the_grant(delays_file, tmp_path: FilePath) -> None:
     _, path = delays_file
     state = tmp_path / 'state.json'
-    harness = Harness(26)
+    harness = CoordinatorHarness(domain_id(__file__))
     try:
         node = coordinator(harness, path, state_file=str(state))
         assert state.exists()
@@ -331,7 +254,7 @@ def test_unwritable_state_file_refuses_the_grant(delays_file, tmp_path: FilePath
 def test_bad_parameters_raise_input_error_in_process(delays_file, tmp_path: FilePath) -> None:
     _, path = delays_file
     (tmp_path / 'corrupt.json').write_text('{"format": ')
-    harness = Harness(25)
+    harness = CoordinatorHarness(domain_id(__file__))
     try:
         with pytest.raises(InputError, match="got 'bogus'"):
             coordinator(harness, path, windows_mode='bogus')
@@ -349,7 +272,7 @@ def test_infeasible_request_is_refused_with_reason(tmp_path: FilePath) -> None:
                        windows={('robot1', 'robot3'): [(-5.0, math.inf)]})
     path = tmp_path / 'delays.yaml'
     write_delays(path, data)
-    harness = Harness(29)
+    harness = CoordinatorHarness(domain_id(__file__))
     try:
         node = coordinator(harness, path)
         client_node = harness.node('test_client')
@@ -363,33 +286,15 @@ def test_infeasible_request_is_refused_with_reason(tmp_path: FilePath) -> None:
         harness.close()
 
 
-def coordinator_process(delays: FilePath, domain: int, *extra: str) -> subprocess.Popen:
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-               ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
-    command = [sys.executable, '-m', 'skidsync_ros.nodes.coordinator', '--ros-args',
-               '--params-file', str(delays), *extra]
-    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-
-
-def stop(process: subprocess.Popen) -> tuple[str, str]:
-    if process.poll() is None:
-        process.send_signal(2)
-        try:
-            return process.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-    return process.communicate()
-
-
 @pytest.mark.ros
 @pytest.mark.multiprocess
 def test_coordinator_in_its_own_process(delays_file, tmp_path: FilePath) -> None:
     """Requests over DDS to a separate process; grants checked against the rule."""
     data, path = delays_file
     state = tmp_path / 'state.json'
-    process = coordinator_process(path, 27, '-p', f'state_file:={state}')
-    harness = Harness(27)
+    domain = domain_id(__file__)
+    process = coordinator_process(path, domain, '-p', f'state_file:={state}')
+    harness = CoordinatorHarness(domain)
     try:
         client_node = harness.node('remote_client')
         order = ['robot3', 'robot1', 'robot5', 'robot2']
@@ -426,7 +331,7 @@ def test_coordinator_in_its_own_process(delays_file, tmp_path: FilePath) -> None
 ])
 def test_bad_parameters_exit_2(delays_file, extra: list[str], message: str) -> None:
     _, path = delays_file
-    process = coordinator_process(path, 28, *extra)
+    process = coordinator_process(path, domain_id(__file__), *extra)
     _, stderr = process.communicate(timeout=30)
     assert process.returncode == 2
     assert message in stderr and 'Traceback' not in stderr
@@ -436,7 +341,7 @@ def test_bad_parameters_exit_2(delays_file, extra: list[str], message: str) -> N
 
 @pytest.mark.multiprocess
 def test_missing_params_file_exits_2(tmp_path: FilePath) -> None:
-    process = coordinator_process(tmp_path / 'absent.yaml', 28)
+    process = coordinator_process(tmp_path / 'absent.yaml', domain_id(__file__))
     _, stderr = process.communicate(timeout=30)
     assert process.returncode == 2
     assert "Couldn't parse params file" in stderr and 'Traceback' not in stderr

@@ -4,7 +4,8 @@ Reliability of the coordinator: durable grants across kill -9, refused state fil
 Every grant is written to the state file before the service answers, so a grant that a
 client received is never lost, whatever the moment the coordinator dies. Pure tests of the
 state file come first; then the coordinator runs in its own process (own domain id,
-ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) and is killed with SIGKILL. Domain ids 30-37.
+ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) and is killed with SIGKILL. Domain ids:
+``DOMAIN_RANGES`` in test/support/ros_harness.py.
 """
 
 from __future__ import annotations
@@ -32,10 +33,11 @@ from skidsync_ros.core.online.grants import (Grant, GrantBook, parse_message, St
 from skidsync_ros.core.online.scheduler import Binding, windows_for_mode
 from skidsync_ros.nodes.coordinator import LATCHED
 
-sys.path.insert(0, os.path.dirname(__file__))
-from fixtures import make_delays  # noqa: E402
-from test_coordinator import (  # noqa: E402
-    coordinator_process, Harness, random_fleet, TIMEOUT, wait_for)
+from support.coordinator_harness import (
+    coordinator_process, CoordinatorHarness, TIMEOUT, wait_for)
+from support.fixtures import make_delays
+from support.ros_harness import domain_id
+from test_coordinator import random_fleet
 
 
 def pairs_outside_windows(data: DelaysData, grants: dict[str, Grant]) -> None:
@@ -163,7 +165,7 @@ class Incarnation:
 
     def __init__(self, delays: FilePath, state: FilePath, domain: int) -> None:
         self.process = coordinator_process(delays, domain, '-p', f'state_file:={state}')
-        self.harness = Harness(domain)
+        self.harness = CoordinatorHarness(domain)
         self.node = self.harness.node('restart_client')
         self.clients: dict[str, Any] = {}
 
@@ -209,13 +211,14 @@ def test_kill_between_grants_and_restart(tmp_path: FilePath) -> None:
     data = random_fleet(21, 6)
     delays, state = tmp_path / 'delays.yaml', tmp_path / 'state.json'
     write_delays(delays, data)
-    run = Incarnation(delays, state, 30)
+    domain = domain_id(__file__)                          # the same domain after restart
+    run = Incarnation(delays, state, domain)
     try:
         received = {robot: run.request(robot) for robot in ('robot4', 'robot2')}
     finally:
         stderr = run.kill()
     assert run.process.returncode == -signal.SIGKILL, stderr
-    run = Incarnation(delays, state, 30)
+    run = Incarnation(delays, state, domain)
     try:
         for robot, fields in received.items():            # the same grant after restart
             again = run.request(robot)
@@ -258,8 +261,9 @@ def test_kill_at_random_moments_during_bursts(tmp_path: FilePath) -> None:
     rng = np.random.default_rng(22)
     received: dict[str, dict[str, str]] = {}
     killed_with_pending = 0
+    domain = domain_id(__file__)
     for cycle in range(5):
-        run = Incarnation(delays, state, 31)
+        run = Incarnation(delays, state, domain)
         try:
             for robot, fields in received.items():      # acknowledged grants survive
                 again = run.request(robot)
@@ -331,8 +335,7 @@ def test_refused_state_file_exits_2(tmp_path: FilePath, kind: str) -> None:
         write_delays(delays, data)
         expected = 'belongs to another scenario'
     before = state.read_text()
-    process = coordinator_process(delays, 32 if kind == 'corrupt' else 33,
-                                  '-p', f'state_file:={state}')
+    process = coordinator_process(delays, domain_id(__file__), '-p', f'state_file:={state}')
     _, stderr = process.communicate(timeout=60)
     assert process.returncode == 2
     assert expected in stderr and str(state) in stderr and 'Traceback' not in stderr
@@ -382,7 +385,7 @@ def test_twenty_concurrent_clients_in_separate_processes(tmp_path: FilePath) -> 
     data = random_fleet(24, 20)
     delays, state = tmp_path / 'delays.yaml', tmp_path / 'state.json'
     write_delays(delays, data)
-    domain = 34
+    domain = domain_id(__file__)
     server = coordinator_process(delays, domain, '-p', f'state_file:={state}')
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     clients = [subprocess.Popen([sys.executable, '-c', LOAD_CLIENT, robot, str(domain)],

@@ -22,13 +22,14 @@ import numpy as np
 import pytest
 import yaml
 
-from fixtures import make_delays
 from skidsync_ros.core.io import delays as delays_module
 from skidsync_ros.core.io import fileio
 from skidsync_ros.core.io.delays import (DelaysData, delays_to_parameters, FORMAT_VERSION,
                                          load_delays, parse_delays, write_delays)
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.io.scenario import valid_robot_name
+from support.fixtures import make_delays
+from support.regressions import expectation
 
 INF = math.inf
 WAYPOINTS = {'r1': [[0.0, 0.0], [20.0, 0.0]],
@@ -170,13 +171,14 @@ def test_names_that_rcl_would_retype_are_quoted(tmp_path: Path) -> None:
     assert_same(load_delays(path), data)
 
 
-def rclpy_parameters(path: Path, domain_id: int) -> dict[str, Any]:
+def rclpy_parameters(path: Path) -> dict[str, Any]:
     """Return the parameters a node started with ``--params-file path`` sees (dotted)."""
     rclpy = pytest.importorskip('rclpy')
     from rclpy.node import Node
+    from support.ros_harness import domain_id
     context = rclpy.Context()
     rclpy.init(args=['--ros-args', '--params-file', str(path)], context=context,
-               domain_id=domain_id)
+               domain_id=domain_id(__file__))
     try:
         node = Node('delays_reader', context=context,
                     automatically_declare_parameters_from_overrides=True)
@@ -189,19 +191,19 @@ def rclpy_parameters(path: Path, domain_id: int) -> dict[str, Any]:
         rclpy.shutdown(context=context)
 
 
-@pytest.mark.parametrize('waypoints, windows, domain_id', [
-    (WAYPOINTS, WINDOWS, 171),
-    ({'r1': [[0.0, 0.0], [20.0, 0.0]], 'r2': [[0.0, 5.0], [20.0, 5.0]]}, {}, 172),
+@pytest.mark.parametrize('waypoints, windows', [
+    (WAYPOINTS, WINDOWS),
+    ({'r1': [[0.0, 0.0], [20.0, 0.0]], 'r2': [[0.0, 5.0], [20.0, 5.0]]}, {}),
     ({'y': [[0.0, 0.0], [20.0, 0.0]], 'inf': [[10.0, -10.0], [10.0, 10.0]]},
-     {('y', 'inf'): [(-9.0, 9.0)]}, 173),
+     {('y', 'inf'): [(-9.0, 9.0)]}),
 ])
 def test_rcl_reads_the_written_file(tmp_path: Path, waypoints: dict[str, Any],
-                                    windows: dict[Any, Any], domain_id: int) -> None:
+                                    windows: dict[Any, Any]) -> None:
     """What write_delays writes, rcl's parameter-file parser reads back unchanged."""
     data = make_delays(waypoints, windows=windows)
     path = tmp_path / 'delays.yaml'
     write_delays(path, data)
-    values = rclpy_parameters(path, domain_id)
+    values = rclpy_parameters(path)
     assert 'tube.K' in values and not any(isinstance(v, dict) for v in values.values())
     assert_same(parse_delays(values, file='<rclpy>'), data)
 
@@ -752,20 +754,6 @@ def test_fuzz_random_structures(value: Any, key: str) -> None:
 # --- regressions ------------------------------------------------------------------------
 
 REGRESSION_FILES = sorted(REGRESSIONS.glob('delays_*.yaml'))
-
-
-def expectation(path: Path) -> tuple[str, Optional[str], list[str]]:
-    """Read the '# expect:' and '# message:' header lines of a regression file."""
-    outcome, key, fragments = '', None, []
-    for line in path.read_text(encoding='utf-8').splitlines():
-        if line.startswith('# expect: '):
-            words = line[len('# expect: '):].split()
-            outcome = words[0]
-            if len(words) > 1:
-                key = None if words[1] == '-' else words[1]
-        elif line.startswith('# message: '):
-            fragments.append(line[len('# message: '):])
-    return outcome, key, fragments
 
 
 def test_regression_files_exist() -> None:

@@ -7,10 +7,11 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from fixtures import make_delays
 from skidsync_ros.core.io.delays import write_delays
 from skidsync_ros.core.online.grants import parse_message
-from test_coordinator import call, coordinator, Harness, wait_for
+from support.coordinator_harness import call, coordinator, CoordinatorHarness, wait_for
+from support.fixtures import make_delays
+from support.ros_harness import domain_id
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -23,7 +24,7 @@ def test_held_robot_gets_no_grant_until_the_hold_is_lifted(tmp_path: Path) -> No
                        {('r1', 'r2'): [(-9.7, 9.7)]})
     path = tmp_path / 'delays.yaml'
     write_delays(path, data)
-    harness = Harness(domain_id=96)
+    harness = CoordinatorHarness(domain_id(__file__))
     try:
         node = coordinator(harness, path)
         client_node = harness.node('hold_client')

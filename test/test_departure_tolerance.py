@@ -39,11 +39,8 @@ def test_any_late_departure_within_tolerance_stays_outside_the_exact_windows() -
 
 
 def test_a_robot_that_missed_its_departure_gets_a_new_grant() -> None:
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).parent))
-    from fixtures import make_delays
     from skidsync_ros.core.online.grants import GrantBook, TrackerReport
+    from support.fixtures import make_delays
     data = make_delays({'r1': [[0.0, 0.0], [20.0, 0.0]], 'r2': [[10.0, -10.0], [10.0, 10.0]]},
                        {('r1', 'r2'): [(-9.7, 9.7)]})
     data.departure_tolerance = 0.5

@@ -28,13 +28,13 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Bool, Float64, String
 import yaml
 
-from fixtures import make_delays
 from skidsync_ros.core.io.delays import DelaysData, write_delays
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.nodes.monitor import MonitorNode
 from skidsync_ros.nodes.rosconv import LATCHED
 from skidsync_ros.nodes.simulation import Simulation
 from skidsync_ros.nodes.tracker import TrackerNode
+from support.fixtures import make_delays
 from support.ros_harness import closing_factory, domain_id, RosHarness, stamp
 
 WAYPOINTS = {'robot1': [[0.0, 0.0], [4.0, 0.0]],

@@ -8,33 +8,29 @@ check the executables, namespaces, remappings and parameters, the clock rule (ev
 the simulation's sim time, or every node on wall time), and that every parameter the launch
 file sets is a parameter of the node that receives it: each recorded node is built
 in-process with rclpy and exactly those parameters (no automatic declaration from
-overrides), domain ids 170-179.
+overrides), on the file's domain ids (``DOMAIN_RANGES`` in test/support/ros_harness.py).
 """
 
 from __future__ import annotations
 
 import ast
-import itertools
 from pathlib import Path
 import sys
-import time
 from typing import Any, Iterator
 
 import pytest
-import rclpy
 from rclpy.parameter import Parameter
 
 from skidsync_ros.core.io.scenario import load_scenario
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from support import launch_standin  # noqa: E402
+from support import launch_standin
+from support.ros_harness import domain_id, RosHarness, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH_FILE = ROOT / 'launch' / 'fleet.launch.py'
 PAPER_SCENARIO = ROOT / 'config' / 'paper_scenario.yaml'
 PAPER_DELAYS = ROOT / 'config' / 'paper_delays.yaml'
 MINIMAL_SCENARIO = ROOT / 'config' / 'examples' / 'minimal_scenario.yaml'
-DOMAINS = itertools.cycle(range(170, 172))
 
 
 def console_scripts() -> dict[str, str]:
@@ -209,8 +205,8 @@ def test_every_parameter_exists_in_the_node_that_receives_it(
                  state_file=str(tmp_path / 'grants.json'))
     assert {node.executable for node in result.nodes} == set(node_classes())
     launched_nodes = [node for node in result.nodes if node.executable == executable]
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=next(DOMAINS))
+    harness = RosHarness(domain_id(__file__))
+    context = harness.context
     try:
         for launched in launched_nodes:
             overrides = [Parameter(name, value=value)
@@ -230,15 +226,12 @@ def test_every_parameter_exists_in_the_node_that_receives_it(
             finally:
                 node.destroy_node()
     finally:
-        rclpy.shutdown(context=context)
+        harness.close()
 
 
 def wait_until(condition: Any, what: str) -> None:
     """Poll a graph condition; fail after 30 s (a hang detector, not a timing check)."""
-    deadline = time.monotonic() + 30.0
-    while not condition():
-        assert time.monotonic() < deadline, f'never true: {what}'
-        time.sleep(0.05)
+    wait_for(condition, 30.0, what, period=0.05)
 
 
 @pytest.mark.parametrize('namespace', ['', 'fleet_d'])
@@ -247,8 +240,8 @@ def test_launched_fleet_is_wired(launch_file: Any, ament_prefix: Path, tmp_path:
                                  namespace: str) -> None:
     """All launched nodes in one process: each robot's plan, odom, service and pose meet."""
     result = run(launch_file, namespace=namespace, state_file=str(tmp_path / 'grants.json'))
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=next(DOMAINS))
+    harness = RosHarness(domain_id(__file__))
+    context = harness.context
     nodes: dict[str, Any] = {}
     try:
         for launched in result.nodes:
@@ -278,7 +271,7 @@ def test_launched_fleet_is_wired(launch_file: Any, ament_prefix: Path, tmp_path:
     finally:
         for node in nodes.values():
             node.destroy_node()
-        rclpy.shutdown(context=context)
+        harness.close()
 
 
 @pytest.mark.pure

@@ -18,7 +18,6 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
-from fixtures import make_delays
 from skidsync_ros.core.io.delays import DelaysData, write_delays
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.online.monitoring import (PathDecimator, SameInstantRounds,
@@ -28,6 +27,7 @@ from skidsync_ros.core.online.monitoring import (PathDecimator, SameInstantRound
 from skidsync_ros.core.common.trajectory import world_shape
 from skidsync_ros.nodes.monitor import MonitorNode
 from skidsync_ros.nodes.rosconv import LATCHED
+from support.fixtures import make_delays
 from support.ros_harness import closing_factory, domain_id, RosHarness, stamp
 
 WAYPOINTS = {'robot1': [[0.0, 0.0], [4.0, 0.0]],

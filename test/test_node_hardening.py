@@ -1,8 +1,8 @@
 """
 Adversarial tests of the node hardening (issues 11 and 12): clock, parameters, signals.
 
-In-process rclpy, each test in its own Context and DDS domain (ids 150-159 and 190-194);
-the signal tests run node processes. What is tried:
+In-process rclpy, each test in its own Context and DDS domain (``support.ros_harness``, the
+file's ``DOMAIN_RANGES`` entry); the signal tests run node processes. What is tried:
 
 - ``/clock`` messages that are negative, wrapped (sec = 2^31 + 5 sent as int32), malformed
   or backwards: refused with one warning per kind, the node keeps its time and runs (and,
@@ -28,17 +28,14 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, Twist
 from nav_msgs.msg import Odometry, Path
 import pytest
-import rclpy
 from rcl_interfaces.msg import Log
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -47,7 +44,6 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 import yaml
 
-from fixtures import make_delays
 from skidsync_ros.core.io.delays import DelaysData, write_delays
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.nodes.monitor import MonitorNode
@@ -56,6 +52,8 @@ from skidsync_ros.nodes.runtime import (
     check_rcl_agrees, clock_rejections, delays_from_node, guard_clock,
     refuse_unknown_parameters, StampCheck)
 from skidsync_ros.nodes.tracker import TrackerNode
+from support.fixtures import make_delays
+from support.ros_harness import closing_factory, domain_id, RosHarness
 
 WAYPOINTS = {'robot1': [[0.0, 0.0], [0.4, 0.0], [0.4, 0.4]],
              'robot2': [[5.0, 5.0], [7.0, 5.0]]}
@@ -71,49 +69,11 @@ def fleet() -> DelaysData:
     return data
 
 
-class Rig:
-    """Nodes in their own context and domain, spun by one executor."""
-
-    def __init__(self, domain_id: int) -> None:
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.nodes: list[Node] = []
-
-    def add(self, node: Node) -> Any:
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def node(self, name: str, **kwargs: Any) -> Node:
-        return self.add(Node(name, context=self.context, **kwargs))
-
-    def spin_until(self, predicate: Callable[[], bool], guard: float = 20.0) -> None:
-        """Spin until predicate holds; the wall-clock guard only turns a hang into a failure."""
-        deadline = time.monotonic() + guard
-        while not predicate():
-            assert time.monotonic() < deadline, 'condition not reached'
-            self.executor.spin_once(timeout_sec=0.01)
-
-    def close(self) -> None:
-        for node in self.nodes:
-            self.executor.remove_node(node)
-            node.destroy_node()
-        self.executor.shutdown()
-        rclpy.try_shutdown(context=self.context)
-
-
 @pytest.fixture
-def rig_factory():
-    made: list[Rig] = []
-
-    def make(domain_id: int) -> Rig:
-        made.append(Rig(domain_id))
-        return made[-1]
-
-    yield make
-    for rig in made:
-        rig.close()
+def rig_factory() -> Iterator[Callable[[], RosHarness]]:
+    """Make harnesses on the file's next domain ids; close them after the test."""
+    with closing_factory(lambda: RosHarness(domain_id(__file__))) as make:
+        yield make
 
 
 # ---------------------------------------------------------------- clock
@@ -137,7 +97,7 @@ def test_stamp_check_kinds() -> None:
 
 @pytest.mark.ros
 def test_bad_clock_messages_are_refused_and_the_node_runs_on(rig_factory) -> None:
-    rig = rig_factory(150)
+    rig = rig_factory()
     node = rig.node('guarded', parameter_overrides=[Parameter('use_sim_time', value=True)])
     guard_clock(node)
     guard_clock(node)                                         # idempotent
@@ -165,8 +125,7 @@ def test_bad_clock_messages_are_refused_and_the_node_runs_on(rig_factory) -> Non
     send(11, 5)
     assert node.get_clock().now().nanoseconds == 11 * 10 ** 9 + 5
     rig.spin_until(lambda: len(logs) >= 3)
-    for _ in range(20):
-        rig.executor.spin_once(timeout_sec=0.01)
+    rig.drain(20)
     warnings = [m.msg for m in logs if m.level == Log.WARN]
     assert len(warnings) == 3                                 # one per kind seen
     assert 'negative' in warnings[0] and 'backward' in warnings[1] and 'nanosec' in warnings[2]
@@ -175,7 +134,7 @@ def test_bad_clock_messages_are_refused_and_the_node_runs_on(rig_factory) -> Non
 
 @pytest.mark.ros
 def test_switching_sim_time_on_later_is_guarded_too(rig_factory) -> None:
-    rig = rig_factory(151)
+    rig = rig_factory()
     node = rig.node('late')
     guard_clock(node)
     assert node.set_parameters([Parameter('use_sim_time', value=True)])[0].successful
@@ -190,21 +149,21 @@ def test_switching_sim_time_on_later_is_guarded_too(rig_factory) -> None:
 
 @pytest.mark.ros
 def test_control_an_unguarded_node_dies_on_a_negative_clock(rig_factory) -> None:
-    rig = rig_factory(152)
+    rig = rig_factory()
     rig.node('unguarded', parameter_overrides=[Parameter('use_sim_time', value=True)])
     tester = rig.node('tester')
     clock = tester.create_publisher(Clock, '/clock', 10)
     rig.spin_until(lambda: clock.get_subscription_count() > 0)
     clock.publish(Clock(clock=TimeMsg(sec=WRAPPED_SEC)))
     with pytest.raises(ValueError, match='must not be negative'):
-        rig.spin_until(lambda: False, guard=10.0)
+        rig.spin_until(lambda: False, timeout=10.0)
 
 
 # ---------------------------------------------------------------- parameters
 
 @pytest.mark.ros
 def test_unknown_override_names_the_nearest_parameter(rig_factory) -> None:
-    rig = rig_factory(153)
+    rig = rig_factory()
     node = rig.node('typo', parameter_overrides=[Parameter('odom_timout', value=2.0)])
     node.declare_parameter('odom_timeout', 1.0)
     with pytest.raises(InputError) as caught:
@@ -228,7 +187,7 @@ def write_with(path: FilePath, data: DelaysData, edit: Callable[[str], str]) -> 
 
 @pytest.mark.ros
 def test_delays_from_the_delays_file_parameter(rig_factory, tmp_path: FilePath) -> None:
-    rig = rig_factory(154)
+    rig = rig_factory()
     path = tmp_path / 'delays.yaml'
     write_delays(path, fleet())
     node = rig.node('by_path', parameter_overrides=[Parameter('delays_file', value=str(path))])
@@ -249,7 +208,7 @@ def test_delays_from_the_delays_file_parameter(rig_factory, tmp_path: FilePath) 
 
 @pytest.mark.ros
 def test_delays_from_params_file_and_its_tree(rig_factory, tmp_path: FilePath) -> None:
-    rig = rig_factory(155)
+    rig = rig_factory()
     path = tmp_path / 'delays.yaml'
     write_delays(path, fleet())
     args = ['--ros-args', '--params-file', str(path)]
@@ -277,7 +236,7 @@ def test_delays_from_params_file_and_its_tree(rig_factory, tmp_path: FilePath) -
                                        ('departure_tolerance', 'departure_tolerance: 9.0')])
 def test_repeated_keys_are_refused_although_rcl_reads_the_last(rig_factory, tmp_path: FilePath,
                                                                key: str, line: str) -> None:
-    rig = rig_factory(156)
+    rig = rig_factory()
     path = write_with(tmp_path / 'twice.yaml', fleet(),
                       lambda text: text.rstrip('\n') + f'\n    {line}\n')
     args = ['--ros-args', '--params-file', str(path)]
@@ -319,7 +278,7 @@ def test_the_agreement_check_reads_with_libyaml_and_refuses_repeated_keys(
 
 @pytest.mark.ros
 def test_two_different_delays_files_are_refused(rig_factory, tmp_path: FilePath) -> None:
-    rig = rig_factory(157)
+    rig = rig_factory()
     first = tmp_path / 'first.yaml'
     write_delays(first, fleet())
     other = fleet()
@@ -390,7 +349,7 @@ PROBE = ('from rclpy.node import Node\n'
 
 @pytest.mark.multiprocess
 def test_use_sim_time_not_a_bool_exits_2_with_one_line() -> None:
-    result = run_python(PROBE, ['-p', 'use_sim_time:=notabool'], 158)
+    result = run_python(PROBE, ['-p', 'use_sim_time:=notabool'], domain_id(__file__))
     lines = [line for line in (result.stdout + result.stderr).splitlines() if line.strip()]
     assert result.returncode == 2, lines
     assert len(lines) == 1 and 'use_sim_time' in lines[0] and 'ERROR' in lines[0], lines
@@ -409,7 +368,8 @@ SLOW_START = ('import sys, time\n'
 @pytest.mark.multiprocess
 @pytest.mark.parametrize('number', [signal.SIGINT, signal.SIGTERM])
 def test_signal_during_start_up_exits_0(tmp_path: FilePath, number: int) -> None:
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID='159',
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               ROS_DOMAIN_ID=str(domain_id(__file__)),
                PYTHONUNBUFFERED='1')
     process = subprocess.Popen([sys.executable, '-c', SLOW_START], env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -463,17 +423,16 @@ def level_of(status: DiagnosticStatus) -> int:
     return status.level[0] if isinstance(status.level, bytes) else int(status.level)
 
 
-class TrackerRig(Rig):
+class TrackerRig(RosHarness):
     """Trackers of robot1 (sim time) and a tester with /clock, odometry, plan and logs."""
 
-    def __init__(self, domain_id: int, tmp_path: FilePath) -> None:
-        super().__init__(domain_id)
+    def __init__(self, tmp_path: FilePath) -> None:
+        super().__init__(domain_id(__file__))
         self.data = fleet()
         self.path = tmp_path / 'delays.yaml'
         write_delays(self.path, self.data)
-        self.tester = self.node('tester')
+        self.add_tester()
         pub = self.tester.create_publisher
-        self.clock_pub = pub(Clock, '/clock', 10)
         self.odom_pub = pub(Odometry, '/robot1/odom', 10)
         self.plan_pub = pub(Path, '/robot1/plan', LATCHED)
         self.commands: list[Twist] = []
@@ -513,13 +472,6 @@ class TrackerRig(Rig):
                         and self.status_sub.get_publisher_count() >= 1)
         return node
 
-    def set_clock(self, t: float, nodes: tuple[Node, ...]) -> None:
-        nanoseconds = int(round(t * 1e9))
-        self.clock_pub.publish(Clock(clock=TimeMsg(sec=nanoseconds // 10 ** 9,
-                                                   nanosec=nanoseconds % 10 ** 9)))
-        self.spin_until(lambda: all(n.get_clock().now().nanoseconds == nanoseconds
-                                    for n in nodes))
-
     def plan(self, start: float) -> None:
         before = len(self.statuses)
         self.plan_pub.publish(plan_message(self.data, start))
@@ -532,30 +484,20 @@ class TrackerRig(Rig):
         self.spin_until(lambda: len(self.commands) > commands and len(self.statuses) > statuses)
         return self.commands[-1], self.statuses[-1]
 
-    def drain(self, rounds: int = 30) -> None:
-        for _ in range(rounds):
-            self.executor.spin_once(timeout_sec=0.01)
-
     def warnings(self) -> list[str]:
         return [m.msg for m in self.logs if m.level == Log.WARN]
 
 
 @pytest.fixture
-def tracker_rig(tmp_path: FilePath):
-    made: list[TrackerRig] = []
-
-    def make(domain_id: int) -> TrackerRig:
-        made.append(TrackerRig(domain_id, tmp_path))
-        return made[-1]
-
-    yield make
-    for rig in made:
-        rig.close()
+def tracker_rig(tmp_path: FilePath) -> Iterator[Callable[[], TrackerRig]]:
+    """Make tracker harnesses on the file's next domain ids; close them after the test."""
+    with closing_factory(lambda: TrackerRig(tmp_path)) as make:
+        yield make
 
 
 @pytest.mark.ros
 def test_tracker_parameters_are_typed_described_and_checked(tracker_rig) -> None:
-    rig = tracker_rig(150)
+    rig = tracker_rig()
     node = rig.tracker()
     expected_read_only = {'robot_name': True, 'cmd_vel_stamped': True, 'odom_timeout': False,
                           'departure_tolerance': False, 'delays_file': True}
@@ -589,7 +531,7 @@ def test_tracker_parameters_are_typed_described_and_checked(tracker_rig) -> None
 
 @pytest.mark.ros
 def test_departure_acknowledgement_and_incarnation(tracker_rig) -> None:
-    rig = tracker_rig(151)
+    rig = tracker_rig()
     node = rig.tracker()
     rig.plan(start=1.0)
     first = values_of(rig.statuses[-1])
@@ -618,7 +560,7 @@ def test_departure_acknowledgement_and_incarnation(tracker_rig) -> None:
 
 @pytest.mark.ros
 def test_bad_odometry_is_not_used_and_raises_an_alarm_state(tracker_rig) -> None:
-    rig = tracker_rig(152)
+    rig = tracker_rig()
     node = rig.tracker()
     rig.plan(start=1.0)
     rig.set_clock(1.0, (node,))
@@ -646,7 +588,7 @@ def test_bad_odometry_is_not_used_and_raises_an_alarm_state(tracker_rig) -> None
 
 @pytest.mark.ros
 def test_a_second_tracker_refuses_to_drive_and_the_first_goes_on(tracker_rig) -> None:
-    rig = tracker_rig(153)
+    rig = tracker_rig()
     first = rig.tracker()
     second = rig.tracker()
     rig.spin_until(lambda: second.duplicate_of == first.incarnation
@@ -686,7 +628,7 @@ def test_a_second_tracker_refuses_to_drive_and_the_first_goes_on(tracker_rig) ->
 
 @pytest.mark.ros
 def test_plan_on_another_clock_warns_once_naming_both(tracker_rig) -> None:
-    rig = tracker_rig(154)
+    rig = tracker_rig()
     node = rig.tracker()
     rig.set_clock(10.0, (node,))
     rig.plan(start=1.8e9)                                     # a wall-clock start
@@ -702,7 +644,7 @@ def test_plan_on_another_clock_warns_once_naming_both(tracker_rig) -> None:
 
 @pytest.mark.ros
 def test_tracker_diagnostics(tracker_rig) -> None:
-    rig = tracker_rig(155)
+    rig = tracker_rig()
     node = rig.tracker()
     arrays: list[DiagnosticArray] = []
     rig.tester.create_subscription(DiagnosticArray, '/diagnostics', arrays.append, 10)
@@ -739,11 +681,11 @@ def pose_message(t: float, x: float, y: float, sec: Any = None, w: float = 1.0) 
     return msg
 
 
-class MonitorRig(Rig):
+class MonitorRig(RosHarness):
     """Monitors (sim time) and a tester; the tester publishes under ``namespace``."""
 
-    def __init__(self, domain_id: int, tmp_path: FilePath) -> None:
-        super().__init__(domain_id)
+    def __init__(self, tmp_path: FilePath) -> None:
+        super().__init__(domain_id(__file__))
         self.data = make_delays(THREE, windows={('robot1', 'robot2'): [(-3.0, 3.0)]})
         self.path = tmp_path / 'delays3.yaml'
         write_delays(self.path, self.data)
@@ -761,27 +703,17 @@ class MonitorRig(Rig):
     def warnings(self, name: str) -> list[str]:
         return [m.msg for m in self.logs if m.level == Log.WARN and m.name == name]
 
-    def drain(self, rounds: int = 30) -> None:
-        for _ in range(rounds):
-            self.executor.spin_once(timeout_sec=0.01)
-
 
 @pytest.fixture
-def monitor_rig(tmp_path: FilePath):
-    made: list[MonitorRig] = []
-
-    def make(domain_id: int) -> MonitorRig:
-        made.append(MonitorRig(domain_id, tmp_path))
-        return made[-1]
-
-    yield make
-    for rig in made:
-        rig.close()
+def monitor_rig(tmp_path: FilePath) -> Iterator[Callable[[], MonitorRig]]:
+    """Make monitor harnesses on the file's next domain ids; close them after the test."""
+    with closing_factory(lambda: MonitorRig(tmp_path)) as make:
+        yield make
 
 
 @pytest.mark.ros
 def test_two_fleets_in_two_namespaces_do_not_mix(monitor_rig) -> None:
-    rig = monitor_rig(156)
+    rig = monitor_rig()
     fleet_a = rig.monitor('fleet_a', use_sim_time=False)           # timers on wall time
     fleet_b = rig.monitor('fleet_b', use_sim_time=False)
     for node in (fleet_a, fleet_b):
@@ -813,7 +745,7 @@ def test_two_fleets_in_two_namespaces_do_not_mix(monitor_rig) -> None:
 
 @pytest.mark.ros
 def test_monitor_bad_poses_clock_and_a_second_tracker(monitor_rig) -> None:
-    rig = monitor_rig(157)
+    rig = monitor_rig()
     node = rig.monitor()
     pub = rig.tester.create_publisher
     poses = {r: pub(PoseStamped, f'/{r}/pose', 10) for r in THREE}
@@ -886,7 +818,8 @@ def node_command(module: str, path: FilePath, *extra: str) -> list[str]:
 def test_misspelt_parameter_exits_2_naming_the_nearest(tmp_path: FilePath) -> None:
     path = tmp_path / 'delays.yaml'
     write_delays(path, fleet())
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID='158')
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               ROS_DOMAIN_ID=str(domain_id(__file__)))
     for module, extra, expected in [
             ('tracker', ['-r', '__ns:=/robot1', '-p', 'odom_timout:=2.0'],
              "unknown parameter 'odom_timout' (did you mean 'odom_timeout'?)"),
@@ -905,7 +838,8 @@ def test_misspelt_parameter_exits_2_naming_the_nearest(tmp_path: FilePath) -> No
 def test_sigint_and_sigterm_stop_a_node_with_exit_0(tmp_path: FilePath, module: str) -> None:
     path = tmp_path / 'delays.yaml'
     write_delays(path, fleet())
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID='159',
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               ROS_DOMAIN_ID=str(domain_id(__file__)),
                PYTHONUNBUFFERED='1')
     ready = 'tracking for robot1' if module == 'tracker' else 'monitoring 2 robots'
     # Short periods: the node publishes from its timers all the time (wall clock), which is
@@ -942,7 +876,7 @@ def test_a_tree_handed_over_as_overrides_without_a_file(rig_factory) -> None:
         else:
             yield prefix, value
 
-    rig = rig_factory(154)
+    rig = rig_factory()
     tree = dict(flat('', delays_to_parameters(fleet())))
     node = rig.node('overrides', parameter_overrides=[
         Parameter(k, value=v) for k, v in tree.items()])
@@ -957,7 +891,7 @@ def test_a_tree_handed_over_as_overrides_without_a_file(rig_factory) -> None:
 
 @pytest.mark.ros
 def test_a_plan_with_a_negative_start_is_refused(tracker_rig) -> None:
-    rig = tracker_rig(152)
+    rig = tracker_rig()
     node = rig.tracker()
     plan = plan_message(rig.data, 1.0)
     plan.header.stamp = TimeMsg(sec=WRAPPED_SEC)
@@ -974,12 +908,11 @@ GRANT = (True, 'request_time=2.000000000 start_time=5.000000000 delay=3.00000000
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize('kind, domain', [('robot_moving', 190), ('busy', 191),
-                                          ('clock_jump', 192), ('duplicate_tracker', 193)])
+@pytest.mark.parametrize('kind', ['robot_moving', 'busy', 'clock_jump', 'duplicate_tracker'])
 def test_a_refused_missed_departure_request_is_asked_again_after_the_next_status(
-        tracker_rig, kind: str, domain: int) -> None:
+        tracker_rig, kind: str) -> None:
     """A request that overtook its missed_departure status is refused; the next one is not."""
-    rig = tracker_rig(domain)
+    rig = tracker_rig()
     node = rig.tracker()
     rig.answers = [(False, f'error={kind}; nothing changed'), GRANT]
     rig.plan(start=1.0)
@@ -1016,7 +949,7 @@ def test_a_refused_missed_departure_request_is_asked_again_after_the_next_status
 @pytest.mark.ros
 def test_a_final_refusal_is_not_asked_again(tracker_rig) -> None:
     """A refusal outside RETRY_REFUSALS (no admissible start) is logged; no call follows."""
-    rig = tracker_rig(194)
+    rig = tracker_rig()
     node = rig.tracker()
     rig.answers = [(False, 'error=no_feasible_start; robot1 has no admissible start'), GRANT]
     rig.plan(start=1.0)

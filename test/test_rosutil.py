@@ -1,11 +1,12 @@
 """
 rosutil, the ros2cli stand-in: list, echo, call and param against live nodes.
 
-The peers live in their own rclpy context, spun in a background thread; rosutil runs as it
-does from the shell (``main(argv)`` in this process, or the module in a subprocess where
-the test needs signals), on the same ``ROS_DOMAIN_ID``. Domain ids 172-179 (170-171 are the
-launch-file test's). Expected outputs are ros2cli's formats (``ros2 topic echo`` YAML,
-``ros2 param get`` lines), written out by hand.
+The peers live in their own rclpy context, spun in a background thread
+(``support.ros_harness.ThreadedRosHarness``); rosutil runs as it does from the shell
+(``main(argv)`` in this process, or the module in a subprocess where the test needs
+signals), on the same ``ROS_DOMAIN_ID`` (the file's ``DOMAIN_RANGES`` entry). Expected
+outputs are ros2cli's formats (``ros2 topic echo`` YAML, ``ros2 param get`` lines), written
+out by hand.
 """
 
 from __future__ import annotations
@@ -22,59 +23,22 @@ from typing import Any, Iterator
 from geometry_msgs.msg import PoseStamped
 import pytest
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Byte, Float64MultiArray, MultiArrayDimension, String, UInt8MultiArray
 from std_srvs.srv import Trigger
 
 from skidsync_ros.tools import rosutil
+from support.ros_harness import domain_id, ThreadedRosHarness
 
 ROOT = Path(__file__).resolve().parents[1]
 HANG_LIMIT = 120.0     # a hang detector for subprocesses, not a timing threshold
 
 
-class Peer:
-    """Nodes in their own context and domain, spun in a background thread."""
-
-    def __init__(self, domain_id: int) -> None:
-        """Initialise the context and start spinning."""
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.nodes: list[Node] = []
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _spin(self) -> None:
-        try:
-            self.executor.spin()
-        except Exception:  # noqa: B902 - shutdown races end the spin
-            pass
-
-    def node(self, name: str, **kwargs: Any) -> Node:
-        """Create a node in the peer context."""
-        node = Node(name, context=self.context, **kwargs)
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def close(self) -> None:
-        """Stop spinning and destroy everything."""
-        self.executor.shutdown(timeout_sec=5.0)
-        self.thread.join(timeout=5.0)
-        for node in self.nodes:
-            node.destroy_node()
-        rclpy.shutdown(context=self.context)
-
-
 @pytest.fixture
-def peer(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> Iterator[Peer]:
-    """Start a peer on the test's domain (``@pytest.mark.parametrize('domain', ...)``)."""
-    domain = request.node.callspec.params['domain']
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
-    created = Peer(domain)
+def peer(monkeypatch: pytest.MonkeyPatch) -> Iterator[ThreadedRosHarness]:
+    """Start the peers' harness on the test's own domain, rosutil's ``ROS_DOMAIN_ID``."""
+    created = ThreadedRosHarness(domain_id(__file__))
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(created.domain_id))
     yield created
     created.close()
 
@@ -109,10 +73,9 @@ def test_yaml_is_ros2cli_format() -> None:
     assert rosutil.message_to_yaml(String(data='a: b')) == "data: 'a: b'\n"
 
 
-@pytest.mark.parametrize('domain', [172])
 @pytest.mark.ros
-def test_echo_count_and_latched_history(peer: Peer, capsys: pytest.CaptureFixture,
-                                        domain: int) -> None:
+def test_echo_count_and_latched_history(peer: ThreadedRosHarness,
+                                        capsys: pytest.CaptureFixture) -> None:
     """--count 3 prints exactly three messages; a latched topic is read from its history."""
     talker = peer.node('talker')
     publisher = talker.create_publisher(String, '/rosutil_test/chatter', 10)
@@ -140,10 +103,9 @@ def test_echo_count_and_latched_history(peer: Peer, capsys: pytest.CaptureFixtur
     assert (status, out) == (0, 'data: kept\n---\n')
 
 
-@pytest.mark.parametrize('domain', [173])
 @pytest.mark.ros
-def test_echo_timeout_covers_the_whole_wait(peer: Peer, capsys: pytest.CaptureFixture,
-                                            domain: int) -> None:
+def test_echo_timeout_covers_the_whole_wait(peer: ThreadedRosHarness,
+                                            capsys: pytest.CaptureFixture) -> None:
     """A topic with a silent publisher: --timeout ends the wait for messages too (status 2)."""
     peer.node('silent').create_publisher(String, '/rosutil_test/silent', 10)
     status, out, err = run(capsys, 'echo', '/rosutil_test/silent', '--count', '1',
@@ -156,15 +118,14 @@ def test_echo_timeout_covers_the_whole_wait(peer: Peer, capsys: pytest.CaptureFi
         'within 1 s\n'
 
 
-@pytest.mark.parametrize('domain', [174])
 @pytest.mark.ros
 @pytest.mark.multiprocess
-def test_echo_is_continuous_by_default_and_stops_cleanly(peer: Peer, domain: int) -> None:
+def test_echo_is_continuous_by_default_and_stops_cleanly(peer: ThreadedRosHarness) -> None:
     """Without --count it keeps printing (here 5 messages and more); SIGINT: status 0."""
     talker = peer.node('talker')
     publisher = talker.create_publisher(String, '/rosutil_test/stream', 10)
     talker.create_timer(0.05, lambda: publisher.publish(String(data='tick')))
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
+    env = dict(os.environ, ROS_DOMAIN_ID=str(peer.domain_id), PYTHONUNBUFFERED='1')
     process = subprocess.Popen(
         [sys.executable, '-m', 'skidsync_ros.tools.rosutil', 'echo', '/rosutil_test/stream'],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
@@ -197,10 +158,9 @@ def run_process(domain: int, *argv: str) -> tuple[int, str, str]:
     return done.returncode, done.stdout, done.stderr
 
 
-@pytest.mark.parametrize('domain', [175])
 @pytest.mark.ros
 @pytest.mark.multiprocess
-def test_list_topics_services_nodes(peer: Peer, domain: int) -> None:
+def test_list_topics_services_nodes(peer: ThreadedRosHarness) -> None:
     """
     List topics, services and nodes, with types on -t (rosutil in its own process).
 
@@ -210,19 +170,18 @@ def test_list_topics_services_nodes(peer: Peer, domain: int) -> None:
     node = peer.node('lister', namespace='/rosutil_test')
     node.create_publisher(String, 'words', 10)
     node.create_service(Trigger, 'poke', lambda request, response: response)
-    status, out, _ = run_process(domain, 'list', 'topics', '-t', '--wait', '5')
+    status, out, _ = run_process(peer.domain_id, 'list', 'topics', '-t', '--wait', '5')
     assert status == 0 and '/rosutil_test/words [std_msgs/msg/String]\n' in out
-    status, out, _ = run_process(domain, 'list', 'services', '--wait', '5')
+    status, out, _ = run_process(peer.domain_id, 'list', 'services', '--wait', '5')
     assert status == 0 and '/rosutil_test/poke\n' in out
     assert '/rosutil_test/lister/get_parameters\n' in out
-    status, out, err = run_process(domain, 'list', 'nodes', '--wait', '5')
+    status, out, err = run_process(peer.domain_id, 'list', 'nodes', '--wait', '5')
     assert (status, out, err) == (0, '/rosutil_test/lister\n', '')
 
 
-@pytest.mark.parametrize('domain', [176])
 @pytest.mark.ros
-def test_call_service_and_robot_shorthand(peer: Peer, capsys: pytest.CaptureFixture,
-                                          domain: int) -> None:
+def test_call_service_and_robot_shorthand(peer: ThreadedRosHarness,
+                                          capsys: pytest.CaptureFixture) -> None:
     """Call SERVICE [TYPE] [REQUEST], and call ROBOT for /ROBOT/request_start."""
     node = peer.node('server')
     answers = iter([True, False])
@@ -249,9 +208,8 @@ def test_call_service_and_robot_shorthand(peer: Peer, capsys: pytest.CaptureFixt
                                 'available\n')
 
 
-@pytest.mark.parametrize('domain', [177])
 @pytest.mark.ros
-def test_param_get_set_list(peer: Peer, capsys: pytest.CaptureFixture, domain: int) -> None:
+def test_param_get_set_list(peer: ThreadedRosHarness, capsys: pytest.CaptureFixture) -> None:
     """ros2 param get/set/list through rcl_interfaces; refusals exit 1 with the reason."""
     node = peer.node('tuned', namespace='/robot1')
     node.declare_parameter('odom_timeout', 1.0)

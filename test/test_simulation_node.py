@@ -1,13 +1,13 @@
 """
 Tests of the simulation node (nodes/simulation.py) on rclpy executors.
 
-Each test has its own rclpy Context and DDS domain (ids 40-59 and 164-169), claimed
-exclusively for the test (the experiment tool's domain lock), so that two runs of the suite
-on one machine never meet in a domain (loopback discovery makes every process of a domain
-a peer). The "tracker" here is a test node that answers every odom with one constant
-cmd_vel, which is all the lockstep protocol needs; the real tracker is tested in its own
-module. Its topic names are relative (``robot1/odom``), like the simulation's, so the same
-test node serves a fleet under a namespace.
+Each test has its own rclpy Context and DDS domain (``support.ros_harness``, the file's
+``DOMAIN_RANGES`` entry), claimed exclusively for the test (the experiment tool's domain
+lock), so that two runs of the suite on one machine never meet in a domain (loopback
+discovery makes every process of a domain a peer). The "tracker" here is a test node that
+answers every odom with one constant cmd_vel, which is all the lockstep protocol needs; the
+real tracker is tested in its own module. Its topic names are relative (``robot1/odom``),
+like the simulation's, so the same test node serves a fleet under a namespace.
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 import numpy as np
 import pytest
-import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rcl_interfaces.msg import ParameterType
 from rclpy.node import Node
@@ -40,9 +39,9 @@ from skidsync_ros.nodes.simulation import (
     events_executor_class, KNOWN_PARAMETERS, NAME_LISTS, parse_simulation_parameters,
     Simulation, SPECS)
 from skidsync_ros.nodes.runtime import ROS_PARAMETERS
-from skidsync_ros.tools.experiment import claim_domain
 
-from fixtures import make_delays
+from support.fixtures import make_delays
+from support.ros_harness import closing_factory, domain_id, RosHarness
 
 SCENARIO: dict[str, Any] = {
     'name': 'simulation_node_test',
@@ -159,72 +158,42 @@ class Participant(Node):
         self._ack.publish(header)
 
 
-class Ros:
-    """One rclpy Context on its own domain, with an executor; shut down on close."""
+class SimulationHarness(RosHarness):
+    """A harness on the file's next domain id, held exclusively while it is open."""
 
-    def __init__(self, domain_id: int, executor: str = 'single') -> None:
+    #: Wall seconds :meth:`spin_until` waits (a hang guard: lockstep runs on a loaded
+    #: machine).
+    guard = 60.0
+    spin_timeout = 0.05
+
+    def __init__(self, executor: str = 'single') -> None:
         """Claim the domain, initialise the context; ``executor`` is 'single' or 'events'."""
-        # Waits while another run of the suite holds the domain; 600 s only stops a hang.
-        _, self._domain_lock = claim_domain([domain_id], 0, time.monotonic() + 600.0)
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        if executor == 'events':
-            self.executor = EventsExecutor(context=self.context)
-        else:
-            self.executor = SingleThreadedExecutor(context=self.context)
-        self.nodes: list[Node] = []
+        # Waits while another run of the suite holds the domain (claim_wait only stops a
+        # hang).
+        super().__init__(domain_id(__file__),
+                         EventsExecutor if executor == 'events' else SingleThreadedExecutor,
+                         exclusive=True)
 
-    def add(self, node: Node) -> Any:
-        """Spin ``node`` in this executor."""
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
 
-    def spin_until(self, condition: Callable[[], bool], guard_s: float = 60.0) -> bool:
-        """Spin until ``condition()``; ``guard_s`` only stops a broken test from hanging."""
-        deadline = time.monotonic() + guard_s
-        while not condition() and time.monotonic() < deadline:
-            self.executor.spin_once(timeout_sec=0.05)
-        return condition()
-
-    def spin_for(self, count: int) -> None:
-        """Process ``count`` rounds of callbacks (or idle waits)."""
-        for _ in range(count):
-            self.executor.spin_once(timeout_sec=0.01)
-
-    def close(self) -> None:
-        """Destroy the nodes and shut the context down."""
-        for node in self.nodes:
-            self.executor.remove_node(node)
-            node.destroy_node()
-        self.executor.shutdown()
-        rclpy.shutdown(context=self.context)
-        self._domain_lock.close()
+#: What the ``ros_factory`` fixture gives: ``make(executor='single')``.
+HarnessFactory = Callable[..., SimulationHarness]
 
 
 @pytest.fixture
-def ros_factory() -> Iterator[Callable[..., Ros]]:
-    """Make Ros instances and close them in teardown."""
-    made: list[Ros] = []
-
-    def make(domain_id: int, executor: str = 'single') -> Ros:
-        ros = Ros(domain_id, executor)
-        made.append(ros)
-        return ros
-
-    yield make
-    for ros in made:
-        ros.close()
+def ros_factory() -> Iterator[HarnessFactory]:
+    """Make harnesses and close them in teardown."""
+    with closing_factory(SimulationHarness) as make:
+        yield make
 
 
-def run_lockstep(ros: Ros, scenario: Path, delays: DelaysData, seed: int,
+def run_lockstep(ros: SimulationHarness, scenario: Path, delays: DelaysData, seed: int,
                  end_time: float = 3.0, **own: Any) -> tuple[Simulation, FakeTracker]:
     """Run the simulation with a fake tracker to end_time; return both nodes."""
     tracker = ros.add(FakeTracker(context=ros.context))
     sim = ros.add(Simulation(context=ros.context, parameter_overrides=overrides(
         scenario, delays, seed=seed, end_time=end_time, **own)))
     count = int(round(end_time * 10)) + 1
-    assert ros.spin_until(lambda: sim.finished and len(tracker.clock) == count and all(
+    ros.spin_until(lambda: sim.finished and len(tracker.clock) == count and all(
         len(tracker.poses[r]) == count and len(tracker.odom[r]) == count for r in ROBOTS))
     return sim, tracker
 
@@ -242,12 +211,12 @@ def pose_table(tracker: FakeTracker) -> np.ndarray:
 
 
 def test_lockstep_same_seed_same_poses(files: tuple[Path, Path, DelaysData],
-                                       ros_factory: Callable[[int], Ros]) -> None:
+                                       ros_factory: HarnessFactory) -> None:
     """Two lockstep runs with one seed publish identical poses; another seed differs."""
     scenario, _, delays = files
-    _, first = run_lockstep(ros_factory(40), scenario, delays, seed=5)
-    _, second = run_lockstep(ros_factory(41), scenario, delays, seed=5)
-    sim, other = run_lockstep(ros_factory(42), scenario, delays, seed=6)
+    _, first = run_lockstep(ros_factory(), scenario, delays, seed=5)
+    _, second = run_lockstep(ros_factory(), scenario, delays, seed=5)
+    sim, other = run_lockstep(ros_factory(), scenario, delays, seed=6)
     table = pose_table(first)
     np.testing.assert_array_equal(table, pose_table(second))
     assert np.abs(table[:, 1:] - pose_table(other)[:, 1:]).max() > 1e-3
@@ -259,19 +228,19 @@ def test_lockstep_same_seed_same_poses(files: tuple[Path, Path, DelaysData],
 
 @needs_events
 def test_events_executor_gives_the_same_run(files: tuple[Path, Path, DelaysData],
-                                            ros_factory: Callable[..., Ros]) -> None:
+                                            ros_factory: HarnessFactory) -> None:
     """The executor (SingleThreaded or Events, as main picks) does not change the run."""
     scenario, _, delays = files
-    _, single = run_lockstep(ros_factory(55), scenario, delays, seed=5)
-    _, events = run_lockstep(ros_factory(56, 'events'), scenario, delays, seed=5)
+    _, single = run_lockstep(ros_factory(), scenario, delays, seed=5)
+    _, events = run_lockstep(ros_factory('events'), scenario, delays, seed=5)
     np.testing.assert_array_equal(pose_table(single), pose_table(events))
 
 
 def test_clock_stamps_and_frames(files: tuple[Path, Path, DelaysData],
-                                 ros_factory: Callable[[int], Ros]) -> None:
+                                 ros_factory: HarnessFactory) -> None:
     """/clock advances by Ts; odom and pose carry the same stamps and the REP 105 frames."""
     scenario, _, delays = files
-    sim, tracker = run_lockstep(ros_factory(43), scenario, delays, seed=1, end_time=2.0)
+    sim, tracker = run_lockstep(ros_factory(), scenario, delays, seed=1, end_time=2.0)
     assert tracker.clock == [k * TS_NS for k in range(21)]
     assert sim.sim_time_ns == 20 * TS_NS and sim.step == 20
     for robot in ROBOTS:
@@ -294,74 +263,74 @@ def test_clock_stamps_and_frames(files: tuple[Path, Path, DelaysData],
 
 
 def test_participant_ack_gates_the_step(files: tuple[Path, Path, DelaysData],
-                                        ros_factory: Callable[[int], Ros]) -> None:
+                                        ros_factory: HarnessFactory) -> None:
     """Without the participant's ack of t_k the simulation never publishes t_k+1."""
     scenario, _, delays = files
-    ros = ros_factory(44)
+    ros = ros_factory()
     tracker = ros.add(FakeTracker(context=ros.context))
     participant = ros.add(Participant(5 * TS_NS, context=ros.context))
     sim = ros.add(Simulation(context=ros.context, parameter_overrides=overrides(
         scenario, delays, seed=2, lockstep_participants=['driver'], lockstep_timeout=600.0)))
-    assert ros.spin_until(lambda: sim.sim_time_ns == 6 * TS_NS
-                          and sim.waiting_for() == ['participant:driver'])
-    ros.spin_for(100)
+    ros.spin_until(lambda: sim.sim_time_ns == 6 * TS_NS
+                   and sim.waiting_for() == ['participant:driver'])
+    ros.drain(100)
     assert sim.sim_time_ns == 6 * TS_NS and sim.waiting_for() == ['participant:driver']
     assert tracker.clock == [k * TS_NS for k in range(7)]
     participant.acknowledge(5 * TS_NS)            # an ack of another time does not count
-    ros.spin_for(50)
+    ros.drain(50)
     assert sim.sim_time_ns == 6 * TS_NS
     participant.acknowledge(6 * TS_NS)
-    assert ros.spin_until(lambda: sim.sim_time_ns == 7 * TS_NS
-                          and sim.waiting_for() == ['participant:driver'])
+    ros.spin_until(lambda: sim.sim_time_ns == 7 * TS_NS
+                   and sim.waiting_for() == ['participant:driver'])
     assert sim.not_running == set()
 
 
 def test_silent_and_killed_trackers_are_timed_out(files: tuple[Path, Path, DelaysData],
-                                                  ros_factory: Callable[[int], Ros]) -> None:
+                                                  ros_factory: HarnessFactory) -> None:
     """A tracker silent for lockstep_timeout, or gone, no longer freezes the simulation."""
     scenario, _, delays = files
-    ros = ros_factory(45)
+    ros = ros_factory()
     silent = ros.add(FakeTracker(('robot1',), answers=5, name='silent', context=ros.context))
     killed = ros.add(FakeTracker(('robot2',), name='killed', context=ros.context))
     sim = ros.add(Simulation(context=ros.context, parameter_overrides=overrides(
         scenario, delays, seed=3, end_time=2.0, lockstep_timeout=0.3)))
-    assert ros.spin_until(lambda: sim.step >= 3)
+    ros.spin_until(lambda: sim.step >= 3)
     assert sim.not_running == set()
     ros.nodes.remove(killed)
     ros.executor.remove_node(killed)
     killed.destroy_node()
-    assert ros.spin_until(lambda: sim.finished and len(silent.odom['robot1']) == 21)
+    ros.spin_until(lambda: sim.finished and len(silent.odom['robot1']) == 21)
     assert sim.not_running == {'robot1', 'robot2'}
     assert sim.sim_time_ns == 20 * TS_NS
 
 
 def test_stamped_cmd_vel(files: tuple[Path, Path, DelaysData],
-                         ros_factory: Callable[[int], Ros]) -> None:
+                         ros_factory: HarnessFactory) -> None:
     """With cmd_vel_stamped the node takes TwistStamped and still moves the robots."""
     scenario, _, delays = files
-    ros = ros_factory(46)
+    ros = ros_factory()
     tracker = ros.add(FakeTracker(stamped=True, context=ros.context))
     sim = ros.add(Simulation(context=ros.context, parameter_overrides=overrides(
         scenario, delays, seed=4, end_time=1.5, cmd_vel_stamped=True)))
-    assert ros.spin_until(lambda: sim.finished and len(tracker.odom['robot1']) == 16)
+    ros.spin_until(lambda: sim.finished and len(tracker.odom['robot1']) == 16)
     assert sim.not_running == set()
     assert sim.simulator.commanded_velocity('robot1') == (0.2, 0.05)
 
 
 def test_realtime_pacing_advances_the_clock(files: tuple[Path, Path, DelaysData],
-                                            ros_factory: Callable[[int], Ros]) -> None:
+                                            ros_factory: HarnessFactory) -> None:
     """pacing:=realtime steps on a wall timer, without waiting for anyone."""
     scenario, _, delays = files
-    ros = ros_factory(47)
+    ros = ros_factory()
     tracker = ros.add(FakeTracker(answers=0, context=ros.context))
     sim = ros.add(Simulation(context=ros.context, parameter_overrides=overrides(
         scenario, delays, pacing='realtime', real_time_factor=20.0, end_time=1.0)))
-    assert ros.spin_until(lambda: sim.finished and len(tracker.clock) == 11)
+    ros.spin_until(lambda: sim.finished and len(tracker.clock) == 11)
     assert tracker.clock == [k * TS_NS for k in range(11)]
 
 
 def test_parameters_are_validated(files: tuple[Path, Path, DelaysData],
-                                  ros_factory: Callable[[int], Ros]) -> None:
+                                  ros_factory: HarnessFactory) -> None:
     """Each bad parameter raises InputError naming it."""
     scenario, _, delays = files
     base = dict(flatten('', delays_to_parameters(delays)))
@@ -392,7 +361,7 @@ def test_parameters_are_validated(files: tuple[Path, Path, DelaysData],
         parse_simulation_parameters({**base, 'scenario_file': str(scenario) + '.missing'})
     subset = parse_simulation_parameters({**base, 'robot_subset': ['robot2']})
     assert subset.robots == ('robot2',)
-    ros = ros_factory(48)
+    ros = ros_factory()
     with pytest.raises(InputError, match='pacing'):
         Simulation(context=ros.context,
                    parameter_overrides=overrides(scenario, delays, pacing='warp'))
@@ -405,19 +374,20 @@ def subprocess_env(domain_id: int) -> dict[str, str]:
 
 
 def test_simulation_process_smoke(files: tuple[Path, Path, DelaysData],
-                                  ros_factory: Callable[[int], Ros]) -> None:
+                                  ros_factory: HarnessFactory) -> None:
     """The node as its own process, configured by the delays file, exits 0 at end_time."""
     scenario, delays_file, _ = files
-    ros = ros_factory(49)
+    ros = ros_factory()
     tracker = ros.add(FakeTracker(context=ros.context))
     command = [sys.executable, '-m', 'skidsync_ros.nodes.simulation', '--ros-args',
                '--params-file', str(delays_file), '-p', f'scenario_file:={scenario}',
                '-p', 'end_time:=2.0', '-p', 'seed:=7', '-p', 'startup_wait:=30.0']
-    process = subprocess.Popen(command, env=subprocess_env(49), stdout=subprocess.PIPE,
+    process = subprocess.Popen(command, env=subprocess_env(ros.domain_id),
+                               stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
     try:
-        done = ros.spin_until(lambda: process.poll() is not None
-                              and len(tracker.poses['robot2']) == 21, guard_s=90.0)
+        done = ros.spin_until_or_guard(lambda: process.poll() is not None
+                                       and len(tracker.poses['robot2']) == 21, timeout=90.0)
     finally:
         if process.poll() is None:
             process.kill()
@@ -434,15 +404,15 @@ def test_bad_parameter_process_exits_2(files: tuple[Path, Path, DelaysData]) -> 
     command = [sys.executable, '-m', 'skidsync_ros.nodes.simulation', '--ros-args',
                '--params-file', str(delays_file), '-p', f'scenario_file:={scenario}',
                '-p', 'slip_mode:=icy']
-    result = subprocess.run(command, env=subprocess_env(50), capture_output=True, text=True,
-                            timeout=120)
+    result = subprocess.run(command, env=subprocess_env(domain_id(__file__)),
+                            capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stdout + result.stderr
     errors = [line for line in (result.stdout + result.stderr).splitlines()
               if 'ERROR' in line]
     assert len(errors) == 1 and 'slip_mode' in errors[0] and 'icy' in errors[0]
 
 
-def plan_publisher(ros: Ros, delays: DelaysData, start: float) -> Node:
+def plan_publisher(ros: SimulationHarness, delays: DelaysData, start: float) -> Node:
     """Latch one plan per robot departing at ``start``, as the coordinator does."""
     from nav_msgs.msg import Path as PathMsg
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -465,7 +435,8 @@ def plan_publisher(ros: Ros, delays: DelaysData, start: float) -> Node:
     return ros.add(node)
 
 
-def run_with_trackers(ros: Ros, scenario: Path, delays: DelaysData, seed: int) -> np.ndarray:
+def run_with_trackers(ros: SimulationHarness, scenario: Path, delays: DelaysData,
+                      seed: int) -> np.ndarray:
     """Lockstep run with the real tracker nodes; return the true poses of every step."""
     tracker_module = pytest.importorskip('skidsync_ros.nodes.tracker')
     cls = getattr(tracker_module, 'Tracker', None) or getattr(tracker_module, 'TrackerNode')
@@ -477,18 +448,18 @@ def run_with_trackers(ros: Ros, scenario: Path, delays: DelaysData, seed: int) -
     recorder = ros.add(FakeTracker(answers=0, name='recorder', context=ros.context))
     sim = ros.add(Simulation(context=ros.context, parameter_overrides=overrides(
         scenario, delays, seed=seed, end_time=4.0)))
-    assert ros.spin_until(lambda: sim.finished and all(
+    ros.spin_until(lambda: sim.finished and all(
         len(recorder.poses[r]) == 41 for r in ROBOTS))
     assert sim.not_running == set()
     return pose_table(recorder)[::2]    # the true poses (pose_table interleaves odom)
 
 
 def test_lockstep_with_real_trackers_is_deterministic(files: tuple[Path, Path, DelaysData],
-                                                      ros_factory: Callable[[int], Ros]) -> None:
+                                                      ros_factory: HarnessFactory) -> None:
     """The real trackers compute from the odom stamp: same seed, same closed-loop run."""
     scenario, _, delays = files
-    first = run_with_trackers(ros_factory(51), scenario, delays, seed=8)
-    second = run_with_trackers(ros_factory(52), scenario, delays, seed=8)
+    first = run_with_trackers(ros_factory(), scenario, delays, seed=8)
+    second = run_with_trackers(ros_factory(), scenario, delays, seed=8)
     np.testing.assert_array_equal(first, second)
     # robot1 departed at 0.5 s and drove along its line (x grows, y stays near 0)
     robot1 = first[:41]
@@ -498,11 +469,11 @@ def test_lockstep_with_real_trackers_is_deterministic(files: tuple[Path, Path, D
 
 @pytest.mark.parametrize('executor', ['single', pytest.param('events', marks=needs_events)])
 def test_lockstep_without_trackers_runs_free(files: tuple[Path, Path, DelaysData],
-                                             ros_factory: Callable[..., Ros],
+                                             ros_factory: HarnessFactory,
                                              executor: str) -> None:
     """With no tracker and no participant there is nothing to wait for: it runs to the end."""
     scenario, _, delays = files
-    ros = ros_factory(53 if executor == 'single' else 54, executor)
+    ros = ros_factory(executor)
     listener = ros.add(Node('listener', context=ros.context))
     clock: list[int] = []
     # free running, nobody paces the simulation: a KEEP_LAST history must hold the whole run
@@ -510,7 +481,7 @@ def test_lockstep_without_trackers_runs_free(files: tuple[Path, Path, DelaysData
         msg.clock.sec * 1_000_000_000 + msg.clock.nanosec), 100)
     sim = ros.add(Simulation(context=ros.context, parameter_overrides=overrides(
         scenario, delays, end_time=3.0, startup_wait=0.2)))
-    assert ros.spin_until(lambda: sim.finished and len(clock) == 31)
+    ros.spin_until(lambda: sim.finished and len(clock) == 31)
     assert clock == [k * TS_NS for k in range(31)]
     assert sim.simulator.commanded_velocity('robot1') == (0.0, 0.0)
 
@@ -518,10 +489,10 @@ def test_lockstep_without_trackers_runs_free(files: tuple[Path, Path, DelaysData
 # ------------------------------------------------------------------------------ issue 12
 
 def test_every_parameter_is_described_and_read_only(files: tuple[Path, Path, DelaysData],
-                                                    ros_factory: Callable[[int], Ros]) -> None:
+                                                    ros_factory: HarnessFactory) -> None:
     """ros2 param describe shows meaning, constraints and ranges; no run-time changes."""
     scenario, _, delays = files
-    ros = ros_factory(164)
+    ros = ros_factory()
     sim = ros.add(Simulation(context=ros.context, parameter_overrides=overrides(
         scenario, delays, lockstep_participants=['driver'])))
     own = [spec.name for spec in SPECS] + list(NAME_LISTS)
@@ -558,11 +529,11 @@ def test_every_parameter_is_described_and_read_only(files: tuple[Path, Path, Del
                                          'lockstep_participants'),
     ('robots_subset', 'robots_subset', 'robot_subset')])
 def test_unknown_override_is_refused(files: tuple[Path, Path, DelaysData],
-                                     ros_factory: Callable[[int], Ros], override: str,
+                                     ros_factory: HarnessFactory, override: str,
                                      unknown: str, nearest: str) -> None:
     """A misspelt parameter is an error naming it and the nearest known one."""
     scenario, _, delays = files
-    ros = ros_factory(165)
+    ros = ros_factory()
     value: Any = ['driver'] if 'participant' in override or 'subset' in override else 5.0
     message = re.escape(f"unknown parameter '{unknown}' (did you mean '{nearest}'?)")
     with pytest.raises(InputError, match=message):
@@ -572,15 +543,15 @@ def test_unknown_override_is_refused(files: tuple[Path, Path, DelaysData],
 
 
 def test_unknown_override_process_exits_2(files: tuple[Path, Path, DelaysData],
-                                          ros_factory: Callable[[int], Ros]) -> None:
+                                          ros_factory: HarnessFactory) -> None:
     """As a process: one error line naming the parameter and the nearest one, status 2."""
     scenario, delays_file, _ = files
-    ros_factory(165)                        # holds the domain while the process runs
+    ros = ros_factory()                  # holds the domain while the process runs
     command = [sys.executable, '-m', 'skidsync_ros.nodes.simulation', '--ros-args',
                '--params-file', str(delays_file), '-p', f'scenario_file:={scenario}',
                '-p', 'end_tme:=2.0']
-    result = subprocess.run(command, env=subprocess_env(165), capture_output=True, text=True,
-                            timeout=120)
+    result = subprocess.run(command, env=subprocess_env(ros.domain_id), capture_output=True,
+                            text=True, timeout=120)
     output = result.stdout + result.stderr
     assert result.returncode == 2, output
     errors = [line for line in output.splitlines() if 'ERROR' in line]
@@ -590,29 +561,30 @@ def test_unknown_override_process_exits_2(files: tuple[Path, Path, DelaysData],
 
 
 def test_delays_file_parameter_replaces_the_tree(files: tuple[Path, Path, DelaysData],
-                                                 ros_factory: Callable[[int], Ros]) -> None:
+                                                 ros_factory: HarnessFactory) -> None:
     """-p delays_file:=PATH (no parameter tree) configures the node; a bad path exits 2."""
     scenario, delays_file, _ = files
-    ros_factory(166)                        # holds the domain while the processes run
+    ros = ros_factory()                  # holds the domain while the processes run
     base = [sys.executable, '-m', 'skidsync_ros.nodes.simulation', '--ros-args',
             '-p', f'scenario_file:={scenario}', '-p', 'startup_wait:=0.0',
             '-p', 'end_time:=0.5']
     good = subprocess.run(base + ['-p', f'delays_file:={delays_file}'],
-                          env=subprocess_env(166), capture_output=True, text=True, timeout=120)
+                          env=subprocess_env(ros.domain_id), capture_output=True, text=True,
+                          timeout=120)
     assert good.returncode == 0, good.stdout + good.stderr
     assert 'end_time 0.5 s reached' in good.stdout + good.stderr
     bad = subprocess.run(base + ['-p', f'delays_file:={delays_file}.missing'],
-                         env=subprocess_env(166), capture_output=True, text=True, timeout=120)
+                         env=subprocess_env(ros.domain_id), capture_output=True, text=True,
+                         timeout=120)
     output = bad.stdout + bad.stderr
     assert bad.returncode == 2, output
     assert 'missing' in output and 'Traceback' not in output
 
 
-@pytest.mark.parametrize('signal_number, domain_id',
-                         [(signal.SIGINT, 167), (signal.SIGTERM, 168)])
+@pytest.mark.parametrize('signal_number', [signal.SIGINT, signal.SIGTERM])
 def test_signal_while_publishing_exits_0(files: tuple[Path, Path, DelaysData],
-                                         ros_factory: Callable[[int], Ros],
-                                         signal_number: int, domain_id: int) -> None:
+                                         ros_factory: HarnessFactory,
+                                         signal_number: int) -> None:
     """SIGINT or SIGTERM in the middle of a run: exit status 0, no traceback, no FATAL."""
     scenario, delays_file, _ = files
     ros = ros_factory(domain_id)
@@ -624,11 +596,10 @@ def test_signal_while_publishing_exits_0(files: tuple[Path, Path, DelaysData],
                '--params-file', str(delays_file), '-p', f'scenario_file:={scenario}',
                '-p', 'pacing:=realtime', '-p', 'real_time_factor:=50.0',
                '-p', 'startup_wait:=0.0']
-    process = subprocess.Popen(command, env=subprocess_env(domain_id),
+    process = subprocess.Popen(command, env=subprocess_env(ros.domain_id),
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        assert ros.spin_until(lambda: len(clock) >= 20 or process.poll() is not None,
-                              guard_s=90.0)
+        ros.spin_until(lambda: len(clock) >= 20 or process.poll() is not None, timeout=90.0)
         assert process.poll() is None
         process.send_signal(signal_number)
         output = process.communicate(timeout=60)[0]
@@ -642,10 +613,10 @@ def test_signal_while_publishing_exits_0(files: tuple[Path, Path, DelaysData],
 
 
 def test_two_fleets_in_namespaces_do_not_cross(files: tuple[Path, Path, DelaysData],
-                                               ros_factory: Callable[[int], Ros]) -> None:
+                                               ros_factory: HarnessFactory) -> None:
     """Two simulations under /fleet_a and /fleet_b (each its own /clock) on one domain."""
     scenario, _, delays = files
-    ros = ros_factory(169)
+    ros = ros_factory()
     fleets: dict[str, tuple[Simulation, FakeTracker]] = {}
     for fleet, seed in (('fleet_a', 1), ('fleet_b', 2)):
         remap = ['--ros-args', '-r', f'/clock:=/{fleet}/clock']
@@ -655,10 +626,10 @@ def test_two_fleets_in_namespaces_do_not_cross(files: tuple[Path, Path, DelaysDa
                                  parameter_overrides=overrides(scenario, delays, seed=seed,
                                                                end_time=2.0)))
         fleets[fleet] = (sim, tracker)
-    assert ros.spin_until(lambda: all(
+    ros.spin_until(lambda: all(
         sim.finished and all(len(tracker.poses[r]) == 21 for r in ROBOTS)
         for sim, tracker in fleets.values()))
-    ros.spin_for(20)                       # late messages of the other fleet would show now
+    ros.drain(20)                          # late messages of the other fleet would show now
     for fleet, (sim, tracker) in fleets.items():
         assert sim.not_running == set(), fleet
         assert sim.step == 20, fleet
@@ -676,27 +647,27 @@ def test_two_fleets_in_namespaces_do_not_cross(files: tuple[Path, Path, DelaysDa
 
 
 def test_first_step_waits_for_the_pose_subscribers(files: tuple[Path, Path, DelaysData],
-                                                   ros_factory: Callable[[int], Ros]) -> None:
+                                                   ros_factory: HarnessFactory) -> None:
     """pose_subscribers:=1: no step before a pose reader has matched; it then gets step 0."""
     scenario, _, delays = files
     base = dict(flatten('', delays_to_parameters(delays)), scenario_file=str(scenario))
     for key in ('clock_subscribers', 'pose_subscribers'):
         with pytest.raises(InputError, match=key):
             parse_simulation_parameters({**base, key: -1})
-    ros = ros_factory(165)
+    ros = ros_factory()
     tracker = ros.add(FakeTracker(context=ros.context))
     sim = ros.add(Simulation(context=ros.context, parameter_overrides=overrides(
         scenario, delays, end_time=1.0, pose_subscribers=2, clock_subscribers=1)))
     # The fake tracker reads /clock and the poses: one reader each, one pose reader short.
     deadline = time.monotonic() + 2.0
     while time.monotonic() < deadline:
-        ros.executor.spin_once(timeout_sec=0.05)
+        ros.spin_once()
     assert not sim.started and tracker.clock == []
     listener = ros.add(Node('pose_listener', context=ros.context))
     seen: list[int] = []
     for robot in ROBOTS:
         listener.create_subscription(PoseStamped, f'{robot}/pose', lambda msg: seen.append(
             msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec), 100)
-    assert ros.spin_until(lambda: sim.finished and len(seen) == 22 and len(tracker.clock) == 11)
+    ros.spin_until(lambda: sim.finished and len(seen) == 22 and len(tracker.clock) == 11)
     assert sorted(seen) == sorted(2 * [k * TS_NS for k in range(11)])
     assert tracker.clock == [k * TS_NS for k in range(11)]

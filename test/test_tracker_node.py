@@ -24,12 +24,12 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
-from fixtures import make_delays
 from skidsync_ros.core.online.control import TrackingController, yaw_from_quaternion
 from skidsync_ros.core.io.delays import DelaysData, write_delays
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.nodes.rosconv import LATCHED
 from skidsync_ros.nodes.tracker import TrackerNode
+from support.fixtures import make_delays
 from support.ros_harness import closing_factory, domain_id, RosHarness, stamp
 
 WAYPOINTS = {'robot1': [[0.0, 0.0], [0.4, 0.0], [0.4, 0.4]],      # 2 s + 2 s at 0.2 m/s
