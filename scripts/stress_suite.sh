@@ -52,14 +52,15 @@ venv_command=(make -C "$clone" venv "PYTHON=$python")
 load_command=("$clone/.venv/bin/python" "$clone/scripts/cpu_load.py" --workers "$workers"
               --seconds 14400 --watch-pid $$)
 round_command=(.venv/bin/python -m pytest -q -p no:cacheprovider test "${pytest_args[@]}")
-echo "stress-suite: $rounds rounds of the whole suite (${round_command[*]}) in a clean clone" \
+echo "stress-suite: $rounds rounds of the whole suite ($(printf '%q ' "${round_command[@]}"))" \
+     "in a clean clone" \
      "of $(git -C "$repo" rev-parse --short HEAD) under $workers busy processes; logs in $dir"
 if [ "$dry_run" -eq 1 ]; then
     echo "dry run: ${clone_command[*]}"
     echo "dry run: ${venv_command[*]}"
     echo "dry run: ${load_command[*]} &"
     for round in $(seq 1 "$rounds"); do
-        echo "dry run: round $round/$rounds: (cd $clone && ${round_command[*]})" \
+        echo "dry run: round $round/$rounds: (cd $clone && $(printf '%q ' "${round_command[@]}"))" \
              "> $dir/round-$round.txt"
     done
     echo "dry run: stop the load"
