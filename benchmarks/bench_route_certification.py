@@ -4,7 +4,7 @@ Benchmark of route mode's pure core: latency of certify_route against counting g
 Usage::
 
     .venv/bin/python benchmarks/bench_route_certification.py [--grants 10 20 50]
-                                                             [--repeats R] [--seed S]
+        [--repeats R] [--seed S] [--baseline] [--offline]
 
 The robot type and its tube are the shipped ones (``config/paper_scenario.yaml`` and the
 tube section of ``config/paper_delays.yaml``, through
@@ -24,20 +24,28 @@ call is timed whole (digest, fillet, timing, pieces, windows, scheduler). A requ
 start can serve (its route crosses a granted robot's start or goal, an unbounded
 window) is timed too and counted as refused.
 
-Side by side, in the same run, the offline phase's windows stage is timed for the same
-pairs: :func:`skidsync_ros.core.offline.windows.fleet_windows` on each (grant, new robot)
-pair with that pair's safety distance, summed per request; its windows must equal the
-certified ones. The ratio is certification time over offline-windows time: what the
-route-mode steps around the windows (quantise, fillet, level schedule, pieces, scheduler)
-add. Two parts of the certification are timed apart, in the same run: the route's own
-reference and pieces (:func:`~skidsync_ros.core.online.routes.route_reference`) and the
-preparation of the grants' pieces for the window solvers
-(:class:`skidsync_ros.core.offline.windows.pieces.RobotPieces`, which
-:func:`~skidsync_ros.core.offline.windows.pair_windows` repeats on every call: a grant's
-prepared pieces could be kept with the grant). Wall-clock and CPU time (of this process)
-are both printed: on a loaded machine the wall clock also counts the waits for a core.
-The first certification of the run is a warm-up (cvxpy builds its problems) and is
-not timed.
+The grants are prepared for the window solvers when they are made
+(:attr:`~skidsync_ros.core.online.routes.RouteGrant.prepared_pieces`), as a grant from
+:meth:`~skidsync_ros.core.online.routes.CertifiedRoute.grant` or
+:func:`~skidsync_ros.core.online.routes.route_grant` is.
+
+With ``--baseline`` every request is also certified by the slow path, in the same run,
+alternating which of the two goes first: ``certify_route(..., prepared=False)``, which
+prepares every grant's pieces and the route's again for every grant and has no swept-box
+skip (the path before the grants kept their prepared pieces). Its answer must equal the
+fast path's (start or refusal, widened and exact windows); the ratio is baseline over
+fast. Both paths share the faster piece code (``TubePiece.is_dwell``, ``Tube.xy_shape``,
+``TimedTrajectory.blend_half_width``), so the ratio understates the gain over the code
+before those changes. With ``--offline`` the offline phase's
+:func:`skidsync_ros.core.offline.windows.fleet_windows` runs on each (grant, new robot)
+pair too, and its windows must equal the certified ones. Two parts of the fast path are
+timed apart: the route's own reference and pieces
+(:func:`~skidsync_ros.core.online.routes.route_reference`) and the preparation of its
+pieces for the solvers; the grants skipped by the swept-box test
+(:func:`skidsync_ros.core.offline.windows.pruning.swept_boxes_apart`) are counted. Wall
+clock and CPU time (of this process) are both printed: on a loaded machine the wall clock
+also counts the waits for a core. The first certification of the run is a warm-up (cvxpy
+builds its problems) and is not timed. Exit status 1 if any answer differs.
 """
 
 from __future__ import annotations
@@ -57,6 +65,7 @@ from skidsync_ros.core.io.delays import load_delays
 from skidsync_ros.core.io.scenario import load_scenario
 from skidsync_ros.core.offline.windows import fleet_windows
 from skidsync_ros.core.offline.windows.pieces import RobotPieces
+from skidsync_ros.core.offline.windows.pruning import swept_boxes_apart
 from skidsync_ros.core.online.routes import (certify_route, CertifiedRoute, RobotTube,
                                              route_digest, route_reference, RouteGrant,
                                              tube_from_delays)
@@ -113,15 +122,16 @@ def random_route(rng: np.random.Generator, robot_tube: RobotTube) -> np.ndarray:
 
 def make_grants(rng: np.random.Generator, count: int,
                 types: tuple[RobotTube, RobotTube]) -> list[RouteGrant]:
-    """Return ``count`` grants on random routes, alternating the robot types."""
+    """Return ``count`` grants on random routes, alternating the robot types, prepared."""
     grants = []
     for index in range(count):
         robot_tube = types[index % 2]
         route = random_route(rng, robot_tube)
         _, _, _, pieces = route_reference(f'grant{index}', route, robot_tube)
-        grants.append(RouteGrant(f'grant{index}', tuple(pieces),
-                                 float(rng.uniform(*GRANT_STARTS)), robot_tube.gamma,
-                                 route_digest(f'grant{index}', route)))
+        grant = RouteGrant(f'grant{index}', tuple(pieces), float(rng.uniform(*GRANT_STARTS)),
+                           robot_tube.gamma, route_digest(f'grant{index}', route))
+        grant.prepared_pieces   # as when it was granted (CertifiedRoute.grant)
+        grants.append(grant)
     return grants
 
 
@@ -138,17 +148,29 @@ def timed(call: Callable[[], T]) -> tuple[T, float, float]:
     return result, time.perf_counter() - wall, time.process_time() - cpu
 
 
+Answer = Optional[tuple[float, dict[str, list[tuple[float, float]]],
+                        dict[str, list[tuple[float, float]]]]]
+
+
 def certify_or_refuse(route: np.ndarray, robot_tube: RobotTube, grants: list[RouteGrant],
-                      tolerance: float) -> Optional[CertifiedRoute]:
-    """Certify a new robot's route; None if no start can serve it."""
+                      tolerance: float, prepared: bool = True) -> Optional[CertifiedRoute]:
+    """Certify a new robot's route (fast or slow path); None if no start can serve it."""
     try:
-        return certify_route('new', route, robot_tube, REQUEST_TIME, grants, tolerance)
+        return certify_route('new', route, robot_tube, REQUEST_TIME, grants, tolerance,
+                             prepared=prepared)
     except NoFeasibleStartError:
         return None
 
 
-def run(counts: list[int], repeats: int, seed: int) -> int:
-    """Time the certifications and the offline windows; return 1 if the windows differ."""
+def answer_of(result: Optional[CertifiedRoute]) -> Answer:
+    """Return what the two paths must agree on: start, widened and exact windows."""
+    if result is None:
+        return None
+    return result.start_time, result.windows, result.exact_windows
+
+
+def run(counts: list[int], repeats: int, seed: int, baseline: bool, offline: bool) -> int:
+    """Time the certifications (and the baseline, the offline windows); 1 if any differs."""
     types = robot_types()
     rng = np.random.default_rng(seed)
     tolerance = 1.0
@@ -157,51 +179,65 @@ def run(counts: list[int], repeats: int, seed: int) -> int:
     print(f'route certification, seed {seed}, {repeats} requests per grant count, routes '
           f'of 10-20 segments in {AREA:g} x {AREA:g} m, gammas {types[0].gamma:.4f} and '
           f'{types[1].gamma:.4f} m, departure tolerance {tolerance:g} s')
-    print('  grants | certify_route wall, cpu | of it (cpu p50): route_reference, grant '
-          'pieces prepared | fleet_windows same pairs wall, cpu | ratio cpu p50 | refused | '
-          'pieces')
+    print('  grants | certify_route wall, cpu | baseline (prepared=False) wall, cpu | '
+          'ratio baseline/fast cpu p50, p99 | of fast (cpu p50): route_reference, route '
+          'prepared | grants skipped (median) | refused | pieces')
     status = 0
     for count in counts:
         grants = make_grants(rng, count, types)
         samples: dict[str, list[float]] = {name: [] for name in
-                                           ('wall', 'cpu', 'reference', 'prepare',
-                                            'offline_wall', 'offline_cpu')}
-        refused, pieces = 0, []
+                                           ('wall', 'cpu', 'base_wall', 'base_cpu',
+                                            'reference', 'prepare')}
+        refused, pieces, skipped = 0, [], []
         for request in range(repeats):
             robot_tube = types[request % 2]
             route = random_route(rng, robot_tube)
-            result, wall, cpu = timed(lambda: certify_or_refuse(route, robot_tube, grants,
-                                                                tolerance))
-            samples['wall'].append(wall)
-            samples['cpu'].append(cpu)
-            refused += result is None
+            runs = [True, False] if baseline else [True]
+            if request % 2:
+                runs.reverse()
+            answers = {}
+            for prepared in runs:
+                result, wall, cpu = timed(lambda: certify_or_refuse(
+                    route, robot_tube, grants, tolerance, prepared))
+                answers[prepared] = answer_of(result)
+                samples['wall' if prepared else 'base_wall'].append(wall)
+                samples['cpu' if prepared else 'base_cpu'].append(cpu)
+            if baseline and answers[True] != answers[False]:
+                print(f'  MISMATCH: request {request} at {count} grants: the fast path '
+                      'answers differently from the baseline')
+                status = 1
+            refused += answers[True] is None
             reference, _, cpu = timed(lambda: route_reference('new', route, robot_tube))
             samples['reference'].append(cpu)
-            _, _, cpu = timed(lambda: [RobotPieces(grant.pieces) for grant in grants])
-            samples['prepare'].append(cpu)
             new_pieces = reference[3]
+            prepared_route, _, cpu = timed(lambda: RobotPieces(new_pieces))
+            samples['prepare'].append(cpu)
             pieces.append(len(new_pieces))
-
-            def offline_windows() -> dict[str, list[tuple[float, float]]]:
-                return {grant.robot: fleet_windows({grant.robot: list(grant.pieces),
-                                                    'new': new_pieces},
-                                                   grant.gamma + robot_tube.gamma)
-                        [(grant.robot, 'new')] for grant in grants}
-
-            offline, wall, cpu = timed(offline_windows)
-            samples['offline_wall'].append(wall)
-            samples['offline_cpu'].append(cpu)
-            if result is not None and offline != result.exact_windows:
-                print(f'  MISMATCH: request {request} at {count} grants: the certified '
-                      'windows differ from fleet_windows')
-                status = 1
-        ratio = float(np.median(samples['cpu']) / np.median(samples['offline_cpu']))
+            skipped.append(sum(swept_boxes_apart(grant.prepared_pieces, prepared_route,
+                                                 grant.gamma + robot_tube.gamma)
+                               for grant in grants))
+            if offline and answers[True] is not None:
+                found = {grant.robot: fleet_windows({grant.robot: list(grant.pieces),
+                                                     'new': new_pieces},
+                                                    grant.gamma + robot_tube.gamma)
+                         [(grant.robot, 'new')] for grant in grants}
+                if found != answers[True][2]:
+                    print(f'  MISMATCH: request {request} at {count} grants: the certified '
+                          'windows differ from fleet_windows')
+                    status = 1
+        if baseline:
+            p50 = np.median(samples['base_cpu']) / np.median(samples['cpu'])
+            p99 = np.percentile(samples['base_cpu'], 99) / np.percentile(samples['cpu'], 99)
+            ratios = f'{p50:5.2f}, {p99:5.2f}'
+            base = f'{percentiles(samples["base_wall"])}, {percentiles(samples["base_cpu"])}'
+        else:
+            ratios, base = '-', '-'
         print(f'  {count:6d} | {percentiles(samples["wall"])}, {percentiles(samples["cpu"])} '
+              f'| {base} | {ratios} '
               f'| {1e3 * np.median(samples["reference"]):4.0f} ms, '
-              f'{1e3 * np.median(samples["prepare"]):4.0f} ms | '
-              f'{percentiles(samples["offline_wall"])}, '
-              f'{percentiles(samples["offline_cpu"])} | {ratio:5.2f} | '
-              f'{refused}/{repeats} | {int(np.median(pieces))}')
+              f'{1e3 * np.median(samples["prepare"]):4.1f} ms | '
+              f'{int(np.median(skipped))}/{count} | {refused}/{repeats} | '
+              f'{int(np.median(pieces))}')
     return status
 
 
@@ -212,10 +248,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--repeats', type=int, default=20,
                         help='requests per grant count (default 20)')
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--baseline', action='store_true',
+                        help='also certify every request by the slow path '
+                             '(prepared=False) and print the ratio')
+    parser.add_argument('--offline', action='store_true',
+                        help='also check the windows against fleet_windows (untimed)')
     args = parser.parse_args(argv)
     if args.repeats < 1 or any(count < 0 for count in args.grants):
         parser.error('expected --repeats >= 1 and grant counts >= 0')
-    return run(args.grants, args.repeats, args.seed)
+    return run(args.grants, args.repeats, args.seed, args.baseline, args.offline)
 
 
 if __name__ == '__main__':

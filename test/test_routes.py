@@ -29,10 +29,14 @@ from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.common.trajectory import TubePiece
 from skidsync_ros.core.io.delays import DelaysData, load_delays
 from skidsync_ros.core.io.scenario import load_scenario
+from skidsync_ros.core.offline.windows import candidate_piece_pairs, pair_windows
+from skidsync_ros.core.offline.windows.fleet import prepared_pair_windows
+from skidsync_ros.core.offline.windows.pieces import RobotPieces
+from skidsync_ros.core.offline.windows.pruning import swept_boxes_apart
 from skidsync_ros.core.online.routes import (certify_route, CertifiedRoute, quantised_route,
                                              ROUTE_RESOLUTION_M, route_digest,
-                                             route_grant, RobotTube, RouteGrant,
-                                             tube_from_delays)
+                                             route_grant, route_reference, RobotTube,
+                                             RouteGrant, tube_from_delays)
 from skidsync_ros.core.online.scheduler import (earliest_start, NoFeasibleStartError,
                                                 windows_for_mode)
 
@@ -496,3 +500,113 @@ def test_a_grant_names_its_route(
         np.testing.assert_array_equal(mine.start, theirs.start)
         assert (mine.t_start, mine.t_end, mine.margin) == (theirs.t_start, theirs.t_end,
                                                            theirs.margin)
+
+
+# --------------------------------------------------------------------------- fast paths
+
+def random_route(rng: np.random.Generator, robot_tube: RobotTube, centre: Sequence[float],
+                 segments: int) -> np.ndarray:
+    """
+    Draw a seeded random route across a disc of radius 6 m around ``centre``.
+
+    It starts on the disc's rim heading for the centre (+-20 deg), then turns by up to
+    30 deg per corner (2-3.5 m segments), so routes of one disc cross inside it, away
+    from each other's start and goal; redrawn until the tube absorbs every corner.
+    """
+    for _ in range(200):
+        bearing = rng.uniform(-math.pi, math.pi)
+        points = [np.asarray(centre) + 6.0 * np.array([math.cos(bearing), math.sin(bearing)])]
+        heading = bearing + math.pi + rng.uniform(-math.radians(20.0), math.radians(20.0))
+        for _ in range(segments):
+            points.append(points[-1] + rng.uniform(2.0, 3.5) * np.array(
+                [math.cos(heading), math.sin(heading)]))
+            heading += rng.uniform(-math.radians(30.0), math.radians(30.0))
+        route = np.round(np.asarray(points), 3)
+        try:
+            route_grant('draw', route, robot_tube, 0.0)
+        except InputError:
+            continue
+        return route
+    raise AssertionError('no admissible random route in 200 draws')
+
+
+def answer(robot: str, route: np.ndarray, robot_tube: RobotTube, request: float,
+           grants: Sequence[RouteGrant], prepared: bool
+           ) -> tuple[object, ...]:
+    """Return what a certification decides: start, binding, windows; or the refusal."""
+    try:
+        found = certify_route(robot, route, robot_tube, request, grants, 0.5,
+                              prepared=prepared)
+    except NoFeasibleStartError as error:
+        return ('refused', str(error))
+    return (found.start_time, found.decision.binding, found.windows, found.exact_windows,
+            found.route_digest)
+
+
+@pytest.mark.parametrize('seed', [3, 11])
+def test_fast_paths_give_the_slow_paths_answers(mixed: tuple[RobotTube, RobotTube],
+                                                seed: int) -> None:
+    """Prepared grants, the route prepared once and the swept-box skip change no bit."""
+    rng = np.random.default_rng(seed)
+    grants: list[RouteGrant] = []
+    skipped = conflicting = refusals = waited = 0
+    for index in range(7):
+        robot_tube = mixed[index % 2]
+        # Two discs 30 m apart: a grant of the other disc is skipped whole.
+        centre = (10.0, 10.0) if index % 3 else (40.0, 10.0)
+        route = random_route(rng, robot_tube, centre, int(rng.integers(3, 6)))
+        robot = f'r{index}'
+        request = float(rng.uniform(0.0, 4.0))
+        fast = answer(robot, route, robot_tube, request, grants, prepared=True)
+        slow = answer(robot, route, robot_tube, request, grants, prepared=False)
+        assert fast == slow
+        refusals += fast[0] == 'refused'
+        _, _, _, pieces = route_reference(robot, route, robot_tube)
+        for grant in grants:
+            distance = grant.gamma + robot_tube.gamma
+            apart = swept_boxes_apart(grant.prepared_pieces, RobotPieces(pieces), distance)
+            skipped += apart
+            if apart:   # the claim behind the skip: no piece pair survives the box test
+                assert candidate_piece_pairs(grant.pieces, pieces, distance) == []
+            conflicting += bool(pair_windows(grant.pieces, pieces, distance))
+        if fast[0] == 'refused':
+            grants.append(route_grant(robot, route, robot_tube, request))
+            continue
+        certified = certify_route(robot, route, robot_tube, request, grants, 0.5)
+        grant = certified.grant()
+        assert grant.prepared_pieces is certified.prepared_pieces
+        grants.append(grant)
+        waited += certified.start_time > request
+    # The fleet exercised both branches: some grants skipped whole, some windows found.
+    assert skipped > 0 and conflicting > 0 and waited > 0, (skipped, conflicting, waited)
+    assert refusals < 7
+
+
+def test_the_swept_box_skip_at_its_boundary(mixed: tuple[RobotTube, RobotTube]) -> None:
+    """A route moved to within a hair of the skip's edge: both sides of it agree."""
+    paper, large = mixed
+    grant = route_grant('g', [[1.0, 1.0], [6.0, 1.0]], large, 0.0)
+    box_high = grant.prepared_pieces.swept_high
+    assert box_high is not None
+    base = np.array([[1.0, 0.0], [6.0, 0.0]])
+    _, _, _, probe = route_reference('p', base, paper)
+    probe_low = RobotPieces(probe).swept_low
+    assert probe_low is not None
+    distance = grant.gamma + paper.gamma
+    # Shift the probe up so that its swept box starts at box_high + distance, +- a hair.
+    lift = float(box_high[1] + distance - probe_low[1])
+    outcomes = set()
+    for hair in (-1e-3, -1e-9, 0.0, 1e-9, 1e-3):
+        route = base + np.array([0.0, round(lift + hair, 4)])
+        _, _, _, pieces = route_reference('p', route, paper)
+        apart = swept_boxes_apart(grant.prepared_pieces, RobotPieces(pieces), distance)
+        outcomes.add(apart)
+        windows = pair_windows(grant.pieces, pieces, distance)
+        assert prepared_pair_windows(grant.prepared_pieces, RobotPieces(pieces),
+                                     distance) == windows
+        # Parallel, axis-aligned routes: the boxes are the sets' own extents, so the skip
+        # is tight: within the distance the robots do conflict (at their dwells).
+        assert apart == (windows == [])
+        assert (answer('p', route, paper, 0.0, [grant], prepared=True)
+                == answer('p', route, paper, 0.0, [grant], prepared=False))
+    assert outcomes == {True, False}

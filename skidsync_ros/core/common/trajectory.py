@@ -14,6 +14,7 @@ fraction alpha of a segment is at time ``t_start + alpha * duration`` (paper-not
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
 import functools
 import math
@@ -71,10 +72,15 @@ class TimedTrajectory:
         """Time from departure to arrival at the last waypoint, seconds."""
         return float(self.times[-1])
 
-    @property
+    @functools.cached_property
     def segment_count(self) -> int:
-        """Return number of straight segments."""
+        """Return number of straight segments (computed once)."""
         return int(len(self.waypoints) - 1)
+
+    @functools.cached_property
+    def _time_list(self) -> list[float]:
+        """Return the waypoint times as plain floats, for :meth:`segment_at`'s bisection."""
+        return [float(t) for t in self.times]
 
     def turn_angles(self) -> np.ndarray:
         """Signed heading change at each interior waypoint, radians, in [-pi, pi)."""
@@ -82,8 +88,16 @@ class TimedTrajectory:
                          for a, b in zip(self.headings[:-1], self.headings[1:])])
 
     def segment_at(self, t: float) -> int:
-        """Index of the segment active at time t (clamped to the first and last)."""
-        index = int(np.searchsorted(self.times, t, side='right')) - 1
+        """
+        Index of the segment active at time t (clamped to the first and last).
+
+        ``np.searchsorted(times, t, side='right') - 1``, by a bisection on plain floats
+        (the same comparisons; NaN keeps numpy's answer).
+        """
+        if t != t:
+            index = int(np.searchsorted(self.times, t, side='right')) - 1
+        else:
+            index = bisect.bisect_right(self._time_list, t) - 1
         return min(max(index, 0), self.segment_count - 1)
 
     @functools.cached_property

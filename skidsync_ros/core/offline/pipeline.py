@@ -282,9 +282,11 @@ def robot_pieces(trajectory: TimedTrajectory, tube: Tube, levels: np.ndarray,
     headings = trajectory.headings
     pieces: list[TubePiece] = []
     group: list[tuple[float, float, int, float]] = []
+    group_segments: set[int] = set()
+    # The spread of a group depends only on its set of segments: computed once per set.
+    spreads: dict[frozenset[int], float] = {}
 
-    def heading_set(items: list[tuple[float, float, int, float]]) -> list[float]:
-        segments = {item[2] for item in items}
+    def heading_set(segments: set[int] | frozenset[int]) -> list[float]:
         neighbours = {s + d for s in segments for d in (-1, 1)
                       if 0 <= s + d < trajectory.segment_count}
         return [float(headings[s]) for s in sorted(segments | neighbours)]
@@ -306,7 +308,7 @@ def robot_pieces(trajectory: TimedTrajectory, tube: Tube, levels: np.ndarray,
                 chord_point = start + (t - t0) / (t1 - t0) * (end - start)
                 deviation = max(deviation, float(np.linalg.norm(
                     trajectory.position_at(t) - chord_point)))
-        angles = heading_set(group)
+        angles = heading_set(group_segments)
         offsets = [wrap_angle(a - angles[0]) for a in angles]
         middle = angles[0] + 0.5 * (max(offsets) + min(offsets))
         level = group[0][3]
@@ -317,12 +319,19 @@ def robot_pieces(trajectory: TimedTrajectory, tube: Tube, levels: np.ndarray,
                                 shape=factor * base, margin=margin + deviation,
                                 segment=group[0][2]))
         group.clear()
+        group_segments.clear()
+
+    def spread_with(segment: int) -> float:
+        key = frozenset(group_segments | {segment})
+        if key not in spreads:
+            spreads[key] = spread(heading_set(key))
+        return spreads[key]
 
     for atom in atoms:
-        if group and (atom[3] != group[-1][3]
-                      or spread(heading_set(group + [atom])) > CHORD_GROUP_SPREAD):
+        if group and (atom[3] != group[-1][3] or spread_with(atom[2]) > CHORD_GROUP_SPREAD):
             flush()
         group.append(atom)
+        group_segments.add(atom[2])
     flush()
     first_shape = world_shape(tube.xy_shape, float(headings[0]))
     last_level = float(levels[-1, 1])

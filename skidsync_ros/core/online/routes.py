@@ -17,7 +17,12 @@ only each robot type's tube; a robot sends its route with its request and the co
 3. computes the exact windows (:func:`skidsync_ros.core.offline.windows.pair_windows`,
    eqs. 22-36 with the SOCPs of paper-notes 3) against every grant that still counts, and
    only those, widened by the departure tolerance
-   (:func:`skidsync_ros.core.offline.pipeline.widen_windows`);
+   (:func:`skidsync_ros.core.offline.pipeline.widen_windows`). Every grant keeps its
+   pieces prepared for the solvers (:attr:`RouteGrant.prepared_pieces`), the route's are
+   prepared once per request, and a grant whose swept box is farther than the safety
+   distance from the route's is skipped before any piece pair
+   (:func:`skidsync_ros.core.offline.windows.fleet.prepared_pair_windows`): the windows
+   are the same as :func:`~skidsync_ros.core.offline.windows.pair_windows` gives;
 4. takes the earliest start at or after the request with the scheduler's exact rule
    (:func:`skidsync_ros.core.online.scheduler.earliest_start`, eqs. 37-41).
 
@@ -36,11 +41,12 @@ Departures from the printed paper, beyond those of the offline phase:
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+import functools
 import hashlib
 import math
 import struct
-from typing import Mapping, Sequence
+from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -54,6 +60,8 @@ from skidsync_ros.core.offline.pipeline import (intersample_margin, prepare_refe
                                                 robot_pieces, stop_margin, widen_windows)
 from skidsync_ros.core.offline.tube import noise_input_bound, scenario_model, Tube
 from skidsync_ros.core.offline.windows import pair_windows
+from skidsync_ros.core.offline.windows.fleet import prepared_pair_windows
+from skidsync_ros.core.offline.windows.pieces import RobotPieces
 from skidsync_ros.core.online.scheduler import earliest_start, MODES, StartDecision
 
 #: Resolution of a route's poses, metres: they are rounded to the nearest multiple of it
@@ -112,6 +120,10 @@ class RouteGrant:
     route_digest
         the digest of its certified route (:func:`route_digest`), for the record.
 
+    A grant's pieces are prepared for the window solvers once
+    (:attr:`prepared_pieces`), not on every request that counts it; the pieces must not
+    be changed in place.
+
     """
 
     robot: str
@@ -119,6 +131,17 @@ class RouteGrant:
     start: float
     gamma: float
     route_digest: str = ''
+
+    @functools.cached_property
+    def prepared_pieces(self) -> RobotPieces:
+        """
+        Return the pieces prepared for the solvers (validated, factors, boxes), once.
+
+        :meth:`CertifiedRoute.grant` hands over the ones its certification prepared and
+        :func:`route_grant` prepares them when it rebuilds a grant; a grant built
+        directly prepares them on first use.
+        """
+        return RobotPieces(self.pieces)
 
 
 @dataclass(frozen=True)
@@ -156,6 +179,9 @@ class CertifiedRoute:
         its tube pieces, dwell at the start and at the goal included.
     gamma
         the robot's footprint radius, metres.
+    prepared_pieces
+        the pieces prepared for the solvers (None from the slow path), handed to the
+            grant.
 
     """
 
@@ -172,11 +198,17 @@ class CertifiedRoute:
     levels: np.ndarray
     pieces: tuple[TubePiece, ...]
     gamma: float
+    prepared_pieces: Optional[RobotPieces] = field(default=None, compare=False, repr=False)
 
     def grant(self) -> RouteGrant:
-        """Return the grant this certificate gives, for the next requests to count."""
-        return RouteGrant(self.robot, self.pieces, self.start_time, self.gamma,
-                          self.route_digest)
+        """Return the grant this certificate gives, its pieces already prepared."""
+        grant = RouteGrant(self.robot, self.pieces, self.start_time, self.gamma,
+                           self.route_digest)
+        if self.prepared_pieces is not None:
+            # Seeds the cached property (functools.cached_property keeps its value in
+            # the instance's __dict__ under its name), so the grant never prepares again.
+            grant.__dict__['prepared_pieces'] = self.prepared_pieces
+        return grant
 
 
 def quantised_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
@@ -329,8 +361,10 @@ def route_grant(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
     no window is computed again. The same :class:`InputError` as :func:`route_reference`.
     """
     _, _, _, pieces = route_reference(robot, poses, robot_tube)
-    return RouteGrant(robot, tuple(pieces), float(start), robot_tube.gamma,
-                      route_digest(robot, poses))
+    grant = RouteGrant(robot, tuple(pieces), float(start), robot_tube.gamma,
+                       route_digest(robot, poses))
+    grant.prepared_pieces  # prepared now, once, not on the first request that counts it
+    return grant
 
 
 def _check_grants(robot: str, grants: Sequence[RouteGrant]) -> list[RouteGrant]:
@@ -359,7 +393,7 @@ def _check_grants(robot: str, grants: Sequence[RouteGrant]) -> list[RouteGrant]:
 def certify_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
                   robot_tube: RobotTube, request_time: float,
                   grants: Sequence[RouteGrant], departure_tolerance: float,
-                  mode: str = 'exact') -> CertifiedRoute:
+                  mode: str = 'exact', prepared: bool = True) -> CertifiedRoute:
     """
     Certify a robot's route against the grants that count and give its earliest start.
 
@@ -382,6 +416,15 @@ def certify_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
     mode
         ``'exact'``: the union of windows; ``'hull'``: the paper's single interval per
             pair (eq. 36).
+    prepared
+        True (the default): the grants' prepared pieces, the route's prepared once, and
+            the swept-box skip
+            (:func:`~skidsync_ros.core.offline.windows.fleet.prepared_pair_windows`).
+            False: the slow path, kept for the benchmark's
+            ``--baseline`` and the tests that compare both:
+            :func:`~skidsync_ros.core.offline.windows.pair_windows` on the raw pieces,
+            which prepares both robots' pieces again for every grant and box-tests every
+            piece pair. The answers are the same (``test_routes.py``).
 
     Returns
     -------
@@ -412,9 +455,14 @@ def certify_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
     quantised, trajectory, levels, pieces = route_reference(robot, poses, robot_tube)
     gamma = robot_tube.gamma
     exact: dict[str, list[Interval]] = {}
+    route_prepared = RobotPieces(pieces) if prepared else None
     for grant in others:
-        exact[grant.robot] = pair_windows(grant.pieces, pieces, grant.gamma + gamma,
-                                          method='exact')
+        if route_prepared is not None:
+            exact[grant.robot] = prepared_pair_windows(grant.prepared_pieces, route_prepared,
+                                                       grant.gamma + gamma, method='exact')
+        else:
+            exact[grant.robot] = pair_windows(grant.pieces, pieces, grant.gamma + gamma,
+                                              method='exact')
     widened = widen_windows({(other, robot): intervals for other, intervals in exact.items()},
                             tolerance)
     windows: dict[str, list[Interval]] = {}
@@ -434,4 +482,5 @@ def certify_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
                           request_time=request_time, start_time=decision.start_time,
                           decision=decision, windows=windows, exact_windows=exact,
                           poses=quantised, trajectory=trajectory, levels=levels,
-                          pieces=tuple(pieces), gamma=gamma)
+                          pieces=tuple(pieces), gamma=gamma,
+                          prepared_pieces=route_prepared)

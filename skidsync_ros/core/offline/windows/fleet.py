@@ -30,7 +30,7 @@ from skidsync_ros.core.offline.windows.exact import exact_window
 from skidsync_ros.core.offline.windows.outer import outer_window
 from skidsync_ros.core.offline.windows.paper import paper_window
 from skidsync_ros.core.offline.windows.pieces import check_safety_distance, RobotPieces
-from skidsync_ros.core.offline.windows.pruning import candidate_pairs
+from skidsync_ros.core.offline.windows.pruning import candidate_pairs, swept_boxes_apart
 from skidsync_ros.core.offline.windows.unions import MERGE_TOLERANCE
 
 METHODS = ('exact', 'paper')
@@ -75,6 +75,29 @@ def pair_windows(pieces_i: Sequence[TubePiece], pieces_j: Sequence[TubePiece],
     return _robot_pair_windows(RobotPieces(pieces_i), RobotPieces(pieces_j),
                                safety_distance, method, sampling_time, nominal_speed,
                                skip_covered)
+
+
+def prepared_pair_windows(robot_i: RobotPieces, robot_j: RobotPieces,
+                          safety_distance: float, method: str = 'exact',
+                          sampling_time: Optional[float] = None,
+                          nominal_speed: Optional[float] = None,
+                          skip_covered: bool = True) -> list[Interval]:
+    """
+    :func:`pair_windows` on pieces prepared once (:class:`RobotPieces`), the same union.
+
+    For callers that meet one robot in many pairs (route mode keeps every grant's prepared
+    pieces with the grant and prepares the asking route's once per request). A pair whose
+    swept boxes are apart by more than the distance
+    (:func:`~skidsync_ros.core.offline.windows.pruning.swept_boxes_apart`) has no candidate
+    piece pair, so it returns ``[]`` at once, as :func:`pair_windows` would after testing
+    every box.
+    """
+    check_safety_distance(safety_distance)
+    _check_method(method, sampling_time, nominal_speed)
+    if swept_boxes_apart(robot_i, robot_j, safety_distance):
+        return []
+    return _robot_pair_windows(robot_i, robot_j, safety_distance, method, sampling_time,
+                               nominal_speed, skip_covered)
 
 
 def _robot_pair_windows(robot_i: RobotPieces, robot_j: RobotPieces, safety_distance: float,

@@ -98,12 +98,23 @@ def prepare_piece(piece: TubePiece) -> PreparedPiece:
 
 
 class RobotPieces:
-    """One robot's prepared pieces and their bounding boxes as arrays."""
+    """
+    One robot's prepared pieces, their bounding boxes as arrays, and their swept box.
+
+    Prepared once, a robot's pieces serve every pair it is in (the offline pool prepares
+    each robot once per process; route mode keeps a grant's with the grant). The swept
+    box (``swept_low``, ``swept_high``: the box of every piece's padded box, margins
+    included; None without pieces) contains everything the robot's tube sets ever cover.
+    The pieces must not be changed in place once prepared.
+    """
 
     def __init__(self, pieces: Sequence[TubePiece]) -> None:
         self.pieces = [prepare_piece(piece) for piece in pieces]
         self.low = np.array([p.low for p in self.pieces]).reshape(-1, 2)
         self.high = np.array([p.high for p in self.pieces]).reshape(-1, 2)
+        self.swept_low: Optional[np.ndarray] = self.low.min(axis=0) if self.pieces else None
+        self.swept_high: Optional[np.ndarray] = (self.high.max(axis=0) if self.pieces
+                                                 else None)
 
 
 def check_safety_distance(safety_distance: float) -> None:

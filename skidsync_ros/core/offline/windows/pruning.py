@@ -90,6 +90,25 @@ def pieces_may_conflict(piece_i: TubePiece, piece_j: TubePiece,
     return _may_conflict(prepare_piece(piece_i), prepare_piece(piece_j), safety_distance)
 
 
+def swept_boxes_apart(robot_i: RobotPieces, robot_j: RobotPieces,
+                      safety_distance: float) -> bool:
+    """
+    Return True if the two robots' swept boxes, one padded by the distance, do not meet.
+
+    The swept box of a robot (:class:`~skidsync_ros.core.offline.windows.pieces.RobotPieces`)
+    contains every piece's padded box, so when they are apart on an axis, every piece pair
+    fails the box test of :func:`candidate_pairs` on that axis (``min low > max high + d``
+    implies ``low_a > high_b + d`` for every a and b, in floating point too: addition is
+    monotonic): no pair is a candidate and the windows are empty. A robot without pieces
+    is apart from everything.
+    """
+    if robot_i.swept_low is None or robot_j.swept_low is None:
+        return True
+    assert robot_i.swept_high is not None and robot_j.swept_high is not None
+    return bool(np.any(robot_i.swept_low > robot_j.swept_high + safety_distance)
+                or np.any(robot_j.swept_low > robot_i.swept_high + safety_distance))
+
+
 def candidate_pairs(robot_i: RobotPieces, robot_j: RobotPieces,
                     safety_distance: float) -> list[tuple[int, int]]:
     """Index pairs that pass the pre-check: boxes vectorised, then capsules."""
