@@ -25,6 +25,7 @@ from skidsync_ros.core.io import scenario as scenario_module
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.io.scenario import (load_scenario, parse_scenario, RobotGeometry, Scenario,
                                            valid_robot_name)
+from support.regressions import expectation
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / 'config' / 'examples' / 'minimal_scenario.yaml'
@@ -843,20 +844,6 @@ def test_fuzz_random_file_contents(tmp_path: Path, content: bytes) -> None:
 # --- regressions ------------------------------------------------------------------------
 
 REGRESSION_FILES = sorted(REGRESSIONS.glob('scenario_*.yaml'))
-
-
-def expectation(path: Path) -> tuple[str, Optional[str], list[str]]:
-    """Read the '# expect:' and '# message:' header lines of a regression file."""
-    outcome, key, fragments = '', None, []
-    for line in path.read_bytes().decode('utf-8', errors='replace').splitlines():
-        if line.startswith('# expect: '):
-            words = line[len('# expect: '):].split()
-            outcome = words[0]
-            if len(words) > 1:
-                key = None if words[1] == '-' else words[1]
-        elif line.startswith('# message: '):
-            fragments.append(line[len('# message: '):])
-    return outcome, key, fragments
 
 
 def test_regression_files_exist() -> None:
