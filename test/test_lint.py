@@ -5,7 +5,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PATHS = [str(ROOT / name) for name in ('skidsync_ros', 'test', 'benchmarks', 'launch')]
+PATHS = [str(ROOT / name)
+         for name in ('skidsync_ros', 'test', 'benchmarks', 'launch', 'scripts')]
 
 
 @pytest.mark.flake8

@@ -14,7 +14,7 @@ pytestmark = pytest.mark.pure
 
 @pytest.mark.parametrize('yaw', np.linspace(-math.pi + 1e-9, math.pi - 1e-9, 37))
 def test_round_trip(yaw: float) -> None:
-    """yaw -> quaternion -> yaw is the identity on (-pi, pi), and the quaternion is unit."""
+    """Yaw to quaternion to yaw is the identity on (-pi, pi), and the quaternion is unit."""
     quaternion = quaternion_of_yaw(yaw)
     assert math.isclose(sum(c * c for c in quaternion), 1.0, rel_tol=1e-12)
     assert yaw_of_quaternion(*quaternion) == pytest.approx(yaw, abs=1e-12)
