@@ -285,6 +285,8 @@ def robot_pieces(trajectory: TimedTrajectory, tube: Tube, levels: np.ndarray,
     group_segments: set[int] = set()
     # The spread of a group depends only on its set of segments: computed once per set.
     spreads: dict[frozenset[int], float] = {}
+    # Neighbouring groups share headings: each rotated shape is computed once.
+    shapes: dict[tuple[float, float], np.ndarray] = {}
 
     def heading_set(segments: set[int] | frozenset[int]) -> list[float]:
         neighbours = {s + d for s in segments for d in (-1, 1)
@@ -303,23 +305,29 @@ def robot_pieces(trajectory: TimedTrajectory, tube: Tube, levels: np.ndarray,
         start = trajectory.position_at(t0)
         end = trajectory.position_at(t1)
         deviation = 0.0
-        for atom in group:
-            for t in (atom[0], atom[1]):
-                chord_point = start + (t - t0) / (t1 - t0) * (end - start)
-                deviation = max(deviation, float(np.linalg.norm(
-                    trajectory.position_at(t) - chord_point)))
+        # Each atom's ends, every time once (an atom starts where the previous one ends);
+        # the gap's norm is np.linalg.norm's sqrt(gap . gap).
+        for t in dict.fromkeys(t for atom in group for t in (atom[0], atom[1])):
+            gap = trajectory.position_at(t) - (start + (t - t0) / (t1 - t0) * (end - start))
+            deviation = max(deviation, math.sqrt(float(gap.dot(gap))))
         angles = heading_set(group_segments)
         offsets = [wrap_angle(a - angles[0]) for a in angles]
         middle = angles[0] + 0.5 * (max(offsets) + min(offsets))
         level = group[0][3]
         level_shape = level * tube.xy_shape
         base = world_shape(level_shape, middle)
-        factor = _contain_factor(base, [world_shape(level_shape, a) for a in angles])
+        factor = _contain_factor(base, [rotated(level, level_shape, a) for a in angles])
         pieces.append(TubePiece(start=start, end=end, t_start=t0, t_end=t1,
                                 shape=factor * base, margin=margin + deviation,
                                 segment=group[0][2]))
         group.clear()
         group_segments.clear()
+
+    def rotated(level: float, level_shape: np.ndarray, angle: float) -> np.ndarray:
+        key = (level, angle)
+        if key not in shapes:
+            shapes[key] = world_shape(level_shape, angle)
+        return shapes[key]
 
     def spread_with(segment: int) -> float:
         key = frozenset(group_segments | {segment})
