@@ -8,7 +8,7 @@ from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
 
-from fixtures import make_delays
+from support.fixtures import make_delays
 from skidsync_ros.core.online.control import (ARRIVED, MISSED_DEPARTURE, TRACKING,
                                               TrackingController, WAITING, saturate,
                                               tracking_error, trajectory_from_stamps)

@@ -31,7 +31,7 @@ from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 
-from fixtures import make_delays
+from support.fixtures import make_delays
 from skidsync_ros.core.io.delays import write_delays
 from skidsync_ros.nodes.coordinator import Coordinator
 from skidsync_ros.nodes.monitor import MonitorNode

@@ -34,7 +34,7 @@ from skidsync_ros.core.online.grants import GrantBook
 from skidsync_ros.core.offline.pipeline import run_offline
 from skidsync_ros.core.io.scenario import load_scenario
 from skidsync_ros.tools import experiment
-from fixtures import small_scenario
+from support.fixtures import small_scenario
 
 DOMAINS = ('86', '87')
 SEED = 3

@@ -26,7 +26,7 @@ from skidsync_ros.core.io.scenario import parse_scenario
 from skidsync_ros.core.common.trajectory import TimedTrajectory
 from skidsync_ros.core.offline.tube import Tube
 from skidsync_ros.core.offline.verification import exact_step
-from fixtures import small_scenario
+from support.fixtures import small_scenario
 
 FIXTURE = Path(__file__).parent / 'regressions' / 'tube_linear_certificate_96c5a40.yaml'
 

@@ -36,7 +36,7 @@ from skidsync_ros.core.offline.windows import (alpha_grid_size, candidate_piece_
                                                interval_hull, negate_intervals, pair_windows)
 from skidsync_ros.core.offline.verification import sampled_invariance_check, tube_from_delays
 from skidsync_ros.tools import offline as offline_tool
-from fixtures import small_scenario
+from support.fixtures import small_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_SCENARIO = ROOT / 'config' / 'paper_scenario.yaml'

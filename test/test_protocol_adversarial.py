@@ -46,7 +46,7 @@ from skidsync_ros.core.online.scheduler import windows_for_mode
 from skidsync_ros.nodes.runtime import clock_rejections
 
 sys.path.insert(0, os.path.dirname(__file__))
-from fixtures import make_delays  # noqa: E402
+from support.fixtures import make_delays  # noqa: E402
 from test_coordinator import (  # noqa: E402
     call, coordinator, coordinator_process, Harness, SimClock, TIMEOUT, wait_for)
 

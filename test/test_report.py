@@ -28,7 +28,7 @@ from skidsync_ros.core.io.bagio import (plain_json, PlanSample, read_bag, Record
                                         write_bag)
 from skidsync_ros.core.common.errors import InputError
 
-from fixtures import make_delays
+from support.fixtures import make_delays
 
 pytestmark = pytest.mark.pure
 

@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
 
-from fixtures import make_delays
+from support.fixtures import make_delays
 from skidsync_ros.core.io.delays import DelaysData
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.online.safety import (alarm_message, alarm_values, along_track_extent,

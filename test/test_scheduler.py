@@ -29,7 +29,7 @@ from skidsync_ros.core.online.scheduler import (AGREEMENT_TOLERANCE, Binding, ea
                                                 windows_for_mode)
 
 sys.path.insert(0, os.path.dirname(__file__))
-from fixtures import make_delays  # noqa: E402
+from support.fixtures import make_delays  # noqa: E402
 
 INF = math.inf
 PROPERTY = settings(max_examples=250, deadline=None, derandomize=True,

@@ -35,7 +35,7 @@ from skidsync_ros.core.offline.verification import (ellipsoid_surface_samples, e
                                                     lmi_certificate, noise_map, random_arrivals,
                                                     sampled_invariance_check,
                                                     worst_case_invariance_check)
-from fixtures import small_scenario
+from support.fixtures import small_scenario
 
 SMALL = small_scenario('small_test', [
     {'name': 'a', 'waypoints_m': [[1.0, 2.0], [10.0, 2.0], [10.0, 10.0]]},
