@@ -254,7 +254,7 @@ def test_kill_between_grants_and_restart(tmp_path: FilePath) -> None:
 @pytest.mark.ros
 @pytest.mark.multiprocess
 def test_kill_at_random_moments_during_bursts(tmp_path: FilePath) -> None:
-    """Bursts of concurrent requests; SIGKILL at a seeded random moment in each burst."""
+    """Bursts of requests; SIGKILL with a whole burst pending, then at random moments."""
     data = random_fleet(22, 10)
     delays, state = tmp_path / 'delays.yaml', tmp_path / 'state.json'
     write_delays(delays, data)
@@ -274,8 +274,12 @@ def test_kill_at_random_moments_during_bursts(tmp_path: FilePath) -> None:
                 break
             for robot in pending:
                 assert run.client(robot).wait_for_service(timeout_sec=TIMEOUT)
-            # Kill when the k-th answer arrives (k seeded random, leaving at least one
-            # request queued), after a seeded random extra of up to 2 ms.
+            # Cycle 0: the coordinator is stopped (SIGSTOP) before the burst is sent and
+            # killed while stopped, so every request of the burst is pending at the kill
+            # (the coverage the guard below asks for, whatever the machine's speed).
+            # Cycles 1 and 2: kill when the k-th answer arrives (k seeded random, leaving
+            # at least one request queued), after a seeded random extra of up to 2 ms.
+            stopped_burst = cycle == 0
             kill_after = int(rng.integers(1, len(pending))) if len(pending) > 1 else 0
             extra = float(rng.uniform(0.0, 0.002))
             answers: list[int] = []
@@ -283,15 +287,20 @@ def test_kill_at_random_moments_during_bursts(tmp_path: FilePath) -> None:
 
             def on_answer(_future: Any) -> None:
                 answers.append(1)
-                if cycle < 3 and len(answers) == kill_after:
+                if 0 < cycle < 3 and len(answers) == kill_after:
                     threading.Event().wait(extra)
                     run.process.send_signal(signal.SIGKILL)
                     killed.set()
+            if stopped_burst:
+                run.process.send_signal(signal.SIGSTOP)
             futures = {robot: run.client(robot).call_async(Trigger.Request())
                        for robot in pending}
             for future in futures.values():
                 future.add_done_callback(on_answer)
-            if cycle < 3 and kill_after:
+            if stopped_burst:
+                run.process.send_signal(signal.SIGKILL)
+                run.process.wait(timeout=TIMEOUT)
+            elif cycle < 3 and kill_after:
                 assert killed.wait(TIMEOUT)
                 run.process.wait(timeout=TIMEOUT)
             else:
