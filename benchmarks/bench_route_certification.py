@@ -42,7 +42,10 @@ pair too, and its windows must equal the certified ones. Two parts of the fast p
 timed apart: the route's own reference and pieces
 (:func:`~skidsync_ros.core.online.routes.route_reference`) and the preparation of its
 pieces for the solvers; the grants skipped by the swept-box test
-(:func:`skidsync_ros.core.offline.windows.pruning.swept_boxes_apart`) are counted. Wall
+(:func:`skidsync_ros.core.offline.windows.pruning.swept_boxes_apart`) are counted. The
+fast path refuses a route at the first grant whose window forbids every later start, so
+refused requests cost less than granted ones: the CPU time of the granted requests alone
+is printed too. Wall
 clock and CPU time (of this process) are both printed: on a loaded machine the wall clock
 also counts the waits for a core. The first certification of the run is a warm-up (cvxpy
 builds its problems) and is not timed. Exit status 1 if any answer differs.
@@ -181,14 +184,15 @@ def run(counts: list[int], repeats: int, seed: int, baseline: bool, offline: boo
           f'{types[1].gamma:.4f} m, departure tolerance {tolerance:g} s')
     print('  grants | certify_route wall, cpu | baseline (prepared=False) wall, cpu | '
           'ratio baseline/fast cpu p50, p99 | of fast (cpu p50): route_reference, route '
-          'prepared | grants skipped (median) | refused | pieces')
+          'prepared | granted requests only, fast cpu | grants skipped (median) | refused | '
+          'pieces')
     status = 0
     for count in counts:
         grants = make_grants(rng, count, types)
         samples: dict[str, list[float]] = {name: [] for name in
                                            ('wall', 'cpu', 'base_wall', 'base_cpu',
                                             'reference', 'prepare')}
-        refused, pieces, skipped = 0, [], []
+        refused, pieces, skipped, granted_cpu = 0, [], [], []
         for request in range(repeats):
             robot_tube = types[request % 2]
             route = random_route(rng, robot_tube)
@@ -207,6 +211,8 @@ def run(counts: list[int], repeats: int, seed: int, baseline: bool, offline: boo
                       'answers differently from the baseline')
                 status = 1
             refused += answers[True] is None
+            if answers[True] is not None:
+                granted_cpu.append(samples['cpu'][-1])
             reference, _, cpu = timed(lambda: route_reference('new', route, robot_tube))
             samples['reference'].append(cpu)
             new_pieces = reference[3]
@@ -236,6 +242,7 @@ def run(counts: list[int], repeats: int, seed: int, baseline: bool, offline: boo
               f'| {base} | {ratios} '
               f'| {1e3 * np.median(samples["reference"]):4.0f} ms, '
               f'{1e3 * np.median(samples["prepare"]):4.1f} ms | '
+              f'{percentiles(granted_cpu) if granted_cpu else "-"} | '
               f'{int(np.median(skipped))}/{count} | {refused}/{repeats} | '
               f'{int(np.median(pieces))}')
     return status

@@ -33,6 +33,7 @@ from skidsync_ros.core.offline.windows import candidate_piece_pairs, pair_window
 from skidsync_ros.core.offline.windows.fleet import prepared_pair_windows
 from skidsync_ros.core.offline.windows.pieces import RobotPieces
 from skidsync_ros.core.offline.windows.pruning import swept_boxes_apart
+from skidsync_ros.core.online import routes
 from skidsync_ros.core.online.routes import (certify_route, CertifiedRoute, quantised_route,
                                              ROUTE_RESOLUTION_M, route_digest,
                                              route_grant, route_reference, RobotTube,
@@ -545,8 +546,17 @@ def answer(robot: str, route: np.ndarray, robot_tube: RobotTube, request: float,
 
 @pytest.mark.parametrize('seed', [3, 11])
 def test_fast_paths_give_the_slow_paths_answers(mixed: tuple[RobotTube, RobotTube],
-                                                seed: int) -> None:
-    """Prepared grants, the route prepared once and the swept-box skip change no bit."""
+                                                seed: int,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """Prepared pieces, the swept-box skip and the early refusal change no bit."""
+    early: list[str] = []
+    refuse_early = routes._refuse_early
+
+    def counted(request_time: float, robot: str, *args: object) -> None:
+        early.append(robot)
+        refuse_early(request_time, robot, *args)    # type: ignore[arg-type]
+
+    monkeypatch.setattr(routes, '_refuse_early', counted)
     rng = np.random.default_rng(seed)
     grants: list[RouteGrant] = []
     skipped = conflicting = refusals = waited = 0
@@ -579,7 +589,7 @@ def test_fast_paths_give_the_slow_paths_answers(mixed: tuple[RobotTube, RobotTub
         waited += certified.start_time > request
     # The fleet exercised both branches: some grants skipped whole, some windows found.
     assert skipped > 0 and conflicting > 0 and waited > 0, (skipped, conflicting, waited)
-    assert refusals < 7
+    assert 0 < refusals < 7 and early, (refusals, early)
 
 
 def test_the_swept_box_skip_at_its_boundary(mixed: tuple[RobotTube, RobotTube]) -> None:

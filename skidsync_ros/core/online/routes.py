@@ -22,7 +22,9 @@ only each robot type's tube; a robot sends its route with its request and the co
    prepared once per request, and a grant whose swept box is farther than the safety
    distance from the route's is skipped before any piece pair
    (:func:`skidsync_ros.core.offline.windows.fleet.prepared_pair_windows`): the windows
-   are the same as :func:`~skidsync_ros.core.offline.windows.pair_windows` gives;
+   are the same as :func:`~skidsync_ros.core.offline.windows.pair_windows` gives. A
+   grant whose window alone forbids every later start refuses the route at once, with
+   the scheduler's own error;
 4. takes the earliest start at or after the request with the scheduler's exact rule
    (:func:`skidsync_ros.core.online.scheduler.earliest_start`, eqs. 37-41).
 
@@ -46,12 +48,12 @@ import functools
 import hashlib
 import math
 import struct
-from typing import Mapping, Optional, Sequence
+from typing import Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
 from skidsync_ros.core.common.errors import InputError
-from skidsync_ros.core.common.intervals import interval_hull
+from skidsync_ros.core.common.intervals import interval_hull, interval_union
 from skidsync_ros.core.common.trajectory import TimedTrajectory, TubePiece
 from skidsync_ros.core.io.delays import DelaysData, Interval
 from skidsync_ros.core.io.scenario import (COORDINATE_LIMIT_M, RobotPlan, Scenario,
@@ -62,7 +64,8 @@ from skidsync_ros.core.offline.tube import noise_input_bound, scenario_model, Tu
 from skidsync_ros.core.offline.windows import pair_windows
 from skidsync_ros.core.offline.windows.fleet import prepared_pair_windows
 from skidsync_ros.core.offline.windows.pieces import RobotPieces
-from skidsync_ros.core.online.scheduler import earliest_start, MODES, StartDecision
+from skidsync_ros.core.online.scheduler import (earliest_start, MODES, SchedulerError,
+                                                StartDecision)
 
 #: Resolution of a route's poses, metres: they are rounded to the nearest multiple of it
 #: (ties to even) before the digest is taken and before the route is certified.
@@ -390,6 +393,57 @@ def _check_grants(robot: str, grants: Sequence[RouteGrant]) -> list[RouteGrant]:
     return sorted(others, key=lambda grant: grant.robot)
 
 
+def _scheduled_windows(robot: str, other: str, exact: list[Interval], tolerance: float,
+                       mode: str) -> list[Interval]:
+    """Return the windows the scheduler uses: widened by the tolerance, hull in hull mode."""
+    intervals = widen_windows({(other, robot): exact}, tolerance)[(other, robot)]
+    if mode == 'hull':
+        hull = interval_hull(intervals)
+        intervals = [hull] if hull is not None else []
+    return intervals
+
+
+def _windows_of(robot: str, windows: Mapping[str, list[Interval]]
+                ) -> Callable[[str, str], list[Interval]]:
+    """Return the scheduler's ``windows_of`` for the windows of ``robot`` against others."""
+    def windows_of(first: str, second: str) -> list[Interval]:
+        return list(windows[first]) if second == robot else []
+    return windows_of
+
+
+def _forbids_every_later_start(windows: list[Interval], start: float,
+                               request_time: float) -> bool:
+    """
+    Return True if one window forbids every start after the request by itself.
+
+    That is a window ``(lo, +inf)`` with ``start + lo < request_time``: the scheduler
+    (:func:`~skidsync_ros.core.online.scheduler.earliest_start_lp`) refuses on the first
+    such window, in the order of the robots, before it solves anything.
+    """
+    return any(hi == math.inf and start + lo < request_time
+               for lo, hi in interval_union(windows))
+
+
+def _refuse_early(request_time: float, robot: str, others: Sequence[RouteGrant],
+                  windows: Mapping[str, list[Interval]]) -> None:
+    """
+    Raise the scheduler's refusal from the grants whose windows are known so far.
+
+    Called when the last of them forbids every later start by itself
+    (:func:`_forbids_every_later_start`). The grants are taken in the scheduler's order
+    (sorted by robot), so the first such window among them is the first among all the
+    grants, and the scheduler refuses on it before it looks at the windows of the rest:
+    the error is the one the call with every grant raises, without computing the rest.
+    The scheduler runs on these grants itself (nothing is decided here); if it does not
+    refuse (or fails), this returns and the caller computes the remaining windows.
+    """
+    granted = {grant.robot: float(grant.start) for grant in others if grant.robot in windows}
+    try:
+        earliest_start(request_time, granted, robot, _windows_of(robot, windows))
+    except SchedulerError:
+        return
+
+
 def certify_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
                   robot_tube: RobotTube, request_time: float,
                   grants: Sequence[RouteGrant], departure_tolerance: float,
@@ -424,7 +478,10 @@ def certify_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
             ``--baseline`` and the tests that compare both:
             :func:`~skidsync_ros.core.offline.windows.pair_windows` on the raw pieces,
             which prepares both robots' pieces again for every grant and box-tests every
-            piece pair. The answers are the same (``test_routes.py``).
+            piece pair. The fast path also refuses a route as soon as one grant's window
+            forbids every later start (:func:`_refuse_early`), with the error the slow
+            path raises after computing every window. The answers are the same
+            (``test_routes.py``).
 
     Returns
     -------
@@ -455,29 +512,22 @@ def certify_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
     quantised, trajectory, levels, pieces = route_reference(robot, poses, robot_tube)
     gamma = robot_tube.gamma
     exact: dict[str, list[Interval]] = {}
+    windows: dict[str, list[Interval]] = {}
     route_prepared = RobotPieces(pieces) if prepared else None
-    for grant in others:
+    for grant in others:    # sorted by robot, the scheduler's order
         if route_prepared is not None:
             exact[grant.robot] = prepared_pair_windows(grant.prepared_pieces, route_prepared,
                                                        grant.gamma + gamma, method='exact')
         else:
             exact[grant.robot] = pair_windows(grant.pieces, pieces, grant.gamma + gamma,
                                               method='exact')
-    widened = widen_windows({(other, robot): intervals for other, intervals in exact.items()},
-                            tolerance)
-    windows: dict[str, list[Interval]] = {}
-    for other in exact:
-        intervals = widened[(other, robot)]
-        if mode == 'hull':
-            hull = interval_hull(intervals)
-            intervals = [hull] if hull is not None else []
-        windows[other] = intervals
-
-    def windows_of(first: str, second: str) -> list[Interval]:
-        return list(windows[first]) if second == robot else []
-
+        windows[grant.robot] = _scheduled_windows(robot, grant.robot, exact[grant.robot],
+                                                  tolerance, mode)
+        if prepared and _forbids_every_later_start(windows[grant.robot], grant.start,
+                                                   request_time):
+            _refuse_early(request_time, robot, others, windows)
     granted: Mapping[str, float] = {grant.robot: float(grant.start) for grant in others}
-    decision = earliest_start(request_time, granted, robot, windows_of)
+    decision = earliest_start(request_time, granted, robot, _windows_of(robot, windows))
     return CertifiedRoute(robot=robot, route_digest=digest, pose_count=len(quantised),
                           request_time=request_time, start_time=decision.start_time,
                           decision=decision, windows=windows, exact_windows=exact,
