@@ -28,16 +28,9 @@ from skidsync_ros.core.online.scheduler import earliest_start_rule, windows_for_
 from skidsync_ros.nodes.coordinator import LATCHED
 
 from support.coordinator_harness import (
-    call, coordinator, coordinator_process, CoordinatorHarness, SimClock, stop, TIMEOUT,
-    wait_for)
+    call, coordinator, coordinator_process, CoordinatorHarness, SimClock, stop, wait_for)
 from support.fixtures import make_delays
 from support.ros_harness import domain_id
-
-#: The shared harness under the name that test_protocol_adversarial imports from here.
-Harness = CoordinatorHarness
-#: The names the other coordinator tests import from here.
-__all__ = ['call', 'coordinator', 'coordinator_process', 'Harness', 'random_fleet',
-           'SimClock', 'stop', 'TIMEOUT', 'wait_for']
 
 
 def random_fleet(seed: int, count: int) -> DelaysData:

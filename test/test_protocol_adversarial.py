@@ -45,10 +45,10 @@ from skidsync_ros.core.online.grants import (ClockJumpError, DepartureHeldError,
 from skidsync_ros.core.online.scheduler import windows_for_mode
 from skidsync_ros.nodes.runtime import clock_rejections
 
-sys.path.insert(0, os.path.dirname(__file__))
-from support.fixtures import make_delays  # noqa: E402
-from test_coordinator import (  # noqa: E402
-    call, coordinator, coordinator_process, Harness, SimClock, TIMEOUT, wait_for)
+from support.coordinator_harness import (call, coordinator, coordinator_process,
+                                         CoordinatorHarness as Harness, SimClock, TIMEOUT,
+                                         wait_for)
+from support.fixtures import make_delays
 
 ROOT = FilePath(__file__).resolve().parents[1]
 PAPER_DELAYS = ROOT / 'config' / 'paper_delays.yaml'

@@ -9,8 +9,6 @@ when it lies outside every OPEN window ``(s_g + lo, s_g + hi)`` of every granted
 from __future__ import annotations
 
 import math
-import os
-import sys
 from typing import Mapping, Sequence
 
 from hypothesis import given, HealthCheck, settings, strategies as st
@@ -27,9 +25,8 @@ from skidsync_ros.core.online.scheduler import (AGREEMENT_TOLERANCE, Binding, ea
                                                 first_conflict, horizon,
                                                 NoFeasibleStartError, SchedulerError,
                                                 windows_for_mode)
+from support.fixtures import make_delays
 
-sys.path.insert(0, os.path.dirname(__file__))
-from support.fixtures import make_delays  # noqa: E402
 
 INF = math.inf
 PROPERTY = settings(max_examples=250, deadline=None, derandomize=True,
