@@ -8,7 +8,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo offline test lint colcon-check bench stress clean
+.PHONY: venv demo offline test lint colcon-check bench stress stress-suite clean
 
 $(STAMP): setup.py package.xml requirements-dev.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -46,6 +46,10 @@ colcon-check: $(STAMP)
 ## The multi-process tests 20 rounds in a row, two copies at once, under a 2-core CPU load.
 stress: $(STAMP)
 	bash scripts/stress_tests.sh 20 2 2
+
+## The whole suite 3 times in a row from a clean clone of HEAD, under a CPU load on every core.
+stress-suite:
+	bash scripts/stress_suite.sh 3
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_windows.py
