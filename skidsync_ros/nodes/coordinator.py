@@ -27,7 +27,18 @@ namespace gives the absolute names below and a fleet namespace ``/fleet`` gives
   ``state_file`` (read-only; empty = no persistence) and ``delays_file`` (read-only; a
   path, or empty to take the ``--params-file`` of the command line);
 * subscribes ``/<robot>/tracker_status`` (departure acknowledgement, second trackers) and
-  ``/departure_hold``.
+  ``/departure_hold``;
+* services ``/<robot>/release`` (std_srvs/Trigger): drops the robot's grant if the robot
+  has not departed or has arrived (:meth:`GrantBook.release`) and cancels its plan (an
+  empty ``/<robot>/plan``).
+
+Route mode (``mode:=route``, docs/route-mode.md): started with the robot type only
+(``scenario_file``, and ``tube_file``, a delays file whose tube and departure tolerance are
+used; its windows and routes are not), for the robots of the ``robots`` parameter. It
+subscribes ``/<robot>/route`` (nav_msgs/Path, map frame, reliable, TRANSIENT_LOCAL) and
+certifies the latest route on a request that needs a new grant
+(:class:`skidsync_ros.core.online.grants.RouteCertifier`); the answer adds the certified
+route's ``route_digest`` and ``route_poses``. Everything else is the offline mode's.
 
 The protocol rules (docs/coordinator.md, "Protocol rules") are
 :class:`skidsync_ros.core.online.grants.GrantBook`'s: a grant is never replaced while its robot
@@ -62,11 +73,14 @@ from rclpy.task import Future
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from skidsync_ros.core.io.delays import check_delays_size, DelaysData
+from skidsync_ros.core.io.delays import check_delays_size, DelaysData, load_delays
+from skidsync_ros.core.io.scenario import load_scenario
 from skidsync_ros.core.common.errors import InputError
-from skidsync_ros.core.online.grants import (format_failure_message, format_grant_message, Grant,
-                                             GrantBook, parse_tracker_status, RefusedRequest,
-                                             StateWriteError)
+from skidsync_ros.core.online.grants import (check_route_frames, format_failure_message,
+                                             format_grant_message, Grant, GrantBook,
+                                             MAP_FRAME, NoRouteError, parse_tracker_status,
+                                             RefusedRequest, RouteCertifier, StateWriteError)
+from skidsync_ros.core.online.routes import RobotTube, route_digest, tube_from_delays
 from skidsync_ros.core.online.health import (GrantCounters, grants_health, Health,
                                              state_file_health)
 from skidsync_ros.core.online.scheduler import MODES, NoFeasibleStartError, SchedulerError
@@ -79,7 +93,12 @@ from skidsync_ros.nodes.runtime import (
     params_files, refuse_unknown_parameters, run_node)
 
 NODE_NAME = 'coordinator'
-OWN_PARAMETERS = ('windows_mode', 'state_file', DELAYS_FILE)
+OWN_PARAMETERS = ('mode', 'windows_mode', 'state_file', DELAYS_FILE)
+#: The parameters of route mode (it takes no delays file).
+ROUTE_PARAMETERS = ('mode', 'windows_mode', 'state_file', 'robots', 'tube_file',
+                    'scenario_file')
+#: The coordinator's modes: precomputed windows of a delays file, or routes at request time.
+COORDINATOR_MODES = ('offline', 'route')
 #: Parameters rclpy declares on every node; they are not part of the delays file.
 ROS_PARAMETERS = ('use_sim_time', 'start_type_description_service')
 ROBOT_NAME = re.compile(r'^[A-Za-z][A-Za-z0-9_]*$')
@@ -99,6 +118,22 @@ SERVICE_QOS = QoSProfile(depth=SERVICE_DEPTH, history=HistoryPolicy.KEEP_LAST,
 STATUS_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
                         reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
+
+MODE_SPEC = ParameterSpec(
+    'mode', 'offline',
+    'offline: the routes and windows of a delays file; route: each robot\'s route is '
+    'certified at its request against the grants that count (docs/route-mode.md).',
+    "'offline' or 'route'", read_only=True)
+ROUTE_SPECS = (
+    ParameterSpec('tube_file', '',
+                  'Route mode: a delays file of the robot type; its tube and departure '
+                  'tolerance are used (not its routes or windows).',
+                  'a path to a delays file of scenario_file', read_only=True),
+    ParameterSpec('scenario_file', '',
+                  'Route mode: the scenario of the robot type (geometry, speed, control loop, '
+                  'limits, tube options); its robots are not used.',
+                  'a path to a scenario file', read_only=True),
+)
 
 SPECS = (
     ParameterSpec('windows_mode', 'exact',
@@ -188,21 +223,39 @@ class Coordinator(Node):
         if use_sim_time.type_ != Parameter.Type.BOOL:
             raise InputError(f'expected true or false, got {use_sim_time.value!r}',
                              key='use_sim_time')
-        refuse_unknown_parameters(self, OWN_PARAMETERS + DELAYS_KEYS)
+        coordinator_mode = declare_parameters(self, [MODE_SPEC])['mode']
+        if coordinator_mode not in COORDINATOR_MODES:
+            raise InputError(f"expected 'offline' or 'route', got {coordinator_mode!r}",
+                             key='mode')
+        self.route_mode = coordinator_mode == 'route'
+        refuse_unknown_parameters(
+            self, ROUTE_PARAMETERS if self.route_mode else OWN_PARAMETERS + DELAYS_KEYS)
         values = declare_parameters(self, SPECS)
         mode, state_file = values['windows_mode'], values['state_file']
         if mode not in MODES:
             raise InputError(f"expected 'exact' or 'hull', got {mode!r}", key='windows_mode')
-        self._declare_delays_overrides()
-        self.data = self._load_delays()
-        self.book = GrantBook.from_delays(self.data, mode, state_file or None,
-                                          clock_guard=True)
+        #: Route mode's certifier (None in offline mode).
+        self.certifier: Optional[RouteCertifier] = None
+        if self.route_mode:
+            self._configure_routes(mode, state_file)
+        else:
+            self._declare_delays_overrides()
+            self.data = self._load_delays()
+            self.robots = list(self.data.robots)
+            self.book = GrantBook.from_delays(self.data, mode, state_file or None,
+                                              clock_guard=True)
         guard_clock(self)
 
         self._services_group = ReentrantCallbackGroup()
         self._worker_group = MutuallyExclusiveCallbackGroup()
         self._plans = {robot: self.create_publisher(Path, f'{robot}/plan', LATCHED)
-                       for robot in self.data.robots}
+                       for robot in self.robots}
+        # Route mode: the latest route of each robot (certified when a new grant is due).
+        self.routes: dict[str, Path] = {}
+        self._route_subs = [
+            self.create_subscription(Path, f'{robot}/route',
+                                     lambda msg, r=robot: self._on_route(r, msg), LATCHED)
+            for robot in (self.robots if self.route_mode else ())]
         self._schedule = self.create_publisher(DiagnosticArray, 'schedule', LATCHED)
         # The monitor's departure hold (docs/safety.md): held robots get no new grant.
         self.held: set[str] = set()
@@ -212,7 +265,7 @@ class Coordinator(Node):
             self.create_subscription(DiagnosticStatus, f'{robot}/tracker_status',
                                      lambda msg, r=robot: self.on_tracker_status(r, msg),
                                      STATUS_QOS)
-            for robot in self.data.robots]
+            for robot in self.robots]
         self._contested: set[str] = set()
         self._duplicates_logged: set[tuple[str, str]] = set()
         self._clock_warned = False
@@ -240,7 +293,13 @@ class Coordinator(Node):
             self.create_service(Trigger, f'{robot}/request_start',
                                 self._request_callback(robot), qos_profile=SERVICE_QOS,
                                 callback_group=self._services_group)
-            for robot in self.data.robots]
+            for robot in self.robots]
+        self._release_services = [
+            self.create_service(Trigger, f'{robot}/release',
+                                lambda request, response, r=robot:
+                                    self.handle_release(r, response),
+                                qos_profile=SERVICE_QOS)
+            for robot in self.robots]
         self._timer = self.create_timer(SCHEDULE_PERIOD, self._on_timer)
         self._diagnostics = DiagnosticsPublisher(self, self._health)
         self.add_on_set_parameters_callback(self._validate_parameters)
@@ -252,8 +311,51 @@ class Coordinator(Node):
         self.publish_schedule()
         where = f', state file {state_file}' if state_file else ', no state file'
         self.get_logger().info(
-            f'coordinating {len(self.data.robots)} robots {self.data.robots} in '
-            f'{mode} mode{where}; reloaded {len(grants)} grants')
+            f'coordinating {len(self.robots)} robots {self.robots} in {coordinator_mode} '
+            f'mode, {mode} windows{where}; reloaded {len(grants)} grants')
+
+    def _configure_routes(self, mode: str, state_file: str) -> None:
+        """
+        Route mode: read the robots, the robot type and its tube; rebuild reloaded grants.
+
+        The reloaded grants' tube pieces and references are rebuilt from their poses
+        (:meth:`RouteCertifier.trajectory_of`); no window is computed.
+        """
+        descriptor = ParameterDescriptor(
+            description='Route mode: the robots coordinated (ROS name tokens).',
+            read_only=True)
+        robots = self.declare_parameter('robots', Parameter.Type.STRING_ARRAY,
+                                        descriptor).value
+        if not robots:
+            raise InputError('route mode needs the robots: set robots:="[robot1, robot2]"',
+                             key='robots')
+        for robot in robots:
+            if not ROBOT_NAME.match(robot):
+                raise InputError('robot names must be valid ROS name tokens '
+                                 '([A-Za-z][A-Za-z0-9_]*)', key='robots', robot=robot)
+        if len(set(robots)) != len(robots):
+            raise InputError(f'expected distinct robot names, got {list(robots)}',
+                             key='robots')
+        values = declare_parameters(self, ROUTE_SPECS)
+        for key in ('tube_file', 'scenario_file'):
+            if not values[key]:
+                raise InputError(f'route mode needs {key}:=PATH', key=key)
+        check_delays_size(values['tube_file'])
+        self.data = load_delays(values['tube_file'])
+        scenario = load_scenario(values['scenario_file'])
+        if self.data.scenario_digest != scenario.digest:
+            raise InputError(f'the tube file was made from scenario digest '
+                             f'{self.data.scenario_digest!r}, scenario_file has '
+                             f'{scenario.digest!r}: expected the tube of this robot type',
+                             file=values['tube_file'], key='scenario_digest')
+        robot_tube = RobotTube(scenario, tube_from_delays(self.data, scenario))
+        self.robots = list(robots)
+        self.book = GrantBook.for_routes(self.robots, self.data.departure_tolerance, mode,
+                                         state_file or None, scenario.digest, scenario.name,
+                                         clock_guard=True)
+        self.certifier = RouteCertifier(robot_tube, self.data.departure_tolerance)
+        for grant in self.book.grants().values():
+            self.certifier.trajectory_of(grant)
 
     # --- parameters ---------------------------------------------------------------------
 
@@ -294,7 +396,8 @@ class Coordinator(Node):
                         reason=f"windows_mode must be 'exact' or 'hull', got "
                                f'{parameter.value!r}')
             elif parameter.name not in ROS_PARAMETERS and parameter.name not in (
-                    'state_file', DELAYS_FILE):
+                    'state_file', DELAYS_FILE, 'mode', 'tube_file', 'scenario_file') and \
+                    not (self.route_mode and parameter.name == 'robots'):
                 return SetParametersResult(
                     successful=False,
                     reason=f'{parameter.name} belongs to the delays file, which is fixed at '
@@ -319,6 +422,43 @@ class Coordinator(Node):
         if held != self.held:
             self.get_logger().warning(f'departure hold: {", ".join(sorted(held)) or "none"}')
         self.held = held
+
+    def _on_route(self, robot: str, msg: Path) -> None:
+        """Keep the robot's latest route; it is checked and certified at a request."""
+        self.routes[robot] = msg
+
+    def _certify_latest(self, robot: str) -> Any:
+        """Return the ``certify`` of the robot's latest route, converted when called."""
+        assert self.certifier is not None
+        certifier = self.certifier
+
+        def certify(now: float, counting: Any, mode: str) -> Any:
+            msg = self.routes.get(robot)
+            if msg is None:
+                raise NoRouteError(robot, f'robot {robot!r}: no route received: publish a '
+                                   f'nav_msgs/Path in frame {MAP_FRAME!r} on '
+                                   f'{self.resolve_topic_name(f"{robot}/route")}')
+            check_route_frames(robot, msg.header.frame_id,
+                               [pose.header.frame_id for pose in msg.poses])
+            poses = [(pose.pose.position.x, pose.pose.position.y) for pose in msg.poses]
+            return certifier.certify(robot, poses)(now, counting, mode)
+        return certify
+
+    def _unused_route(self, grant: Grant) -> str:
+        """Say so when the robot's latest route is not the one its standing grant has."""
+        msg = self.routes.get(grant.robot)
+        if msg is None or grant.route is None:
+            return ''
+        poses = [(pose.pose.position.x, pose.pose.position.y) for pose in msg.poses]
+        try:
+            digest = route_digest(grant.robot, poses)
+        except InputError:
+            digest = 'invalid'
+        if digest == grant.route.digest:
+            return ''
+        return (f'; the route received since (digest {digest}, {len(poses)} poses) is not '
+                f'used for grant #{grant.sequence}: a robot changes its route only between '
+                'grants (release the grant, or ask again once it no longer counts)')
 
     def _count_trackers(self, robot: str) -> None:
         topic = self.resolve_topic_name(f'{robot}/tracker_status')
@@ -399,7 +539,7 @@ class Coordinator(Node):
         history, unseen by the deadline. Drained requests beyond :data:`PENDING_MAX` are
         answered ``busy`` at once.
         """
-        for robot, service in zip(self.data.robots, self._services):
+        for robot, service in zip(self.robots, self._services):
             for _ in range(SERVICE_DEPTH):
                 with service.handle:
                     request, header = service.handle.service_take_request(Trigger.Request)
@@ -450,8 +590,9 @@ class Coordinator(Node):
         """
         now = self.now()
         self._count_trackers(robot)
+        certify = self._certify_latest(robot) if self.route_mode else None
         try:
-            outcome = self.book.request(robot, now, held=robot in self.held)
+            outcome = self.book.request(robot, now, held=robot in self.held, certify=certify)
         except RefusedRequest as refusal:
             response.success = False
             response.message = format_failure_message(refusal.kind, refusal.reason)
@@ -488,9 +629,50 @@ class Coordinator(Node):
                 self._pending.append(grant)
             self._publish_guard.trigger()
         else:
+            response.message += self._unused_route(grant)
             self.get_logger().info(f'{robot} asked again: grant #{grant.sequence} unchanged '
                                    f'(start {grant.start_time:.3f} s)',
                                    throttle_duration_sec=1.0)
+        return response
+
+    def handle_release(self, robot: str, response: Trigger.Response) -> Trigger.Response:
+        """
+        Answer one ``/<robot>/release`` call: drop the grant of a robot that is not moving.
+
+        The rule is :meth:`GrantBook.release`'s; on success the robot's plan is cancelled
+        (an empty ``/<robot>/plan``, which a tracker takes as "hold still") and /schedule is
+        republished. Refusals ``no_grant``, ``duplicate_tracker``, ``clock_jump``,
+        ``robot_moving`` and ``state_write_failed`` change nothing.
+        """
+        now = self.now()
+        self._count_trackers(robot)
+        try:
+            grant = self.book.release(robot, now)
+        except RefusedRequest as refusal:
+            response.success = False
+            response.message = format_failure_message(refusal.kind, refusal.reason)
+            self.get_logger().warning(f'{robot}: release refused: {refusal.kind}: '
+                                      f'{refusal.reason}', throttle_duration_sec=1.0)
+            return response
+        except StateWriteError as error:
+            self._state_failed(error)
+            response.success = False
+            response.message = format_failure_message(
+                'state_write_failed', f'{error}; the grant stands')
+            self.get_logger().error(f'{robot}: {error}; the grant stands')
+            return response
+        if self._state_file:
+            self._state_write, self._state_error = 'ok', ''
+        response.success = True
+        response.message = (f'released=true sequence={grant.sequence} '
+                            f'start_time={grant.start_time:.9f}; grant #{grant.sequence} of '
+                            f'{robot} is released and its plan cancelled')
+        self.get_logger().info(f'{robot}: grant #{grant.sequence} released')
+        cancel = Path()
+        cancel.header.frame_id = MAP_FRAME
+        cancel.header.stamp = stamp_from_seconds(max(now, 0.0))
+        self._plans[robot].publish(cancel)
+        self.publish_schedule()
         return response
 
     @staticmethod
@@ -514,8 +696,11 @@ class Coordinator(Node):
 
     def publish_plan(self, grant: Grant) -> None:
         """Latch the robot's timed plan for its grant."""
-        self._plans[grant.robot].publish(
-            plan_message(self.data.trajectories[grant.robot], grant.start_time))
+        if self.certifier is not None:
+            trajectory = self.certifier.trajectory_of(grant)
+        else:
+            trajectory = self.data.trajectories[grant.robot]
+        self._plans[grant.robot].publish(plan_message(trajectory, grant.start_time))
 
     def schedule_message(self, now: Optional[float] = None) -> DiagnosticArray:
         """Build the /schedule array: one DiagnosticStatus per robot at ``now``."""
@@ -523,7 +708,7 @@ class Coordinator(Node):
         grants = self.book.grants()
         array = DiagnosticArray()
         array.header.stamp = stamp_from_seconds(max(now, 0.0))
-        for robot in self.data.robots:
+        for robot in self.robots:
             grant = grants.get(robot)
             state = self.book.phase(grant, now)
             status = DiagnosticStatus(level=DiagnosticStatus.OK, name=robot,
@@ -575,7 +760,7 @@ class Coordinator(Node):
 
     def _on_timer(self) -> None:
         """Once a second: count each robot's trackers again, publish /schedule."""
-        for robot in self.data.robots:
+        for robot in self.robots:
             self._count_trackers(robot)
             self._log_contest(robot)
         self.publish_schedule()

@@ -46,6 +46,7 @@ DOMAIN_RANGES: dict[str, tuple[int, ...]] = {
     'test_faults': tuple(range(105, 114)),
     'test_ros_harness': (180,),
     'test_diagnostics': tuple(range(210, 215)),
+    'test_route_mode': tuple(range(220, 230)),
 }
 #: Largest DDS domain id ROS 2 accepts.
 DOMAIN_ID_MAX = 232

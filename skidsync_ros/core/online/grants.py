@@ -39,6 +39,23 @@ fsync) BEFORE it is committed in memory and answered, so an acknowledged grant s
 ``kill -9``. The file records its format and version, the delays file's
 ``scenario_digest`` and robot list; a file that is corrupt or belongs to another scenario
 is refused with :class:`~skidsync_ros.core.common.errors.InputError`, never silently ignored.
+
+Route mode (issue 13, docs/route-mode.md). A book built by :meth:`GrantBook.for_routes`
+knows no windows in advance: a new grant is scheduled by a ``certify`` function given to
+:meth:`GrantBook.request` (:class:`RouteCertifier` wraps
+:func:`skidsync_ros.core.online.routes.certify_route`), called only when a new grant is
+due, with the grants that still count. Each grant keeps its certified route
+(:class:`GrantedRoute`: the quantised poses, digest and duration), and the state file
+keeps it, so a restart rebuilds each grant's tube pieces from its poses
+(:func:`~skidsync_ros.core.online.routes.route_grant`) and certifies nothing again. A route
+grant counts while its robot has not arrived by time (``now <= start + duration``) or may
+be moving: no window is known in advance, so the offline horizon (the latest window end)
+has no counterpart. Departure from the offline rule: a robot that has arrived and asks
+for nothing more no longer constrains the others (docs/route-mode.md, "Limits").
+
+Release (:meth:`GrantBook.release`, both modes): a grant is dropped only while its robot
+is not moving by :meth:`GrantBook.possibly_moving` (it has not departed, or it has
+arrived); otherwise the release is refused, as a replacing request is.
 """
 
 from __future__ import annotations
@@ -50,14 +67,20 @@ import os
 from pathlib import Path
 import threading
 import time
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any, Callable, Mapping, Optional, Sequence
+
+import numpy as np
 
 from skidsync_ros.core.io.delays import DelaysData
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.io.fileio import atomic_write_text
 from skidsync_ros.core.io.schema import SchemaReader
+from skidsync_ros.core.common.trajectory import TimedTrajectory
+from skidsync_ros.core.online.routes import (certify_route, quantised_route, route_digest,
+                                             route_grant, route_reference, RobotTube,
+                                             RouteGrant)
 from skidsync_ros.core.online.scheduler import (Binding, earliest_start, horizon, MODES,
-                                                windows_for_mode, WindowsOf)
+                                                StartDecision, windows_for_mode, WindowsOf)
 
 STATE_FORMAT = 'skidsync_ros coordinator state'
 STATE_VERSION = 1
@@ -112,6 +135,55 @@ class DepartureHeldError(RefusedRequest):
     """A new grant would be given, but the robot is on the monitor's departure hold."""
 
     kind = 'departure_held'
+
+
+class NoRouteError(RefusedRequest):
+    """Route mode: a new grant is due, but no route of the robot was received."""
+
+    kind = 'no_route'
+
+
+class BadRouteError(RefusedRequest):
+    """Route mode: the robot's route cannot be certified (frame, poses or a corner)."""
+
+    kind = 'bad_route'
+
+
+class NoGrantError(RefusedRequest):
+    """A release of a robot that holds no grant."""
+
+    kind = 'no_grant'
+
+
+@dataclass(frozen=True)
+class GrantedRoute:
+    """
+    The route a grant was certified with (route mode).
+
+    Attributes
+    ----------
+    poses
+        the quantised (x, y) poses that were certified, metres (map frame).
+    digest
+        their digest (:func:`skidsync_ros.core.online.routes.route_digest`).
+    duration
+        the filleted, timed reference's duration (departure to arrival), seconds.
+
+    """
+
+    poses: tuple[tuple[float, float], ...]
+    digest: str
+    duration: float
+
+    @property
+    def pose_count(self) -> int:
+        """Return the number of poses."""
+        return len(self.poses)
+
+    def to_json(self) -> dict[str, Any]:
+        """Return a plain mapping for the state file."""
+        return {'poses': [[x, y] for x, y in self.poses], 'digest': self.digest,
+                'duration': self.duration}
 
 
 @dataclass(frozen=True)
@@ -237,6 +309,7 @@ class Grant:
     delay: float
     binding: Optional[Binding]
     mode: str
+    route: Optional[GrantedRoute] = None
 
     def to_json(self) -> dict[str, Any]:
         """Return a plain mapping for the state file (floats round-trip through JSON)."""
@@ -245,9 +318,12 @@ class Grant:
             binding = {'robot': self.binding.robot, 'edge': self.binding.edge,
                        'window': [self.binding.window[0], self.binding.window[1]],
                        'offset': self.binding.offset}
-        return {'robot': self.robot, 'sequence': self.sequence,
-                'request_time': self.request_time, 'start_time': self.start_time,
-                'delay': self.delay, 'binding': binding, 'mode': self.mode}
+        document = {'robot': self.robot, 'sequence': self.sequence,
+                    'request_time': self.request_time, 'start_time': self.start_time,
+                    'delay': self.delay, 'binding': binding, 'mode': self.mode}
+        if self.route is not None:
+            document['route'] = self.route.to_json()
+        return document
 
 
 @dataclass(frozen=True)
@@ -267,7 +343,8 @@ def format_grant_message(grant: Grant, new: bool) -> str:
     Format the Trigger response message of a grant (see docs/coordinator.md).
 
     Machine-readable ``key=value`` fields separated by single spaces, then ``'; '`` and a
-    human-readable sentence. Times have 9 decimals (the resolution of ROS time).
+    human-readable sentence. Times have 9 decimals (the resolution of ROS time). A route
+    grant adds ``route_digest`` and ``route_poses`` (the certified route) after ``new``.
     """
     binding = grant.binding
     fields = [
@@ -281,6 +358,9 @@ def format_grant_message(grant: Grant, new: bool) -> str:
         f'mode={grant.mode}',
         f'new={"true" if new else "false"}',
     ]
+    if grant.route is not None:
+        fields += [f'route_digest={grant.route.digest}',
+                   f'route_poses={grant.route.pose_count}']
     if binding is not None:
         text = binding.describe(grant.robot)
     else:
@@ -511,7 +591,40 @@ class StateFile:
                                           finite=False, robot=robot)
             binding = Binding(raw['robot'], (float(window[0]), float(window[1])),
                               self._number(raw, 'offset', robot), 'upper')
-        return Grant(robot, sequence, request_time, start_time, delay, binding, mode)
+        route = None
+        if 'route' in entry:
+            route = self._route(robot, entry['route'])
+        return Grant(robot, sequence, request_time, start_time, delay, binding, mode, route)
+
+    def _route(self, robot: str, raw: Any) -> GrantedRoute:
+        """Read a grant's certified route: quantised poses, their digest, the duration."""
+        key = f'grants.{robot}.route'
+        if not isinstance(raw, dict) or set(raw) != {'poses', 'digest', 'duration'}:
+            raise self._fail('expected a route {poses, digest, duration}', key=key,
+                             robot=robot)
+        try:
+            poses = quantised_route(robot, raw['poses'])
+        except InputError as error:
+            raise self._fail(error.detail, key=key + '.poses', robot=robot) from None
+        if not np.array_equal(poses, np.asarray(raw['poses'], dtype=float)) \
+                or route_digest(robot, poses) != raw['digest']:
+            raise self._fail('expected quantised poses and their digest (the route as '
+                             'certified)', key=key, robot=robot)
+        duration = self._reader.number(raw['duration'], key + '.duration',
+                                       expected='a finite duration', robot=robot)
+        return GrantedRoute(tuple((float(x), float(y)) for x, y in poses), raw['digest'],
+                            float(duration))
+
+
+#: Route mode's scheduler of a new grant: ``certify(now, counting, mode)`` takes the
+#: request time, the grants of the other robots that count at it and the window mode, and
+#: returns the start decision and the certified route (or raises a refusal).
+Certify = Callable[[float, Mapping[str, Grant], str], tuple[StartDecision, GrantedRoute]]
+
+
+def _no_windows(first: str, second: str) -> list[tuple[float, float]]:
+    """Windows of route mode's book: none known in advance (they come with each route)."""
+    return []
 
 
 class GrantBook:
@@ -539,6 +652,9 @@ class GrantBook:
         how long after its start a tracker may depart (the delays file's departure
             tolerance, finite): without reports the robot may move in
             ``[start, start + motion_slack + duration)``.
+    routes
+        route mode (:meth:`for_routes`): every grant carries its certified route and its
+            own duration, new grants come from the ``certify`` of :meth:`request`.
 
     Raises
     ------
@@ -552,9 +668,10 @@ class GrantBook:
                  windows: Mapping[str, WindowsOf], mode: str = 'exact',
                  state: Optional[StateFile] = None,
                  departure_tolerance: float = math.inf, motion_slack: float = 0.0,
-                 clock_guard: bool = False) -> None:
+                 clock_guard: bool = False, routes: bool = False) -> None:
         """Build the book and load (or create) its state file."""
         self.robots = list(robots)
+        self.routes = bool(routes)
         self.departure_tolerance = float(departure_tolerance)
         self.motion_slack = SchemaReader().number(motion_slack, nonnegative=True,
                                                   expected='a finite motion slack >= 0')
@@ -589,6 +706,7 @@ class GrantBook:
                     raise InputError(str(error), key='state_file') from None
             else:
                 grants, next_sequence = loaded
+                self._check_routes(state, grants)
                 self._check_reloaded(state, grants)
                 self._grants, self._next_sequence = grants, next_sequence
                 self._motion = dict(state.motion)
@@ -611,13 +729,56 @@ class GrantBook:
         return cls(data.robots, durations, windows, mode, state, tolerance,
                    float(data.departure_tolerance), clock_guard)
 
+    @classmethod
+    def for_routes(cls, robots: Sequence[str], departure_tolerance: float, mode: str = 'exact',
+                   state_file: str | Path | None = None, scenario_digest: str = '',
+                   scenario_name: str = '', clock_guard: bool = False) -> 'GrantBook':
+        """
+        Build a route-mode book: no windows in advance, each grant with its own route.
+
+        ``departure_tolerance`` is the tube file's (0: a standing grant is never replaced,
+        as in :meth:`from_delays`); the state file is bound to ``robots`` and
+        ``scenario_digest`` (the robot type's scenario).
+        """
+        state = None
+        if state_file:
+            state = StateFile(state_file, robots, scenario_digest, scenario_name)
+        tolerance = float(departure_tolerance)
+        return cls(robots, {r: 0.0 for r in robots}, {m: _no_windows for m in MODES}, mode,
+                   state, tolerance if tolerance > 0 else math.inf, tolerance, clock_guard,
+                   routes=True)
+
+    def _check_routes(self, state: StateFile, grants: Mapping[str, Grant]) -> None:
+        """Refuse a state file of the other mode (grants with routes, or without)."""
+        for robot, grant in grants.items():
+            if (grant.route is not None) != self.routes:
+                expected = ('a route grant (route mode)' if self.routes
+                            else 'a grant without a route (offline mode)')
+                raise InputError(f'expected {expected}: the state file was written by a '
+                                 'coordinator in the other mode', file=str(state.path),
+                                 key=f'grants.{robot}', robot=robot)
+
+    def duration_of(self, grant: Grant) -> float:
+        """Return the grant's trajectory duration (its route's in route mode), seconds."""
+        if grant.route is not None:
+            return grant.route.duration
+        return self.durations[grant.robot]
+
+    def _horizon_of(self, grant: Grant) -> float:
+        """Latest offset the grant's windows forbid; a route grant: its duration."""
+        if grant.route is not None:
+            return grant.route.duration
+        return self._horizon[grant.robot]
+
     def _check_reloaded(self, state: StateFile, grants: Mapping[str, Grant]) -> None:
         """
         Refuse reloaded grants that the coordinator could not have given.
 
         In sequence order, request times never decrease (the clock-jump guard), and each
         grant lies outside the exact windows of every earlier grant that still counted
-        at its request (the hull contains the union, so this holds in both modes).
+        at its request (the hull contains the union, so this holds in both modes). Route
+        mode knows no windows in advance: only the order of request times is checked, since
+        checking the windows would certify the routes again.
         """
         ordered = sorted(grants.values(), key=lambda g: g.sequence)
         exact = self._windows['exact']
@@ -664,12 +825,12 @@ class GrantBook:
 
     def expiry_time(self, grant: Grant) -> float:
         """Return the time after which ``grant`` no longer counts by time (may be +inf)."""
-        return grant.start_time + max(self.durations[grant.robot], self._horizon[grant.robot])
+        return grant.start_time + max(self.duration_of(grant), self._horizon_of(grant))
 
     def _counts_by_time(self, grant: Grant, now: float) -> bool:
         start = grant.start_time
-        done = now > start + self.durations[grant.robot]
-        past_windows = now >= start + self._horizon[grant.robot]
+        done = now > start + self.duration_of(grant)
+        past_windows = now >= start + self._horizon_of(grant)
         return not (done and past_windows)
 
     def counts(self, grant: Grant, now: float) -> bool:
@@ -707,7 +868,7 @@ class GrantBook:
         if motion.departed and motion.tracking:
             return True
         start = grant.start_time
-        return start <= now < start + self.motion_slack + self.durations[grant.robot]
+        return start <= now < start + self.motion_slack + self.duration_of(grant)
 
     def grant_of(self, robot: str) -> Optional[Grant]:
         """Return the latest grant of ``robot`` (counting or not), or None."""
@@ -738,7 +899,7 @@ class GrantBook:
             return 'idle'
         if now < grant.start_time:
             return 'waiting'
-        if now < grant.start_time + self.durations[grant.robot]:
+        if now < grant.start_time + self.duration_of(grant):
             return 'running'
         return 'done'
 
@@ -840,7 +1001,8 @@ class GrantBook:
             return True
 
     def request(self, robot: str, now: float, held: bool = False,
-                steady: Optional[float] = None) -> RequestOutcome:
+                steady: Optional[float] = None,
+                certify: Optional[Certify] = None) -> RequestOutcome:
         """
         Grant ``robot`` the earliest admissible departure at or after ``now``.
 
@@ -853,7 +1015,9 @@ class GrantBook:
         it is returned unchanged. A new grant is refused to a ``held`` robot
         (:class:`DepartureHeldError`); otherwise it is scheduled against every grant that
         counts at ``now``, written durably, and only then committed and returned. Every
-        refusal leaves the book as it was.
+        refusal leaves the book as it was. In route mode the new grant is scheduled by
+        ``certify`` (called only then, with the other robots' grants that count; without
+        it: :class:`NoRouteError`); its refusals (:class:`BadRouteError`...) propagate.
 
         Raises
         ------
@@ -896,10 +1060,20 @@ class GrantBook:
             if held:
                 raise DepartureHeldError(robot, f'{robot} is on the departure hold of the '
                                          'safety monitor; request again when it is lifted')
-            active = self._active(now, robot)
-            decision = earliest_start(now, active, robot, self._windows[self._mode])
+            route = None
+            if self.routes:
+                if certify is None:
+                    raise NoRouteError(robot, f'{robot} sent no route: publish a '
+                                       'nav_msgs/Path in frame map on its route topic')
+                counting = {r: g for r, g in self._grants.items()
+                            if r != robot and self.counts(g, now)}
+                decision, route = certify(now, counting, self._mode)
+            else:
+                active = self._active(now, robot)
+                decision = earliest_start(now, active, robot, self._windows[self._mode])
             grant = Grant(robot, self._next_sequence, decision.request_time,
-                          decision.start_time, decision.delay, decision.binding, self._mode)
+                          decision.start_time, decision.delay, decision.binding, self._mode,
+                          route)
             updated = dict(self._grants)
             updated[robot] = grant
             motion_after = dict(self._motion)
@@ -910,3 +1084,148 @@ class GrantBook:
             self._motion = motion_after
             self._next_sequence += 1
             return RequestOutcome(grant, True)
+
+    def release(self, robot: str, now: float, steady: Optional[float] = None) -> Grant:
+        """
+        Drop ``robot``'s grant at ``now`` if its robot is not moving; return the dropped grant.
+
+        Released: a grant whose robot has not departed or has arrived, that is, not
+        :meth:`possibly_moving` (before its start; a proven missed departure; ``arrived``
+        reported; or, without an acknowledged departure still ``tracking``, after
+        ``start + motion_slack + duration``). Refused, changing nothing: no grant
+        (:class:`NoGrantError`), two trackers (:class:`DuplicateTrackerError`), a clock
+        below the latest time seen (:class:`ClockJumpError`: the times could lie), a robot
+        that may be moving (:class:`RobotMovingError`). The state file is written before
+        the grant is dropped in memory.
+
+        Raises
+        ------
+        InputError
+            unknown robot or non-finite time.
+        RefusedRequest
+            one of the refusals above.
+        StateWriteError
+            the state file could not be written (the grant stands).
+
+        """
+        if robot not in self.robots:
+            raise InputError('robot not in the robot list', robot=robot)
+        SchemaReader().number(now, expected='a finite time', robot=robot)
+        steady = time.monotonic() if steady is None else steady
+        with self._lock:
+            current = self._grants.get(robot)
+            if current is None:
+                raise NoGrantError(robot, f'{robot} holds no grant: nothing to release')
+            if self._watch[robot].contested(steady):
+                raise DuplicateTrackerError(robot, f'two trackers report in the namespace of '
+                                            f'{robot}; its grant #{current.sequence} is not '
+                                            'released')
+            if self.clock_guard and now < self.latest_time:
+                raise ClockJumpError(robot, f'the clock reads {now:.9f} s, below the latest '
+                                     f'time seen {self.latest_time:.9f} s (a backward jump); '
+                                     f'grant #{current.sequence} of {robot} is not released')
+            if self.possibly_moving(current, now):
+                raise RobotMovingError(
+                    robot, f'{robot} may be moving on grant #{current.sequence} (start '
+                    f'{current.start_time:.3f} s): it may have departed and has not '
+                    'arrived; its grant is not released')
+            self.latest_time = max(self.latest_time, now)
+            updated = {r: g for r, g in self._grants.items() if r != robot}
+            motion_after = {r: m for r, m in self._motion.items() if r != robot}
+            if self.state is not None:
+                self.state.save(updated, self._next_sequence, motion_after)
+            self._grants = updated
+            self._motion = motion_after
+            return current
+
+
+#: The frame every route and plan is in.
+MAP_FRAME = 'map'
+
+
+def check_route_frames(robot: str, frame: str, pose_frames: Sequence[str]) -> None:
+    """
+    Refuse a route that is not in the map frame, naming the robot and the pose.
+
+    ``frame`` is the path's frame; ``pose_frames`` the frames of its poses (empty: the
+    path's).
+
+    Raises
+    ------
+    BadRouteError
+        the path or one of its poses is in another frame.
+
+    """
+    if frame != MAP_FRAME:
+        raise BadRouteError(robot, f'robot {robot!r}: route in frame {frame[:80]!r}, '
+                            f'expected {MAP_FRAME!r}')
+    for index, pose_frame in enumerate(pose_frames):
+        if pose_frame not in ('', MAP_FRAME):
+            raise BadRouteError(robot, f'robot {robot!r}, waypoint {index}: pose in frame '
+                                f'{pose_frame[:80]!r}, expected {MAP_FRAME!r}')
+
+
+class RouteCertifier:
+    """
+    Route mode's scheduler for a :class:`GrantBook` built by :meth:`GrantBook.for_routes`.
+
+    It certifies a robot's route with :func:`skidsync_ros.core.online.routes.certify_route`
+    against the grants that count, and keeps, per robot, the tube pieces and the timed
+    reference of its latest certified route, so that a grant is never certified twice: a
+    grant whose pieces are not kept (after a restart) is rebuilt from its poses with
+    :func:`~skidsync_ros.core.online.routes.route_grant`, which computes no window.
+    """
+
+    def __init__(self, robot_tube: RobotTube, departure_tolerance: float) -> None:
+        """Certify with ``robot_tube`` and windows widened by ``departure_tolerance``."""
+        self.robot_tube = robot_tube
+        self.departure_tolerance = float(departure_tolerance)
+        self._kept: dict[str, tuple[RouteGrant, TimedTrajectory]] = {}
+        self._lock = threading.Lock()
+
+    def certify(self, robot: str, poses: Sequence[Sequence[float]] | np.ndarray) -> Certify:
+        """Return the ``certify`` of :meth:`GrantBook.request` for ``robot``'s route."""
+        def certify(now: float, counting: Mapping[str, Grant],
+                    mode: str) -> tuple[StartDecision, GrantedRoute]:
+            grants = [self.route_grant_of(grant) for grant in counting.values()]
+            try:
+                certified = certify_route(robot, poses, self.robot_tube, now, grants,
+                                          self.departure_tolerance, mode)
+            except InputError as error:
+                raise BadRouteError(robot, str(error)) from None
+            with self._lock:
+                self._kept[robot] = (certified.grant(), certified.trajectory)
+            route = GrantedRoute(tuple((float(x), float(y)) for x, y in certified.poses),
+                                 certified.route_digest, float(certified.trajectory.duration))
+            return certified.decision, route
+        return certify
+
+    def _kept_for(self, grant: Grant) -> tuple[RouteGrant, TimedTrajectory]:
+        """Return the pieces and reference of ``grant``, rebuilt if not kept."""
+        if grant.route is None:
+            raise InputError('expected a route grant', robot=grant.robot)
+        with self._lock:
+            kept = self._kept.get(grant.robot)
+        if kept is not None and kept[0].route_digest == grant.route.digest \
+                and kept[0].start == grant.start_time:
+            return kept
+        rebuilt = route_grant(grant.robot, grant.route.poses, self.robot_tube,
+                              grant.start_time)
+        _, trajectory, _, _ = route_reference(grant.robot, grant.route.poses, self.robot_tube)
+        if trajectory.duration != grant.route.duration:
+            raise InputError(f'the route of grant #{grant.sequence} lasts '
+                             f'{trajectory.duration!r} s with this robot type, the state '
+                             f'file says {grant.route.duration!r} s: expected the robot type '
+                             'it was certified with', key=f'grants.{grant.robot}.route',
+                             robot=grant.robot)
+        with self._lock:
+            self._kept[grant.robot] = (rebuilt, trajectory)
+        return rebuilt, trajectory
+
+    def route_grant_of(self, grant: Grant) -> RouteGrant:
+        """Return the :class:`RouteGrant` (tube pieces) of a route-mode grant."""
+        return self._kept_for(grant)[0]
+
+    def trajectory_of(self, grant: Grant) -> TimedTrajectory:
+        """Return the filleted, timed reference of a route-mode grant (for its plan)."""
+        return self._kept_for(grant)[1]
