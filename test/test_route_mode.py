@@ -187,6 +187,9 @@ def test_crossing_routes_get_starts_that_keep_them_apart(
         assert first['start_time'] == f'{direct1.start_time:.9f}'
         assert start1 > 30.0 + 1.0                 # the request time lay inside the window
         assert first['binding'] == 'robot2' and first['edge'] == 'upper'
+        # The offline phase's window of the pair (config/paper_delays.yaml) ends it.
+        window_end = data.pair_windows('robot2', 'robot1')[-1][1]
+        assert first['start_time'] == f'{10.0 + window_end:.9f}' == '48.621524712'
         assert first['route_digest'] == direct1.route_digest
         assert first['route_poses'] == '4'
         # The granted offset lies outside every window of the pair (open intervals), and
@@ -398,3 +401,34 @@ def test_a_state_file_of_the_other_mode_is_refused(tmp_path: FilePath) -> None:
         grants_module.GrantBook.for_routes(['robot1'], 1.0, 'exact', state,
                                            data.scenario_digest)
     assert str(state) in str(error.value) and "robot 'robot1'" in str(error.value)
+
+
+def test_bad_route_mode_parameters_are_refused_in_one_line(tmp_path: FilePath) -> None:
+    """Missing robots or files, a tube of another scenario, a delays key: InputError."""
+    other = tmp_path / 'other_scenario.yaml'
+    text = PAPER_SCENARIO.read_text(encoding='utf-8')
+    assert 'name: paper_indoor' in text
+    other.write_text(text.replace('name: paper_indoor', 'name: another_type'),
+                     encoding='utf-8')
+    base = {'mode': 'route', 'robots': ['robot1'], 'tube_file': str(PAPER_DELAYS),
+            'scenario_file': str(PAPER_SCENARIO)}
+    cases = [
+        ({'robots': None}, "key 'robots': route mode needs the robots"),
+        ({'robots': ['robot1', '1bad']}, "key 'robots', robot '1bad': robot names must be"),
+        ({'robots': ['robot1', 'robot1']}, "key 'robots': expected distinct robot names"),
+        ({'tube_file': ''}, "key 'tube_file': route mode needs tube_file:=PATH"),
+        ({'scenario_file': str(other)}, "key 'scenario_digest': the tube file was made from"),
+        ({'mode': 'routes'}, "key 'mode': expected 'offline' or 'route', got 'routes'"),
+        ({'gamma': 0.5}, "unknown parameter 'gamma'"),
+    ]
+    harness = RosHarness(domain_id(__file__))
+    try:
+        for change, message in cases:
+            values = {**base, **change}
+            overrides = [Parameter(name, value=value) for name, value in values.items()
+                         if value is not None]
+            with pytest.raises(grants_module.InputError) as error:
+                Coordinator(context=harness.context, parameter_overrides=overrides)
+            assert message in str(error.value) and '\n' not in str(error.value)
+    finally:
+        harness.close()
