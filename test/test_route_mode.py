@@ -23,6 +23,7 @@ from typing import Any, Optional, Sequence
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
+import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
@@ -32,8 +33,11 @@ from skidsync_ros.core.io.delays import DelaysData, load_delays, write_delays
 from skidsync_ros.core.io.scenario import load_scenario
 from skidsync_ros.core.online import grants as grants_module
 from skidsync_ros.core.online.grants import parse_message
+from skidsync_ros.core.offline.pipeline import widen_windows
+from skidsync_ros.core.offline.windows import pair_windows
 from skidsync_ros.core.online.routes import (certify_route, CertifiedRoute, route_digest,
-                                             RobotTube, tube_from_delays)
+                                             route_reference, RobotTube, tube_from_delays)
+from skidsync_ros.core.online.scheduler import NoFeasibleStartError
 from skidsync_ros.nodes.coordinator import Coordinator, LATCHED
 from skidsync_ros.nodes.rosconv import nanoseconds_from_stamp
 from support.ros_harness import domain_id, RosHarness, stamp
@@ -432,3 +436,124 @@ def test_bad_route_mode_parameters_are_refused_in_one_line(tmp_path: FilePath) -
             assert message in str(error.value) and '\n' not in str(error.value)
     finally:
         harness.close()
+
+
+# Routes of the random protocol test: the paper's three, a straight one and a detour.
+PROTOCOL_ROUTES = {
+    'paper1': [[1.0, 2.0], [8.0, 2.0], [12.0, 5.5], [19.0, 5.5]],
+    'paper2': [[10.0, 11.0], [10.0, 6.5], [6.0, 3.5], [6.0, 0.4]],
+    'paper3': [[1.0, 9.0], [7.0, 9.0], [11.0, 6.3], [19.0, 7.8]],
+    'straight': [[1.0, 4.0], [19.0, 4.0]],
+    'north': [[10.0, 0.5], [10.5, 12.0]],
+}
+
+#: Random steps per seed.
+STEPS = 60
+
+
+@pytest.mark.parametrize('seed', [1, 2, 3])
+def test_random_requests_and_releases_keep_counting_grants_apart(
+        seed: int, tmp_path: FilePath, paper: tuple[DelaysData, RobotTube, dict]) -> None:
+    """
+    Seeded random steps on the pure route-mode book, checked against windows recomputed.
+
+    Steps: a robot picks a route, requests, releases, its tracker reports arrival, the
+    clock advances, the coordinator restarts from its state file. After every step, for
+    every two grants where the earlier one counted at the later one's request, the
+    offset of their starts lies outside the pair's exact windows widened by the
+    departure tolerance, computed here from the routes with ``pair_windows`` (not by the
+    book or its certifier); and the grant of a robot that may be moving never changed.
+    """
+    data, robot_tube, _ = paper
+    tolerance = data.departure_tolerance
+    robots = ['r1', 'r2', 'r3']
+    state = tmp_path / 'state.json'
+    pieces_of: dict[tuple[str, str], tuple] = {}
+
+    def pieces(robot: str, poses: Any) -> tuple:
+        key = (robot, route_digest(robot, poses))
+        if key not in pieces_of:
+            pieces_of[key] = tuple(route_reference(robot, poses, robot_tube)[3])
+        return pieces_of[key]
+
+    def open_book() -> tuple[Any, Any]:
+        book = grants_module.GrantBook.for_routes(robots, tolerance, 'exact', state,
+                                                  'digest', clock_guard=True)
+        return book, grants_module.RouteCertifier(robot_tube, tolerance)
+
+    rng = np.random.default_rng(seed)
+    book, certifier = open_book()
+    chosen = {'r1': 'paper1', 'r2': 'paper2', 'r3': 'paper3'}
+    history: list[Any] = []
+    released: dict[int, float] = {}        # sequence -> release time
+    arrived: dict[int, float] = {}         # sequence -> time of the arrival report
+    now, granted_count, refusals = 0.0, 0, 0
+    for _ in range(STEPS):
+        robot = robots[int(rng.integers(len(robots)))]
+        before = {r: g for r, g in book.grants().items() if book.possibly_moving(g, now)}
+        action = rng.choice(['route', 'request', 'request', 'release', 'arrive', 'clock',
+                             'restart'])
+        if action == 'route':
+            chosen[robot] = str(rng.choice(sorted(PROTOCOL_ROUTES)))
+        elif action == 'request':
+            try:
+                outcome = book.request(robot, now, certify=certifier.certify(
+                    robot, PROTOCOL_ROUTES[chosen[robot]]))
+            except (grants_module.RefusedRequest, NoFeasibleStartError):
+                refusals += 1
+            else:
+                if outcome.new:
+                    granted_count += 1
+                    history.append(outcome.grant)
+        elif action == 'release':
+            try:
+                released[book.release(robot, now).sequence] = now
+            except grants_module.RefusedRequest:
+                refusals += 1
+        elif action == 'arrive':
+            grant = book.grant_of(robot)
+            if grant is not None and now >= grant.start_time:
+                ns = round(grant.start_time * 1e9)
+                book.report(robot, grants_module.TrackerReport('T', 'arrived', ns, True), now)
+                arrived.setdefault(grant.sequence, now)
+        elif action == 'clock':
+            now += float(rng.uniform(0.0, 60.0))
+        else:
+            book, certifier = open_book()
+        after = book.grants()
+        for r, grant in before.items():
+            assert after.get(r) == grant, f'{r} may be moving and its grant changed'
+        for index, later in enumerate(history):
+            for earlier in history[:index]:
+                if earlier.robot == later.robot or not _counted(
+                        book, earlier, later, history, released, arrived):
+                    continue
+                exact = pair_windows(pieces(earlier.robot, earlier.route.poses),
+                                     pieces(later.robot, later.route.poses),
+                                     2 * robot_tube.gamma, method='exact')
+                offset = later.start_time - earlier.start_time
+                for lo, hi in widen_windows({('a', 'b'): exact}, tolerance)[('a', 'b')]:
+                    assert not lo < offset < hi, (earlier, later)
+    assert granted_count >= 3 and refusals >= 1
+
+
+def _counted(book: Any, earlier: Any, later: Any, history: list[Any],
+             released: dict[int, float], arrived: dict[int, float]) -> bool:
+    """
+    Whether ``earlier`` counted at ``later``'s request, by the rule as documented.
+
+    Not if it was released or replaced (its robot got a newer grant) before. Otherwise it
+    counts by time while ``t <= start + duration``, and while its robot may be moving,
+    ``start <= t < start + tolerance + duration`` unless its tracker reported the arrival
+    before ``t`` (the random steps send no other report).
+    """
+    t = later.request_time
+    replaced = any(g.robot == earlier.robot and earlier.sequence < g.sequence < later.sequence
+                   for g in history)
+    gone = earlier.sequence in released and released[earlier.sequence] <= t
+    if replaced or gone:
+        return False
+    start, duration = earlier.start_time, earlier.route.duration
+    moving = start <= t < start + book.motion_slack + duration and not (
+        earlier.sequence in arrived and arrived[earlier.sequence] <= t)
+    return t <= start + duration or moving
