@@ -282,9 +282,13 @@ def robot_pieces(trajectory: TimedTrajectory, tube: Tube, levels: np.ndarray,
     headings = trajectory.headings
     pieces: list[TubePiece] = []
     group: list[tuple[float, float, int, float]] = []
+    group_segments: set[int] = set()
+    # The spread of a group depends only on its set of segments: computed once per set.
+    spreads: dict[frozenset[int], float] = {}
+    # Neighbouring groups share headings: each rotated shape is computed once.
+    shapes: dict[tuple[float, float], np.ndarray] = {}
 
-    def heading_set(items: list[tuple[float, float, int, float]]) -> list[float]:
-        segments = {item[2] for item in items}
+    def heading_set(segments: set[int] | frozenset[int]) -> list[float]:
         neighbours = {s + d for s in segments for d in (-1, 1)
                       if 0 <= s + d < trajectory.segment_count}
         return [float(headings[s]) for s in sorted(segments | neighbours)]
@@ -298,30 +302,44 @@ def robot_pieces(trajectory: TimedTrajectory, tube: Tube, levels: np.ndarray,
         if not group:
             return
         t0, t1 = group[0][0], group[-1][1]
-        start = trajectory.reference_at(t0)[0]
-        end = trajectory.reference_at(t1)[0]
+        start = trajectory.position_at(t0)
+        end = trajectory.position_at(t1)
         deviation = 0.0
-        for atom in group:
-            for t in (atom[0], atom[1]):
-                chord_point = start + (t - t0) / (t1 - t0) * (end - start)
-                deviation = max(deviation, float(np.linalg.norm(
-                    trajectory.reference_at(t)[0] - chord_point)))
-        angles = heading_set(group)
+        # Each atom's ends, every time once (an atom starts where the previous one ends);
+        # the gap's norm is np.linalg.norm's sqrt(gap . gap).
+        for t in dict.fromkeys(t for atom in group for t in (atom[0], atom[1])):
+            gap = trajectory.position_at(t) - (start + (t - t0) / (t1 - t0) * (end - start))
+            deviation = max(deviation, math.sqrt(float(gap.dot(gap))))
+        angles = heading_set(group_segments)
         offsets = [wrap_angle(a - angles[0]) for a in angles]
         middle = angles[0] + 0.5 * (max(offsets) + min(offsets))
         level = group[0][3]
-        base = world_shape(level * tube.xy_shape, middle)
-        factor = _contain_factor(base, [world_shape(level * tube.xy_shape, a) for a in angles])
+        level_shape = level * tube.xy_shape
+        base = world_shape(level_shape, middle)
+        factor = _contain_factor(base, [rotated(level, level_shape, a) for a in angles])
         pieces.append(TubePiece(start=start, end=end, t_start=t0, t_end=t1,
                                 shape=factor * base, margin=margin + deviation,
                                 segment=group[0][2]))
         group.clear()
+        group_segments.clear()
+
+    def rotated(level: float, level_shape: np.ndarray, angle: float) -> np.ndarray:
+        key = (level, angle)
+        if key not in shapes:
+            shapes[key] = world_shape(level_shape, angle)
+        return shapes[key]
+
+    def spread_with(segment: int) -> float:
+        key = frozenset(group_segments | {segment})
+        if key not in spreads:
+            spreads[key] = spread(heading_set(key))
+        return spreads[key]
 
     for atom in atoms:
-        if group and (atom[3] != group[-1][3]
-                      or spread(heading_set(group + [atom])) > CHORD_GROUP_SPREAD):
+        if group and (atom[3] != group[-1][3] or spread_with(atom[2]) > CHORD_GROUP_SPREAD):
             flush()
         group.append(atom)
+        group_segments.add(atom[2])
     flush()
     first_shape = world_shape(tube.xy_shape, float(headings[0]))
     last_level = float(levels[-1, 1])
