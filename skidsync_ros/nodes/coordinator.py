@@ -203,7 +203,9 @@ class Coordinator(Node):
         bad delays file or parameters, an unknown parameter, a non-boolean
             ``use_sim_time``, or a state file that is corrupt, belongs to another
             scenario, violates the windows, is a symbolic link or lies in a missing or
-            unwritable directory.
+            unwritable directory; in route mode also missing ``robots``, ``tube_file``
+            or ``scenario_file``, a tube of another scenario, a delays-file key, or a
+            state file of offline mode or whose routes do not rebuild.
 
     """
 
