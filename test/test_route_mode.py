@@ -28,7 +28,7 @@ import pytest
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 
-from fixtures import make_delays
+from support.fixtures import make_delays
 from skidsync_ros.core.io.delays import DelaysData, load_delays, write_delays
 from skidsync_ros.core.io.scenario import load_scenario
 from skidsync_ros.core.online import grants as grants_module
