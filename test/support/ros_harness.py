@@ -76,6 +76,7 @@ DOMAIN_RANGES: dict[str, tuple[int, ...]] = {
     'test_launch_file': (170, 171, *range(70, 78)),
     # Not converted yet: test_protocol_adversarial.py passes these ids by hand.
     'test_protocol_adversarial': tuple(range(140, 150)),
+    'test_route_mode': tuple(range(220, 230)),
 }
 #: Largest DDS domain id ROS 2 accepts.
 DOMAIN_ID_MAX = 232
