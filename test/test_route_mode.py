@@ -457,8 +457,10 @@ def test_random_requests_and_releases_keep_counting_grants_apart(
     """
     Seeded random steps on the pure route-mode book, checked against windows recomputed.
 
-    Steps: a robot picks a route, requests, releases, its tracker reports arrival, the
-    clock advances, the coordinator restarts from its state file. After every step, for
+    Steps: a robot picks a route, requests (naming its route's digest, so that a robot
+    that has arrived gets its new route certified), releases, its tracker reports
+    arrival, the clock advances, the coordinator restarts from its state file. After every
+    step, for
     every two grants where the earlier one counted at the later one's request, the
     offset of their starts lies outside the pair's exact windows widened by the
     departure tolerance, computed here from the routes with ``pair_windows`` (not by the
@@ -497,8 +499,9 @@ def test_random_requests_and_releases_keep_counting_grants_apart(
             chosen[robot] = str(rng.choice(sorted(PROTOCOL_ROUTES)))
         elif action == 'request':
             try:
-                outcome = book.request(robot, now, certify=certifier.certify(
-                    robot, PROTOCOL_ROUTES[chosen[robot]]))
+                poses = PROTOCOL_ROUTES[chosen[robot]]
+                outcome = book.request(robot, now, certify=certifier.certify(robot, poses),
+                                       route_digest=route_digest(robot, poses))
             except (grants_module.RefusedRequest, NoFeasibleStartError):
                 refusals += 1
             else:
@@ -542,18 +545,51 @@ def _counted(book: Any, earlier: Any, later: Any, history: list[Any],
     """
     Whether ``earlier`` counted at ``later``'s request, by the rule as documented.
 
-    Not if it was released or replaced (its robot got a newer grant) before. Otherwise it
-    counts by time while ``t <= start + duration``, and while its robot may be moving,
-    ``start <= t < start + tolerance + duration`` unless its tracker reported the arrival
-    before ``t`` (the random steps send no other report).
+    A route grant counts until it is released or replaced (its robot got a newer grant):
+    after arrival its robot stays parked at the goal, so it counts then too.
     """
     t = later.request_time
     replaced = any(g.robot == earlier.robot and earlier.sequence < g.sequence < later.sequence
                    for g in history)
     gone = earlier.sequence in released and released[earlier.sequence] <= t
-    if replaced or gone:
-        return False
-    start, duration = earlier.start_time, earlier.route.duration
-    moving = start <= t < start + book.motion_slack + duration and not (
-        earlier.sequence in arrived and arrived[earlier.sequence] <= t)
-    return t <= start + duration or moving
+    return not (replaced or gone)
+
+
+def test_a_parked_robot_keeps_its_goal(paper: tuple[DelaysData, RobotTube, dict]) -> None:
+    """
+    A route grant counts after its robot has arrived: nobody is routed through its goal.
+
+    Robot a drives east and parks at (10, 2); it reports its arrival. A route of robot b
+    through (10, 2) then gets no start at all (every later offset is forbidden by a's goal
+    dwell), whereas the same route with a's grant released is granted: the refusal comes
+    from the parked robot. A request of a with the route it was granted returns its
+    standing grant; with a new route (from where it is parked) it is certified anew and
+    replaces the grant.
+    """
+    data, robot_tube, _ = paper
+    tolerance = data.departure_tolerance
+    book = grants_module.GrantBook.for_routes(['a', 'b'], tolerance, 'exact', None, 'digest')
+    certifier = grants_module.RouteCertifier(robot_tube, tolerance)
+    east = [[2.0, 2.0], [10.0, 2.0]]
+    onward = [[10.0, 2.0], [10.0, 9.0]]
+    through = [[10.0, 0.5], [10.0, 11.0]]
+    first = book.request('a', 0.0, certify=certifier.certify('a', east),
+                         route_digest=route_digest('a', east)).grant
+    arrival = first.start_time + first.route.duration + 5.0
+    book.report('a', grants_module.TrackerReport('T', 'arrived', round(first.start_time * 1e9),
+                                                 True), arrival)
+    assert not book.possibly_moving(first, arrival + 1.0)
+    assert book.counts(first, arrival + 1e6)
+    with pytest.raises(NoFeasibleStartError):
+        book.request('b', arrival + 1.0, certify=certifier.certify('b', through),
+                     route_digest=route_digest('b', through))
+    same = book.request('a', arrival + 2.0, certify=certifier.certify('a', east),
+                        route_digest=route_digest('a', east))
+    assert not same.new and same.grant == first
+    replaced = book.request('a', arrival + 3.0, certify=certifier.certify('a', onward),
+                            route_digest=route_digest('a', onward))
+    assert replaced.new and replaced.grant.sequence == first.sequence + 1
+    assert replaced.grant.route.digest == route_digest('a', onward)
+    free = grants_module.GrantBook.for_routes(['a', 'b'], tolerance, 'exact', None, 'digest')
+    assert free.request('b', arrival + 1.0, certify=certifier.certify('b', through),
+                        route_digest=route_digest('b', through)).new

@@ -446,6 +446,19 @@ class Coordinator(Node):
             return certifier.certify(robot, poses)(now, counting, mode)
         return certify
 
+    def _latest_digest(self, robot: str) -> Optional[str]:
+        """Return the digest of the robot's latest route (``invalid`` if it has none)."""
+        if not self.route_mode:
+            return None
+        msg = self.routes.get(robot)
+        if msg is None:
+            return None
+        poses = [(pose.pose.position.x, pose.pose.position.y) for pose in msg.poses]
+        try:
+            return route_digest(robot, poses)
+        except InputError:
+            return 'invalid'
+
     def _unused_route(self, grant: Grant) -> str:
         """Say so when the robot's latest route is not the one its standing grant has."""
         msg = self.routes.get(grant.robot)
@@ -460,7 +473,7 @@ class Coordinator(Node):
             return ''
         return (f'; the route received since (digest {digest}, {len(poses)} poses) is not '
                 f'used for grant #{grant.sequence}: a robot changes its route only between '
-                'grants (release the grant, or ask again once it no longer counts)')
+                'grants (ask again once it has arrived, or release the grant first)')
 
     def _count_trackers(self, robot: str) -> None:
         topic = self.resolve_topic_name(f'{robot}/tracker_status')
@@ -594,7 +607,8 @@ class Coordinator(Node):
         self._count_trackers(robot)
         certify = self._certify_latest(robot) if self.route_mode else None
         try:
-            outcome = self.book.request(robot, now, held=robot in self.held, certify=certify)
+            outcome = self.book.request(robot, now, held=robot in self.held, certify=certify,
+                                        route_digest=self._latest_digest(robot))
         except RefusedRequest as refusal:
             response.success = False
             response.message = format_failure_message(refusal.kind, refusal.reason)

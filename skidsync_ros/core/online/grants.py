@@ -47,11 +47,14 @@ knows no windows in advance: a new grant is scheduled by a ``certify`` function 
 due, with the grants that still count. Each grant keeps its certified route
 (:class:`GrantedRoute`: the quantised poses, digest and duration), and the state file
 keeps it, so a restart rebuilds each grant's tube pieces from its poses
-(:func:`~skidsync_ros.core.online.routes.route_grant`) and certifies nothing again. A route
-grant counts while its robot has not arrived by time (``now <= start + duration``) or may
-be moving: no window is known in advance, so the offline horizon (the latest window end)
-has no counterpart. Departure from the offline rule: a robot that has arrived and asks
-for nothing more no longer constrains the others (docs/route-mode.md, "Limits").
+(:func:`~skidsync_ros.core.online.routes.route_grant`) and certifies nothing again. No
+window is known in advance, so a route grant keeps counting after its robot has arrived:
+the robot stays parked at its goal (the goal dwell of its tube pieces lasts for ever), and
+every later route is certified against it there. It stops counting only when the robot's
+next grant replaces it or it is released. After arrival, a request that names a route
+other than the granted one (``route_digest``) is certified and replaces the grant (the new
+route starts where the robot is parked, and its pre-departure dwell covers it there until
+it departs); a request with the granted route gets the standing grant.
 
 Release (:meth:`GrantBook.release`, both modes): a grant is dropped only while its robot
 is not moving by :meth:`GrantBook.possibly_moving` (it has not departed, or it has
@@ -765,9 +768,9 @@ class GrantBook:
         return self.durations[grant.robot]
 
     def _horizon_of(self, grant: Grant) -> float:
-        """Latest offset the grant's windows forbid; a route grant: its duration."""
+        """Latest offset the grant's windows forbid; a route grant: +inf (module docstring)."""
         if grant.route is not None:
-            return grant.route.duration
+            return math.inf
         return self._horizon[grant.robot]
 
     def _check_reloaded(self, state: StateFile, grants: Mapping[str, Grant]) -> None:
@@ -1002,7 +1005,8 @@ class GrantBook:
 
     def request(self, robot: str, now: float, held: bool = False,
                 steady: Optional[float] = None,
-                certify: Optional[Certify] = None) -> RequestOutcome:
+                certify: Optional[Certify] = None,
+                route_digest: Optional[str] = None) -> RequestOutcome:
         """
         Grant ``robot`` the earliest admissible departure at or after ``now``.
 
@@ -1018,6 +1022,10 @@ class GrantBook:
         refusal leaves the book as it was. In route mode the new grant is scheduled by
         ``certify`` (called only then, with the other robots' grants that count; without
         it: :class:`NoRouteError`); its refusals (:class:`BadRouteError`...) propagate.
+        A route grant counts until it is replaced or released; once its robot has arrived
+        (past its start and not :meth:`possibly_moving`), a request whose
+        ``route_digest`` (of the robot's latest route) differs from the granted route's is
+        certified and replaces it.
 
         Raises
         ------
@@ -1055,7 +1063,13 @@ class GrantBook:
                     raise RobotMovingError(
                         robot, f'{robot} may be moving on grant #{current.sequence} (start '
                         f'{current.start_time:.3f} s); its grant is not replaced')
-                if not (late and missed) and self.counts(current, now):
+                new_route = (self.routes and current.route is not None
+                             and route_digest is not None
+                             and route_digest != current.route.digest)
+                parked = (now >= current.start_time and not missed
+                          and not self.possibly_moving(current, now))
+                if not (new_route and parked) and not (late and missed) \
+                        and self.counts(current, now):
                     return RequestOutcome(current, False)
             if held:
                 raise DepartureHeldError(robot, f'{robot} is on the departure hold of the '
