@@ -414,7 +414,15 @@ def test_twenty_concurrent_clients_in_separate_processes(tmp_path: FilePath) -> 
             client.stdin.flush()
         results = []
         for client in clients:
-            out, err = client.communicate(timeout=120)
+            try:
+                out, err = client.communicate(timeout=120)
+            except subprocess.TimeoutExpired:
+                # A hang guard: say how far the client got (its result line, if printed,
+                # tells a hang in the request from one in the DDS teardown after it).
+                client.kill()
+                out, err = client.communicate()
+                pytest.fail(f'client {client.args[3]} did not exit within 120 s; its '
+                            f'output: {out.strip()!r}; its errors: {err.strip()[-2000:]!r}')
             assert client.returncode == 0, err
             results.append(json.loads(out.strip().splitlines()[-1]))
     finally:
