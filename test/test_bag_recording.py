@@ -61,25 +61,35 @@ def time_msg(ns: int) -> TimeMsg:
     return stamp_from_nanoseconds(ns)
 
 
+def add_stand_in_nodes(owner: Any, harness: RosHarness) -> None:
+    """
+    Give ``owner`` the four stand-in nodes, in the real nodes' namespaces, on ``harness``.
+
+    Attributes set: ``simulation``, ``tracker`` (``/r1``), ``monitor``, ``coordinator`` and
+    the publishers every stand-in needs: ``clock``, ``pose``, ``odom``, ``status``,
+    ``plan`` and ``schedule`` (the latched ones with the real nodes' profile).
+    """
+    context = harness.context
+    owner.simulation = harness.add(Node('simulation', context=context))
+    owner.tracker = harness.add(Node('tracker', namespace='/r1', context=context))
+    owner.monitor = harness.add(Node('monitor', context=context))
+    owner.coordinator = harness.add(Node('coordinator', context=context))
+    owner.clock = owner.simulation.create_publisher(Clock, '/clock', 10)
+    owner.pose = owner.simulation.create_publisher(PoseStamped, 'r1/pose', 10)
+    owner.odom = owner.simulation.create_publisher(Odometry, 'r1/odom', 10)
+    owner.status = owner.tracker.create_publisher(DiagnosticStatus, 'tracker_status', 10)
+    owner.plan = owner.coordinator.create_publisher(PathMsg, 'r1/plan', LATCHED)
+    owner.schedule = owner.coordinator.create_publisher(DiagnosticArray, 'schedule', LATCHED)
+
+
 class Publishers:
     """Stand-ins of the nodes, publishing what the real ones publish, and what they sent."""
 
     def __init__(self, harness: RosHarness) -> None:
         """Create the nodes (in the namespaces of the real ones) and their publishers."""
-        context = harness.context
-        self.simulation = harness.add(Node('simulation', context=context))
-        self.tracker = harness.add(Node('tracker', namespace='/r1', context=context))
-        self.monitor = harness.add(Node('monitor', context=context))
-        self.coordinator = harness.add(Node('coordinator', context=context))
-        self.clock = self.simulation.create_publisher(Clock, '/clock', 10)
-        self.pose = self.simulation.create_publisher(PoseStamped, 'r1/pose', 10)
-        self.odom = self.simulation.create_publisher(Odometry, 'r1/odom', 10)
-        self.status = self.tracker.create_publisher(DiagnosticStatus, 'tracker_status', 10)
+        add_stand_in_nodes(self, harness)
         self.markers = self.monitor.create_publisher(MarkerArray, 'markers', 10)
         self.alarm = self.monitor.create_publisher(DiagnosticStatus, 'safety_alarm', LATCHED)
-        self.plan = self.coordinator.create_publisher(PathMsg, 'r1/plan', LATCHED)
-        self.schedule = self.coordinator.create_publisher(DiagnosticArray, 'schedule',
-                                                          LATCHED)
         #: topic -> the messages published on it, in order.
         self.sent: dict[str, list[Any]] = {}
 
@@ -322,24 +332,13 @@ class FleetStandIn:
 
     def __init__(self, harness: RosHarness) -> None:
         """Create the publishers, subscriptions and the request_start service."""
-        context = harness.context
         self.harness = harness
-        self.simulation = harness.add(Node('simulation', context=context))
-        self.tracker = harness.add(Node('tracker', namespace='/r1', context=context))
-        self.monitor = harness.add(Node('monitor', context=context))
-        self.coordinator = harness.add(Node('coordinator', context=context))
-        self.clock = self.simulation.create_publisher(Clock, '/clock', 10)
-        self.pose = self.simulation.create_publisher(PoseStamped, 'r1/pose', 10)
-        self.odom = self.simulation.create_publisher(Odometry, 'r1/odom', 10)
+        add_stand_in_nodes(self, harness)
         self.cmd = self.tracker.create_publisher(TwistStamped, 'cmd_vel', 10)
         self.error = self.tracker.create_publisher(Vector3Stamped, 'tracking_error', 10)
         self.level = self.tracker.create_publisher(Float64, 'tube_level', 10)
-        self.status = self.tracker.create_publisher(DiagnosticStatus, 'tracker_status', 10)
         self.distances = self.monitor.create_publisher(Float64MultiArray, 'distances', 10)
         self.minimum = self.monitor.create_publisher(Float64, 'min_distance', 10)
-        self.plan = self.coordinator.create_publisher(PathMsg, 'r1/plan', LATCHED)
-        self.schedule = self.coordinator.create_publisher(DiagnosticArray, 'schedule',
-                                                          LATCHED)
         # the monitor's and the tracker's subscriptions the driver checks before the start
         self.tracker.create_subscription(Odometry, 'odom', lambda msg: None, 10)
         self.monitor.create_subscription(PoseStamped, 'r1/pose', lambda msg: None, 10)

@@ -188,6 +188,11 @@ class _Pending:
             self.service.send_response(self.response, self.header)
 
 
+def route_poses(msg: Path) -> list[tuple[float, float]]:
+    """Return the (x, y) of every pose of a route message (frames are checked apart)."""
+    return [(pose.pose.position.x, pose.pose.position.y) for pose in msg.poses]
+
+
 class Coordinator(Node):
     """
     Grants departures so that every pair of robots stays outside its windows.
@@ -442,18 +447,23 @@ class Coordinator(Node):
                                    f'{self.resolve_topic_name(f"{robot}/route")}')
             check_route_frames(robot, msg.header.frame_id,
                                [pose.header.frame_id for pose in msg.poses])
-            poses = [(pose.pose.position.x, pose.pose.position.y) for pose in msg.poses]
+            poses = route_poses(msg)
             return certifier.certify(robot, poses)(now, counting, mode)
         return certify
 
     def _latest_digest(self, robot: str) -> Optional[str]:
-        """Return the digest of the robot's latest route (``invalid`` if it has none)."""
+        """
+        Return the digest of the robot's latest route, for the book's replacement rule.
+
+        None outside route mode or before a route; ``invalid`` for a route whose poses
+        cannot be digested (the request then certifies it and is refused with the reason).
+        """
         if not self.route_mode:
             return None
         msg = self.routes.get(robot)
         if msg is None:
             return None
-        poses = [(pose.pose.position.x, pose.pose.position.y) for pose in msg.poses]
+        poses = route_poses(msg)
         try:
             return route_digest(robot, poses)
         except InputError:
@@ -461,17 +471,11 @@ class Coordinator(Node):
 
     def _unused_route(self, grant: Grant) -> str:
         """Say so when the robot's latest route is not the one its standing grant has."""
-        msg = self.routes.get(grant.robot)
-        if msg is None or grant.route is None:
+        digest = self._latest_digest(grant.robot)
+        if digest is None or grant.route is None or digest == grant.route.digest:
             return ''
-        poses = [(pose.pose.position.x, pose.pose.position.y) for pose in msg.poses]
-        try:
-            digest = route_digest(grant.robot, poses)
-        except InputError:
-            digest = 'invalid'
-        if digest == grant.route.digest:
-            return ''
-        return (f'; the route received since (digest {digest}, {len(poses)} poses) is not '
+        count = len(self.routes[grant.robot].poses)
+        return (f'; the route received since (digest {digest}, {count} poses) is not '
                 f'used for grant #{grant.sequence}: a robot changes its route only between '
                 'grants (ask again once it has arrived, or release the grant first)')
 

@@ -49,7 +49,7 @@ from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.common.intervals import Interval, negate_intervals
 from skidsync_ros.core.io.fileio import atomic_write_text
 from skidsync_ros.core.io.schema import is_number, SchemaReader, show
-from skidsync_ros.core.io.scenario import _first_duplicate_key, read_yaml, valid_robot_name
+from skidsync_ros.core.io.scenario import read_yaml, refuse_duplicate_keys, valid_robot_name
 from skidsync_ros.core.common.trajectory import TimedTrajectory
 
 FORMAT_VERSION = 1
@@ -641,12 +641,7 @@ def read_delays_document(path: str | Path) -> Any:
     loader = loader_class(text)
     try:
         node = loader.get_single_node()
-        duplicate = _first_duplicate_key(node)
-        if duplicate is not None:
-            key, first, again = duplicate
-            raise InputError(f'malformed YAML at line {again.line + 1}, column '
-                             f'{again.column + 1}: duplicate key {key!r} (first at line '
-                             f'{first.line + 1}); expected each key once', file=str(path))
+        refuse_duplicate_keys(node, str(path))
         return loader.construct_document(node) if node is not None else None
     except (yaml.YAMLError, RecursionError):
         return read_yaml(path, 'delays')[0]        # raises the precise message

@@ -482,6 +482,21 @@ def _check_ends(reader: SchemaReader, robots: Sequence[RobotPlan], gamma: float)
                                   robot=b.name, waypoint=waypoint)
 
 
+def refuse_duplicate_keys(node: Optional[yaml.Node], file: Optional[str]) -> None:
+    """
+    Raise the precise error for the first mapping of ``node`` that repeats a key.
+
+    PyYAML would silently keep the last value; the scenario and the delays file refuse it,
+    naming both lines.
+    """
+    duplicate = _first_duplicate_key(node)
+    if duplicate is not None:
+        key, first, again = duplicate
+        raise InputError(f'malformed YAML at line {again.line + 1}, column '
+                         f'{again.column + 1}: duplicate key {key!r} (first at line '
+                         f'{first.line + 1}); expected each key once', file=file)
+
+
 def _first_duplicate_key(root: Optional[yaml.Node]) -> Optional[tuple[Any, Any, Any]]:
     """Find a mapping that repeats a key (PyYAML would silently keep the last value)."""
     stack = [root] if root is not None else []
@@ -534,12 +549,7 @@ def read_yaml(path: str | Path, what: str = 'scenario') -> tuple[Any, bytes]:
     try:
         loader = yaml.SafeLoader(text)
         node = loader.get_single_node()
-        duplicate = _first_duplicate_key(node)
-        if duplicate is not None:
-            key, first, again = duplicate
-            raise InputError(f'malformed YAML at line {again.line + 1}, column '
-                             f'{again.column + 1}: duplicate key {key!r} (first at line '
-                             f'{first.line + 1}); expected each key once', file=file)
+        refuse_duplicate_keys(node, file)
         data = loader.construct_document(node) if node is not None else None
     except yaml.reader.ReaderError as error:
         line = text[:error.position].count('\n') + 1
