@@ -20,6 +20,8 @@ first directory above a test file without one (``test/`` itself) at the front of
 
 import os
 import signal
+import sys
+from typing import Iterator
 
 import pytest
 
@@ -46,3 +48,18 @@ def pytest_configure(config: pytest.Config) -> None:
     """Register the markers of the suite (see the module docstring)."""
     for name, text in MARKERS.items():
         config.addinivalue_line('markers', f'{name}: {text}')
+
+
+@pytest.fixture(autouse=True, scope='module')
+def release_domain_locks() -> Iterator[None]:
+    """
+    Release the DDS domain locks the module's tests took, when the module ends.
+
+    ``support.ros_harness.domain_id`` holds each id it hands out with a cross-process lock,
+    so that two runs of the suite on one machine never share a domain; the ids of one
+    module are never used again, so its locks go when the module's fixtures are done.
+    """
+    yield
+    harness = sys.modules.get('support.ros_harness')
+    if harness is not None:
+        harness.release_domains()

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
+import subprocess
+import sys
 
 import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from support import ros_harness
-from support.ros_harness import closing_factory, domain_id, RosHarness, stamp
+from support.ros_harness import (claimed_domain, closing_factory, domain_id, RosHarness,
+                                 stamp)
 
 
 @pytest.mark.pure
@@ -34,6 +37,47 @@ def test_domain_ids_are_handed_out_once_then_refused(monkeypatch: pytest.MonkeyP
         domain_id('test_example')
     with pytest.raises(KeyError, match='test_unknown has no DDS domain range'):
         domain_id('test_unknown.py')
+
+
+PROBE_CLAIM = """
+import sys, time
+from skidsync_ros.tools.experiment import claim_domain
+try:
+    claim_domain([int(sys.argv[1])], 0, time.monotonic())
+except Exception as error:
+    print('taken:', type(error).__name__)
+else:
+    print('free')
+"""
+
+
+def _other_process_sees(domain: int) -> str:
+    """Return what another process's claim of ``domain`` gives: 'free' or 'taken: ...'."""
+    result = subprocess.run([sys.executable, '-c', PROBE_CLAIM, str(domain)],
+                            capture_output=True, text=True, timeout=60, check=True)
+    return result.stdout.strip()
+
+
+@pytest.mark.pure
+def test_a_handed_out_id_is_held_against_other_processes_until_released(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Another run of the suite waits for an id this process holds; the hold is reused."""
+    monkeypatch.setitem(ros_harness.DOMAIN_RANGES, 'test_example', (188, 189))
+    monkeypatch.setattr(ros_harness, '_handed_out', {})
+    ros_harness.release_domains()
+    assert _other_process_sees(188) == 'free'
+    assert domain_id('test_example') == 188
+    assert _other_process_sees(188) == 'taken: RunError'
+    assert _other_process_sees(189) == 'free'
+    with claimed_domain([188]) as held:       # the hold of this process, not a second lock
+        assert held == 188
+    assert _other_process_sees(188) == 'taken: RunError'
+    with claimed_domain([189]) as claimed:    # not handed out: claimed for the block only
+        assert claimed == 189
+        assert _other_process_sees(189) == 'taken: RunError'
+    assert _other_process_sees(189) == 'free'
+    ros_harness.release_domains()
+    assert _other_process_sees(188) == 'free'
 
 
 @pytest.mark.ros

@@ -14,12 +14,15 @@ that block on a service answer or run a command-line tool in the test's own thre
 Domain ids. :func:`domain_id` hands out the ids of :data:`DOMAIN_RANGES`, one per call and
 never twice in a process, to the test file that owns the range (:func:`domain_ids` several
 at once: the alternatives of one run that claims the first free one); the ranges are
-disjoint, so two test files can run at the same time (another run of the suite on the
-machine). A file whose range is used up fails at once naming the file and its range (widen
-the range here, never reuse an id). A harness made with ``exclusive=True`` also holds its
-domain with the experiment tool's lock (:func:`claimed_domain`) while it is open, so that
-two runs of the suite at once (two clones on one machine) never meet in a domain: loopback
-discovery makes every process of a domain a peer. The benchmarks and the experiment tool
+disjoint, so two test files can run at the same time. A file whose range is used up fails
+at once naming the file and its range (widen the range here, never reuse an id). Every id
+handed out is also held with the experiment tool's lock (an exclusive ``flock`` per id,
+:func:`skidsync_ros.tools.experiment.claim_domain`) until the test module ends
+(:func:`release_domains`, called by ``test/conftest.py``), waiting while another process
+holds it: two runs of the suite at once (two clones on one machine, a stress run beside
+CI) take turns on a domain instead of meeting in it, for loopback discovery makes every
+process of a domain a peer. :func:`claimed_domain` and ``exclusive=True`` reuse a hold this
+process already has. The benchmarks and the experiment tool
 use ids outside these ranges (``grep -rn -e domain_id= -e ROS_DOMAIN_ID -e DOMAIN
 benchmarks skidsync_ros/tools``); ids 181-189 are free for new harness tests.
 
@@ -44,7 +47,7 @@ import contextlib
 from pathlib import Path
 import threading
 import time
-from typing import Any, Callable, Iterator, Optional, Sequence, TypeVar
+from typing import Any, Callable, IO, Iterator, Optional, Sequence, TypeVar
 
 from builtin_interfaces.msg import Time as TimeMsg
 import rclpy
@@ -82,6 +85,8 @@ DOMAIN_RANGES: dict[str, tuple[int, ...]] = {
 DOMAIN_ID_MAX = 232
 
 _handed_out: dict[str, int] = {}
+#: Domain locks this process holds: id -> the locked file (:func:`_hold`).
+_held: dict[int, IO[str]] = {}
 
 NodeType = TypeVar('NodeType', bound=Node)
 HarnessType = TypeVar('HarnessType', bound='RosHarness')
@@ -112,7 +117,29 @@ def domain_id(owner: str) -> int:
                            f'{ids}: widen its DOMAIN_RANGES entry in '
                            f'test/support/ros_harness.py (an id is never reused)')
     _handed_out[name] = used + 1
+    _hold(ids[used])
     return ids[used]
+
+
+def _hold(domain: int, wait: float = 900.0) -> None:
+    """
+    Hold ``domain``'s lock in this process (see the module docstring); wait while it is taken.
+
+    ``wait`` wall seconds is a hang guard: another run of the suite holds an id for at most
+    one test module.
+    """
+    if domain in _held:
+        return
+    from skidsync_ros.tools.experiment import claim_domain
+    _, lock = claim_domain([domain], 0, time.monotonic() + wait)
+    _held[domain] = lock
+
+
+def release_domains() -> None:
+    """Release every domain lock this process holds (the end of a test module)."""
+    while _held:
+        _, lock = _held.popitem()
+        lock.close()
 
 
 def domain_ids(owner: str, count: int) -> tuple[int, ...]:
@@ -129,11 +156,18 @@ def claimed_domain(ids: Sequence[int], wait: float = 600.0) -> Iterator[int]:
     of the suite and an experiment never share a domain. Waits up to ``wait`` wall seconds
     while all of ``ids`` are held (a hang guard).
     """
+    held = [domain for domain in ids if domain in _held]
+    if held:                     # handed out by domain_id: this process holds it already
+        yield held[0]
+        return
     from skidsync_ros.tools.experiment import claim_domain
     domain, lock = claim_domain(list(ids), 0, time.monotonic() + wait)
+    _held[domain] = lock
     try:
         yield domain
     finally:
+        if _held.get(domain) is lock:
+            del _held[domain]
         lock.close()
 
 
