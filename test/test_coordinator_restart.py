@@ -353,7 +353,10 @@ def test_refused_state_file_exits_2(tmp_path: FilePath, kind: str) -> None:
 
 
 LOAD_CLIENT = r'''
-import json, sys, time
+import faulthandler, json, sys, time
+# Tells where a hang is: every 30 s the client writes its threads' stacks to stderr, whose
+# tail the test shows if the client does not exit (the last dump is where it hung).
+faulthandler.dump_traceback_later(30.0, repeat=True)
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -422,7 +425,7 @@ def test_twenty_concurrent_clients_in_separate_processes(tmp_path: FilePath) -> 
                 client.kill()
                 out, err = client.communicate()
                 pytest.fail(f'client {client.args[3]} did not exit within 120 s; its '
-                            f'output: {out.strip()!r}; its errors: {err.strip()[-2000:]!r}')
+                            f'output: {out.strip()!r}; its errors: {err.strip()[-4000:]!r}')
             assert client.returncode == 0, err
             results.append(json.loads(out.strip().splitlines()[-1]))
     finally:
