@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope='module')
 def paper_type() -> RobotTube:
-    """The shipped robot type and tube (config/paper_*.yaml)."""
+    """Return the shipped robot type and tube (config/paper_*.yaml)."""
     scenario = load_scenario(ROOT / 'config' / 'paper_scenario.yaml')
     return RobotTube(scenario, tube_from_delays(load_delays(ROOT / 'config' /
                                                             'paper_delays.yaml'), scenario))

@@ -78,7 +78,7 @@ class Warehouse:
                              f'than half the spacing ({self.spacing / 2.0} m)', key='spur')
 
     def crossing(self, node: tuple[int, int]) -> tuple[float, float]:
-        """Return the map position of grid crossing (column, row)."""
+        """Return the map position of a grid crossing given as (column, row)."""
         return (node[0] * self.spacing, node[1] * self.spacing)
 
     def segments(self) -> list[tuple[tuple[int, int], tuple[int, int]]]:
