@@ -55,6 +55,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+import difflib
 import re
 import sys
 import threading
@@ -73,14 +74,14 @@ from rclpy.task import Future
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from skidsync_ros.core.io.delays import check_delays_size, DelaysData, load_delays
-from skidsync_ros.core.io.scenario import load_scenario
+from skidsync_ros.core.io.delays import check_delays_size, DelaysData
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.online.grants import (check_route_frames, format_failure_message,
                                              format_grant_message, Grant, GrantBook,
                                              MAP_FRAME, NoRouteError, parse_tracker_status,
                                              RefusedRequest, RouteCertifier, StateWriteError)
-from skidsync_ros.core.online.routes import RobotTube, route_digest, tube_from_delays
+from skidsync_ros.core.online.plans import load_robot_type
+from skidsync_ros.core.online.routes import route_digest
 from skidsync_ros.core.online.health import (GrantCounters, grants_health, Health,
                                              state_file_health)
 from skidsync_ros.core.online.scheduler import MODES, NoFeasibleStartError, SchedulerError
@@ -188,6 +189,30 @@ class _Pending:
             self.service.send_response(self.response, self.header)
 
 
+def refuse_unknown_route_parameters(node: Node) -> None:
+    """
+    Refuse an override that is no route-mode parameter, listing every known one.
+
+    :func:`~skidsync_ros.nodes.runtime.refuse_unknown_parameters` leaves the delays-file
+    keys out of its list of known names (offline mode knows dozens of them); route mode
+    takes no delays key, but its ``robots`` has the name of one, so this check lists
+    :data:`ROUTE_PARAMETERS` whole (``robots`` included) with rclpy's own parameters.
+
+    Raises
+    ------
+    InputError
+        one line naming the first unknown override and the nearest known name, or all.
+
+    """
+    known = sorted({*ROUTE_PARAMETERS, *ROS_PARAMETERS, *node._parameters})
+    for name in node._parameter_overrides:
+        if name in known:
+            continue
+        nearest = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+        hint = f'did you mean {nearest[0]!r}?' if nearest else f'known: {", ".join(known)}'
+        raise InputError(f'unknown parameter {name!r} ({hint})')
+
+
 def route_poses(msg: Path) -> list[tuple[float, float]]:
     """Return the (x, y) of every pose of a route message (frames are checked apart)."""
     return [(pose.pose.position.x, pose.pose.position.y) for pose in msg.poses]
@@ -235,8 +260,10 @@ class Coordinator(Node):
             raise InputError(f"expected 'offline' or 'route', got {coordinator_mode!r}",
                              key='mode')
         self.route_mode = coordinator_mode == 'route'
-        refuse_unknown_parameters(
-            self, ROUTE_PARAMETERS if self.route_mode else OWN_PARAMETERS + DELAYS_KEYS)
+        if self.route_mode:
+            refuse_unknown_route_parameters(self)
+        else:
+            refuse_unknown_parameters(self, OWN_PARAMETERS + DELAYS_KEYS)
         values = declare_parameters(self, SPECS)
         mode, state_file = values['windows_mode'], values['state_file']
         if mode not in MODES:
@@ -347,15 +374,9 @@ class Coordinator(Node):
         for key in ('tube_file', 'scenario_file'):
             if not values[key]:
                 raise InputError(f'route mode needs {key}:=PATH', key=key)
-        check_delays_size(values['tube_file'])
-        self.data = load_delays(values['tube_file'])
-        scenario = load_scenario(values['scenario_file'])
-        if self.data.scenario_digest != scenario.digest:
-            raise InputError(f'the tube file was made from scenario digest '
-                             f'{self.data.scenario_digest!r}, scenario_file has '
-                             f'{scenario.digest!r}: expected the tube of this robot type',
-                             file=values['tube_file'], key='scenario_digest')
-        robot_tube = RobotTube(scenario, tube_from_delays(self.data, scenario))
+        # The robot type as the route-mode trackers read it (core.online.plans).
+        self.data, robot_tube = load_robot_type(values['tube_file'], values['scenario_file'])
+        scenario = robot_tube.scenario
         self.robots = list(robots)
         self.book = GrantBook.for_routes(self.robots, self.data.departure_tolerance, mode,
                                          state_file or None, scenario.digest, scenario.name,

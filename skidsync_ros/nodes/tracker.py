@@ -1,17 +1,37 @@
 """
 Tracker node: one per robot, runs the control law of :mod:`skidsync_ros.core.online.control`.
 
-Node ``tracker`` in the robot's namespace ``/<robot>``. It reads the delays file with the
-package's loader (:func:`skidsync_ros.nodes.runtime.delays_from_node`): the
-``delays_file`` parameter, or the ``--params-file DELAYS.yaml`` of the command line (then
-what rcl parsed must agree with the file). It follows the plan the coordinator grants.
+Node ``tracker`` in the robot's namespace ``/<robot>``. Its timed reference is only ever
+the plan the coordinator grants on ``plan``; besides it, the tracker needs its robot type's
+controller. Two ways to start it:
+
+- offline mode: the delays file, read with the package's loader
+  (:func:`skidsync_ros.nodes.runtime.delays_from_node`): the ``delays_file`` parameter, or
+  the ``--params-file DELAYS.yaml`` of the command line (then what rcl parsed must agree
+  with the file). The robot must be one of its robots; the level schedule c(tau) is the
+  file's, and a plan that differs from the file's trajectory of the robot is followed with
+  a warning (the windows do not cover it);
+- route mode (docs/route-mode.md, "The tracker in route mode"): ``tube_file`` (a delays
+  file of the robot type, as the coordinator's route mode takes it: its controller, tube
+  and control parameters are used, its robots, routes and windows are not) and
+  ``scenario_file`` (the type's scenario), read by
+  :func:`skidsync_ros.core.online.plans.load_robot_type`. The robot needs no route of its
+  own anywhere: each plan's level schedule is derived from the plan's poses and times by
+  the offline phase's rule (:func:`skidsync_ros.core.online.plans.plan_level_schedule`);
+  a plan that is not in frame ``map`` or whose level would exceed the type's cap is
+  refused, naming why; a refused plan drops the plan held unless the robot has departed
+  on it (offline mode keeps the plan held).
 
 Parameters (all declared with descriptors; an unknown override is refused at start-up
 with the nearest known name, exit status 2):
 
 - ``delays_file`` (string, read-only): the delays file; empty: the ``--params-file``.
-- ``robot_name`` (string, read-only): the robot's name in the delays file. Default: the
-  last component of the node's namespace (``/robot1`` gives ``robot1``).
+- ``tube_file`` and ``scenario_file`` (strings, read-only, default empty): route mode's
+  robot type (above); a non-empty ``tube_file`` selects route mode, which takes no delays
+  file (neither parameter nor ``--params-file``: refused, naming ``delays_file``).
+- ``robot_name`` (string, read-only): the robot's name in the delays file (any ROS name
+  token in route mode). Default: the last component of the node's namespace (``/robot1``
+  gives ``robot1``).
 - ``odom_timeout`` (s, finite, > 0, default 1.0): without odometry for that long on the
   node clock, the tracker publishes zero commands and reports ``stale_odom``.
 - ``departure_tolerance`` (s, finite, >= 0; default: the delays file's
@@ -19,7 +39,7 @@ with the nearest known name, exit status 2):
   most this late; otherwise the robot does not depart and asks for a new start
   (``missed_departure``). The offline phase derives it from the slack of the windows
   (>= Ts) and widens every window by it. Setting it above the file's value voids the
-  guarantee (the node warns); lower is safe.
+  guarantee (the node warns); lower is safe. In route mode: the tube file's value.
 - ``cmd_vel_stamped`` (bool, read-only, default false): publish
   ``geometry_msgs/TwistStamped`` instead of ``geometry_msgs/Twist``.
 
@@ -92,9 +112,10 @@ coincides with ``map`` (design.md, conventions).
 
 from __future__ import annotations
 
+import functools
 import math
 import time
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 import uuid
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -113,8 +134,11 @@ from skidsync_ros.core.online.control import (ControlOutput, MISSED_DEPARTURE, S
                                               TrackingController, trajectory_from_stamps, WAITING,
                                               yaw_from_quaternion)
 from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.common.trajectory import TimedTrajectory
+from skidsync_ros.core.io.delays import DelaysData
+from skidsync_ros.core.io.scenario import valid_robot_name
 from skidsync_ros.core.io.schema import SchemaReader
-from skidsync_ros.core.online.grants import parse_message
+from skidsync_ros.core.online.grants import MAP_FRAME, parse_message
 from skidsync_ros.core.online.health import (clock_health, Health, plan_clock_mismatch,
                                              source_clock_mismatch, tracker_health,
                                              TrackerCondition)
@@ -122,8 +146,8 @@ from skidsync_ros.nodes.diagnostics import DiagnosticsPublisher, node_clock
 from skidsync_ros.nodes.params import declare_parameters, ParameterSpec
 from skidsync_ros.nodes.rosconv import format_nanoseconds, LATCHED, nanoseconds_from_stamp
 from skidsync_ros.nodes.runtime import (
-    DELAYS_FILE, DELAYS_KEYS, delays_from_node, guard_clock, refuse_unknown_parameters,
-    run_node, StampCheck)
+    DELAYS_FILE, DELAYS_KEYS, delays_from_node, guard_clock, parameter_overrides,
+    refuse_unknown_parameters, run_node, StampCheck)
 
 NODE_NAME = 'tracker'
 SPECS = (
@@ -134,6 +158,14 @@ SPECS = (
                   'tracker commands zero and reports stale_odom.', 'seconds, finite, > 0'),
     ParameterSpec('cmd_vel_stamped', False, 'Publish geometry_msgs/TwistStamped commands '
                   'instead of geometry_msgs/Twist.', read_only=True),
+    ParameterSpec('tube_file', '', 'Route mode: a delays file of the robot type; its '
+                  'controller, tube and control parameters are used, not its robots, routes or '
+                  'windows. Empty: offline mode (a delays file of the robot).',
+                  'a path to a delays file of scenario_file, or empty', read_only=True),
+    ParameterSpec('scenario_file', '', 'Route mode: the scenario of the robot type (its '
+                  'initial-error box and tube options give each plan\'s level schedule); its '
+                  'robots are not used.', 'a path to a scenario file (with tube_file), or empty',
+                  read_only=True),
 )
 DEPARTURE_TOLERANCE = ParameterSpec(
     'departure_tolerance', 0.0, 'Largest lateness of the first control step after the '
@@ -143,6 +175,8 @@ DEPARTURE_TOLERANCE = ParameterSpec(
     minimum=0.0)
 KNOWN_PARAMETERS = (*(spec.name for spec in SPECS), DEPARTURE_TOLERANCE.name, DELAYS_FILE,
                     *DELAYS_KEYS)
+#: Route mode's parameters: no delays file, no delays key (delays_file is checked apart).
+ROUTE_PARAMETERS = (*(spec.name for spec in SPECS), DEPARTURE_TOLERANCE.name, DELAYS_FILE)
 #: Refusals of ``request_start`` that changed nothing and may pass (docs/coordinator.md,
 #: "What the tracker does with the answers"): asked again after the next status.
 RETRY_REFUSALS = frozenset({'robot_moving', 'busy', 'clock_jump', 'duplicate_tracker'})
@@ -161,6 +195,30 @@ def refusal_kind(message: str) -> str:
         return parse_message(message).get('error', '')
     except InputError:
         return ''
+
+
+def check_plan_frames(msg: Path) -> None:
+    """
+    Refuse a plan that is not in the map frame (route mode: routes are certified there).
+
+    The rule of the coordinator's routes
+    (:func:`skidsync_ros.core.online.grants.check_route_frames`): a pose without a frame
+    is in the path's.
+
+    Raises
+    ------
+    InputError
+        the header's or a pose's frame is not ``map`` (key ``header.frame_id``, or the
+            pose as the waypoint).
+
+    """
+    if msg.header.frame_id != MAP_FRAME:
+        raise InputError(f'plan in frame {msg.header.frame_id[:80]!r}, expected '
+                         f'{MAP_FRAME!r}', key='header.frame_id')
+    for index, pose in enumerate(msg.poses):
+        if pose.header.frame_id not in ('', MAP_FRAME):
+            raise InputError(f'pose in frame {pose.header.frame_id[:80]!r}, expected '
+                             f'{MAP_FRAME!r}', key='poses', waypoint=index)
 
 
 def parse_claim(text: str) -> Optional[tuple[int, str]]:
@@ -198,8 +256,19 @@ class TrackerNode(Node):
     def _configure(self, cli_args: Optional[list[str]]) -> None:
         guard_clock(self)
         values = declare_parameters(self, SPECS)
-        refuse_unknown_parameters(self, KNOWN_PARAMETERS)
-        self._data = delays_from_node(self, cli_args, own=(DEPARTURE_TOLERANCE.name,))
+        #: Route mode: a tube file, no delays file; each plan brings its level schedule.
+        self.route_mode = bool(values['tube_file'])
+        #: Route mode: the level schedule of a plan's timed reference (None offline).
+        self._plan_levels: Optional[Callable[[TimedTrajectory], np.ndarray]] = None
+        if self.route_mode:
+            self._data = self._load_robot_type(values['tube_file'], values['scenario_file'])
+        else:
+            refuse_unknown_parameters(self, KNOWN_PARAMETERS)
+            if values['scenario_file']:
+                raise InputError('scenario_file is the robot type of route mode: give '
+                                 'tube_file:=PATH with it, or neither (offline mode)',
+                                 key='scenario_file')
+            self._data = self._load_delays(cli_args)
         values.update(declare_parameters(
             self, [DEPARTURE_TOLERANCE],
             {DEPARTURE_TOLERANCE.name: float(self._data.departure_tolerance)}))
@@ -209,13 +278,17 @@ class TrackerNode(Node):
         if not robot:
             raise InputError('no robot name: set robot_name or run in the namespace /<robot>',
                              key='robot_name')
+        if self.route_mode and not valid_robot_name(robot):
+            raise InputError(f'expected a ROS name token as the robot name, got {robot!r}',
+                             key='robot_name')
         self._robot = robot
         self._odom_timeout = PARAMETERS.number(values['odom_timeout'], 'odom_timeout',
                                                **SECONDS['odom_timeout'])
         tolerance = PARAMETERS.number(values['departure_tolerance'], 'departure_tolerance',
                                       **SECONDS['departure_tolerance'])
         self._stamped: bool = values['cmd_vel_stamped']
-        self._controller = TrackingController(self._data, robot, tolerance)
+        self._controller = TrackingController(self._data, robot, tolerance,
+                                              plan_levels=self.route_mode)
         self._warn_tolerance(tolerance)
 
         self.incarnation = uuid.uuid4().hex           # an identity, not a random process
@@ -267,16 +340,48 @@ class TrackerNode(Node):
         self.add_post_set_parameters_callback(self._after_set_parameters)
         self.publish_claim()
         self.get_logger().info(
-            f'tracking for {robot}: odom_timeout {self._odom_timeout} s, departure_tolerance '
+            f'tracking for {robot}'
+            f'{" in route mode (levels from each plan)" if self.route_mode else ""}: '
+            f'odom_timeout {self._odom_timeout} s, departure_tolerance '
             f'{tolerance} s, {"TwistStamped" if self._stamped else "Twist"} commands, '
             f'incarnation {self.incarnation}')
 
     # ------------------------------------------------------------------ parameters
 
+    def _load_delays(self, cli_args: Optional[list[str]]) -> DelaysData:
+        """Offline mode: the delays file; without one, name both ways to start."""
+        try:
+            return delays_from_node(self, cli_args, own=(DEPARTURE_TOLERANCE.name,))
+        except InputError as error:
+            if error.key != DELAYS_FILE or not error.detail.startswith('no delays file'):
+                raise
+            raise InputError(f'{error.detail}; or, in route mode, -p tube_file:=DELAYS.yaml '
+                             '-p scenario_file:=SCENARIO.yaml (the robot type)',
+                             key=DELAYS_FILE) from None
+
+    def _load_robot_type(self, tube_file: str, scenario_file: str) -> DelaysData:
+        """Route mode: the robot type from tube_file and scenario_file; no delays file."""
+        given = parameter_overrides(self)
+        if given.get(DELAYS_FILE) or 'format_version' in given:
+            raise InputError('route mode (tube_file set) takes no delays file (neither '
+                             'delays_file nor a delays --params-file): give one of tube_file '
+                             'and delays_file', key=DELAYS_FILE)
+        refuse_unknown_parameters(self, ROUTE_PARAMETERS)
+        if not scenario_file:
+            raise InputError('route mode needs scenario_file:=PATH (the robot type of '
+                             'tube_file)', key='scenario_file')
+        # Imported here: the level schedule is the offline phase's (its module pulls in the
+        # LMI solvers, seconds of start-up), which an offline-mode tracker never needs.
+        from skidsync_ros.core.online.plans import load_robot_type, plan_level_schedule
+        data, robot_tube = load_robot_type(tube_file, scenario_file)
+        self._plan_levels = functools.partial(plan_level_schedule, robot_tube=robot_tube)
+        return data
+
     def _warn_tolerance(self, tolerance: float) -> None:
         if tolerance > self._data.departure_tolerance:
+            source = 'tube file' if self.route_mode else 'delays file'
             self.get_logger().warning(
-                f'departure_tolerance {tolerance} s is above the delays file\'s '
+                f'departure_tolerance {tolerance} s is above the {source}\'s '
                 f'{self._data.departure_tolerance} s: the windows do not cover such a late '
                 'departure')
 
@@ -344,15 +449,36 @@ class TrackerNode(Node):
 
     # ------------------------------------------------------------------ plan
 
+    def _drop_plan(self) -> None:
+        """Forget the plan held (if any), hold still, and report it."""
+        self._controller.clear_reference()
+        self._plan_key = None
+        self._departed_ns = None
+        self._reset_request()
+        self._publish_status(WAITING, None)
+
+    def _refuse_route_plan(self, error: InputError) -> None:
+        """
+        Route mode: log a refused plan; drop the plan held unless the robot departed on it.
+
+        A new plan means a new grant, which replaced the one of the plan held: departing on
+        that one is no longer safe, so the robot holds still. A robot that already departed
+        keeps its plan (the coordinator never changes a grant while its robot may move).
+        """
+        if self._controller.departed:
+            self.get_logger().error(f'plan refused: {error}; following the plan it departed '
+                                    'on')
+            return
+        held = self._controller.trajectory is not None
+        self.get_logger().error(f'plan refused: {error}; holding still'
+                                + (' (the plan held before is dropped)' if held else ''))
+        self._drop_plan()
+
     def _on_plan(self, msg: Path) -> None:
         if not msg.poses:
             if self._controller.trajectory is not None:
                 self.get_logger().info('empty plan: plan cancelled, holding still')
-            self._controller.clear_reference()
-            self._plan_key = None
-            self._departed_ns = None
-            self._reset_request()
-            self._publish_status(WAITING, None)
+            self._drop_plan()
             return
         start_ns = nanoseconds_from_stamp(msg.header.stamp)
         positions = [(p.pose.position.x, p.pose.position.y) for p in msg.poses]
@@ -364,17 +490,25 @@ class TrackerNode(Node):
             if StampCheck.problem(msg.header.stamp.sec, msg.header.stamp.nanosec):
                 raise InputError(f'expected a start time >= 0, got sec = '
                                  f'{msg.header.stamp.sec}', key='header.stamp')
+            if self.route_mode:
+                check_plan_frames(msg)
             trajectory = trajectory_from_stamps(positions, [dt * 1e-9 for dt in offsets],
                                                 self._data.nominal_speed)
+            levels = None if self._plan_levels is None else self._plan_levels(trajectory)
         except InputError as error:
-            self.get_logger().error(f'plan refused: {error}')
+            if self.route_mode:
+                self._refuse_route_plan(error)
+            else:
+                self.get_logger().error(f'plan refused: {error}')
             return
-        planned = self._data.trajectories[self._robot]
-        if (planned.waypoints.shape != trajectory.waypoints.shape
-                or not np.allclose(planned.waypoints, trajectory.waypoints, atol=1e-6)):
-            self.get_logger().warning('plan differs from the delays-file trajectory of '
-                                      f'{self._robot}: the forbidden windows do not cover it')
-        self._controller.set_reference(trajectory, start_ns * 1e-9)
+        if not self.route_mode:
+            planned = self._data.trajectories[self._robot]
+            if (planned.waypoints.shape != trajectory.waypoints.shape
+                    or not np.allclose(planned.waypoints, trajectory.waypoints, atol=1e-6)):
+                self.get_logger().warning('plan differs from the delays-file trajectory of '
+                                          f'{self._robot}: the forbidden windows do not cover '
+                                          'it')
+        self._controller.set_reference(trajectory, start_ns * 1e-9, levels)
         self._plan_key = key
         self._departed_ns = None
         self._reset_request()
@@ -560,7 +694,7 @@ class TrackerNode(Node):
         tau = self._last_tau
         tracking = TrackerCondition(
             state=self._last_state or WAITING, tube_level=self._last_level,
-            tube_schedule=(self._data.level_at(self._robot, tau) if math.isfinite(tau)
+            tube_schedule=(self._controller.level_at(tau) if math.isfinite(tau)
                            else math.nan),
             odom_age=age, odom_timeout=self._odom_timeout, odom_stale=self._stale,
             odom_fault=self._odom_fault, duplicate_of=self.duplicate_of or '',

@@ -42,6 +42,10 @@ Departures from the printed paper and modelling choices:
   windows only hold for the granted start, so the tracker must ask for a new one.
 - At the end of the timed reference (``tau >= duration``) the robot stops, even if it lags
   behind the goal; the post-arrival dwell of the windows is at the goal.
+- Route mode (``plan_levels=True``): the robot has no route in the delays data (a tube
+  file), so each plan comes with its own level schedule c(tau)
+  (:func:`skidsync_ros.core.online.plans.plan_level_schedule`), looked up by the rule of
+  :meth:`~skidsync_ros.core.io.delays.DelaysData.level_at` (:func:`schedule_level`).
 """
 
 from __future__ import annotations
@@ -96,6 +100,42 @@ def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
         raise InputError(f'expected a non-zero finite orientation quaternion, got '
                          f'({x}, {y}, {z}, {w})')
     return yaw_of_quaternion(x, y, z, w)
+
+
+def schedule_level(levels: np.ndarray, tau: float) -> float:
+    """
+    Return the level of a schedule (rows ``(t, c)``, piecewise constant) at time tau.
+
+    The rule of :meth:`~skidsync_ros.core.io.delays.DelaysData.level_at`: the row of the
+    last time at or before tau; before the first row, the first row's level.
+    """
+    row = int(np.searchsorted(levels[:, 0], tau, side='right')) - 1
+    return float(levels[max(row, 0), 1])
+
+
+def check_level_schedule(levels: np.ndarray) -> np.ndarray:
+    """
+    Return a level schedule as a float array, rows ``(t, c)``, checked.
+
+    Raises
+    ------
+    InputError
+        not an (n, 2) array with n >= 1, a non-finite entry, times that do not start at 0
+            or do not increase strictly, or a level below 1 (the tube itself, xi' P xi <= 1,
+            is the least a schedule guarantees).
+
+    """
+    table = np.asarray(levels, dtype=float)
+    if table.ndim != 2 or table.shape[1] != 2 or len(table) < 1:
+        raise InputError(f'expected a level schedule of rows (t, c), got shape {table.shape}',
+                         key='tube_levels')
+    if not np.all(np.isfinite(table)):
+        raise InputError('expected finite times and levels', key='tube_levels')
+    if table[0, 0] != 0.0 or np.any(np.diff(table[:, 0]) <= 0.0):
+        raise InputError('expected times from 0 s, strictly increasing', key='tube_levels')
+    if np.any(table[:, 1] < 1.0):
+        raise InputError('expected levels >= 1', key='tube_levels')
+    return table
 
 
 def tracking_error(trajectory: TimedTrajectory, tau: float,
@@ -225,17 +265,24 @@ class TrackingController:
     then call :meth:`step` once per control period with the measurement time and pose.
     """
 
-    def __init__(self, data: DelaysData, robot: str, departure_tolerance: float = 1.0) -> None:
+    def __init__(self, data: DelaysData, robot: str, departure_tolerance: float = 1.0, *,
+                 plan_levels: bool = False) -> None:
         """
         Take K, P, vD, the limits, R and G from the delays data.
+
+        With ``plan_levels`` (route mode) the data is a tube file: ``robot`` need not be
+        one of its robots, and every :meth:`set_reference` gives the plan's level schedule.
 
         Raises
         ------
         InputError
-            unknown robot, or a departure tolerance that is not >= 0.
+            unknown robot (without ``plan_levels``), or a departure tolerance that is not
+                >= 0.
 
         """
-        if robot not in data.robots:
+        self._plan_levels = bool(plan_levels)
+        self._levels: Optional[np.ndarray] = None
+        if not self._plan_levels and robot not in data.robots:
             raise InputError(f'unknown robot; the delays file lists {list(data.robots)}',
                              robot=robot, key='robot_name')
         self._data = data
@@ -297,18 +344,28 @@ class TrackingController:
         """Copy of the stored applied deviations, row 0 = ``u_{k-1}``."""
         return self._history.copy()
 
-    def set_reference(self, trajectory: TimedTrajectory, start_time: float) -> None:
+    def set_reference(self, trajectory: TimedTrajectory, start_time: float,
+                      levels: Optional[np.ndarray] = None) -> None:
         """
         Follow ``trajectory`` departing at ``start_time``; resets history and state.
+
+        ``levels`` is the plan's level schedule, rows ``(tau, c)`` (required with
+        ``plan_levels``; otherwise, when given, it replaces the delays data's schedule of
+        the robot for this plan).
 
         Raises
         ------
         InputError
-            a non-finite start time.
+            a non-finite start time, a bad schedule (:func:`check_level_schedule`), or
+                none with ``plan_levels``.
 
         """
         if not math.isfinite(start_time):
             raise InputError(f'expected a finite start time, got {start_time}')
+        if levels is None and self._plan_levels:
+            raise InputError('expected the plan\'s level schedule (route mode: the robot has '
+                             'none in the tube file)', key='tube_levels', robot=self._robot)
+        self._levels = None if levels is None else check_level_schedule(levels)
         self._trajectory = trajectory
         self._start = float(start_time)
         self._reset_history()
@@ -318,6 +375,7 @@ class TrackingController:
     def clear_reference(self) -> None:
         """Forget the plan: the robot holds still until the next one."""
         self._trajectory = None
+        self._levels = None
         self._start = math.nan
         self._reset_history()
         self._departed = False
@@ -340,8 +398,21 @@ class TrackingController:
                              int(segment), float(level), (float(rho[0]), float(rho[1])),
                              state, float(tau))
 
+    def level_at(self, tau: float) -> float:
+        """
+        Return the scheduled level c(tau) of the plan held: its own schedule, if given.
+
+        Without one, the delays data's schedule of the robot; NaN in route mode without
+        a plan.
+        """
+        if self._levels is not None:
+            return schedule_level(self._levels, tau)
+        if self._plan_levels:
+            return math.nan
+        return self._data.level_at(self._robot, tau)
+
     def _level(self, xi: np.ndarray, tau: float) -> float:
-        return float(xi @ self._shape @ xi) / self._data.level_at(self._robot, tau)
+        return float(xi @ self._shape @ xi) / self.level_at(tau)
 
     def step(self, t: float, pose: Sequence[float]) -> ControlOutput:
         """

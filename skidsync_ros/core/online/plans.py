@@ -1,0 +1,93 @@
+"""
+Route mode of the tracker: the robot type from its files, the level schedule of a plan.
+
+In route mode a tracker has no delays file of its robot (no route, no windows, no level
+schedule of its own): it knows only its robot type, and takes its timed reference from the
+coordinator's granted plan (``<robot>/plan``). This module gives it the two things it needs
+besides the plan:
+
+* :func:`load_robot_type`: the robot type from a tube file (a delays file of the type's
+  scenario: its tube, controller and control parameters; its routes and windows are not
+  used) and the type's scenario, as the coordinator's route mode reads them;
+* :func:`plan_level_schedule`: the guaranteed tube-level schedule ``c(tau)`` of the plan,
+  by the offline phase's own rule (:func:`skidsync_ros.core.offline.tube.level_profile`,
+  the one :func:`skidsync_ros.core.offline.pipeline.prepare_references` applies to every
+  filleted, timed reference) applied to the plan's poses and times, with the same cap
+  ``tube.corner_level_max``.
+
+The plan is the certified reference itself (the coordinator stamps the filleted waypoints
+of :func:`skidsync_ros.core.online.routes.route_reference` from the granted start), so its
+schedule is the one the coordinator certified: for the shipped scenario's routes it equals
+the delays file's ``tube_levels`` (test/test_tracker_route.py). No corner is filleted here:
+the plan's poses are already the filleted ones.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.common.trajectory import TimedTrajectory
+from skidsync_ros.core.io.delays import check_delays_size, DelaysData, load_delays
+from skidsync_ros.core.io.scenario import load_scenario
+from skidsync_ros.core.offline.tube import level_profile
+from skidsync_ros.core.online.routes import RobotTube, tube_from_delays
+
+
+def load_robot_type(tube_file: str, scenario_file: str) -> tuple[DelaysData, RobotTube]:
+    """
+    Read a robot type: its tube file (a delays file) and the scenario it was made from.
+
+    Returns
+    -------
+        The tube file's data (controller K, P, lambda, vD, Ts, Nbar, G, R, limits and the
+        departure tolerance; its robots, routes and windows are not the caller's) and the
+        robot type (:class:`~skidsync_ros.core.online.routes.RobotTube`).
+
+    Raises
+    ------
+    InputError
+        an oversized or bad tube or scenario file, or a tube file made from another
+            scenario (key ``scenario_digest``, naming the tube file), or a tube that does
+            not belong to the scenario (:func:`~skidsync_ros.core.online.routes.tube_from_delays`).
+
+    """
+    check_delays_size(tube_file)
+    data = load_delays(tube_file)
+    scenario = load_scenario(scenario_file)
+    if data.scenario_digest != scenario.digest:
+        raise InputError(f'the tube file was made from scenario digest '
+                         f'{data.scenario_digest!r}, scenario_file has '
+                         f'{scenario.digest!r}: expected the tube of this robot type',
+                         file=tube_file, key='scenario_digest')
+    return data, RobotTube(scenario, tube_from_delays(data, scenario))
+
+
+def plan_level_schedule(trajectory: TimedTrajectory, robot_tube: RobotTube) -> np.ndarray:
+    """
+    Return the guaranteed tube-level schedule ``c(tau)`` of a plan, rows ``(tau, c)``.
+
+    The offline phase's rule (design.md, tube levels;
+    :func:`~skidsync_ros.core.offline.tube.level_profile`): the departure level of the
+    type's initial-error box contracting at lambda per period, plus the injections where
+    the plan's feed-forward yaw rate changes, rows merged by the type's
+    ``tube.level_excess_ratio``. A row holds from its time to the next one's.
+
+    Raises
+    ------
+    InputError
+        the schedule reaches above ``tube.corner_level_max`` (a plan with corners the
+            type cannot take: the coordinator never grants one), key ``plan``.
+
+    """
+    scenario = robot_tube.scenario
+    profile = level_profile(robot_tube.tube, trajectory, scenario.initial_error,
+                            scenario.tube.level_excess_ratio)
+    highest = float(profile[:, 1].max())
+    if highest > robot_tube.tube.level_max:
+        raise InputError(f'its tube level reaches {highest:.2f} (departure and corner '
+                         f'transients), above tube.corner_level_max = '
+                         f'{robot_tube.tube.level_max:g} of the robot type: expected a '
+                         'filleted plan of this robot type (as the coordinator grants)',
+                         key='plan')
+    return profile

@@ -1,0 +1,331 @@
+"""
+The tracker in route mode (nodes/tracker.py with ``tube_file``): no scenario route of its own.
+
+The tracker is built in-process with only the robot type (the shipped delays file as its
+``tube_file`` and the shipped scenario as its ``scenario_file``) for a robot, ``robot7``,
+that neither file knows. Its timed reference comes only from ``/robot7/plan``, published
+here as the coordinator does (``coordinator.plan_message`` of a route certified by
+``route_reference``), and its level schedule is derived from that plan. The tester plays
+the simulation's part of the lockstep protocol with the package's own physics
+(:class:`skidsync_ros.core.sim.physics.FleetSimulator`: slip, channel delay, odometry
+noise, seeded).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path as FilePath
+import subprocess
+import sys
+from typing import Any, Optional
+
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import Twist
+from nav_msgs.msg import Odometry, Path
+import numpy as np
+import pytest
+from rcl_interfaces.msg import Log
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float64
+
+from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.common.trajectory import TimedTrajectory
+from skidsync_ros.core.online.control import (schedule_level, trajectory_from_stamps,
+                                              TrackingController, yaw_from_quaternion)
+from skidsync_ros.core.online.plans import load_robot_type, plan_level_schedule
+from skidsync_ros.core.online.routes import RobotTube, route_reference
+from skidsync_ros.core.sim.physics import FleetSimulator
+from skidsync_ros.nodes.coordinator import Coordinator, plan_message
+from skidsync_ros.nodes.rosconv import LATCHED, nanoseconds_from_stamp
+from skidsync_ros.nodes.tracker import TrackerNode
+from support.ros_harness import closing_factory, domain_id, RosHarness, stamp
+
+ROOT = FilePath(__file__).resolve().parents[1]
+PAPER_SCENARIO = ROOT / 'config' / 'paper_scenario.yaml'
+PAPER_DELAYS = ROOT / 'config' / 'paper_delays.yaml'
+ROBOT = 'robot7'                                   # in neither file
+#: A route with one 37 deg corner, certifiable for the paper's robot type.
+ROUTE = [[2.0, 3.0], [5.0, 3.0], [7.4, 4.8]]
+ROUTE_MODE = {'tube_file': str(PAPER_DELAYS), 'scenario_file': str(PAPER_SCENARIO)}
+
+
+def status_value(status: DiagnosticStatus, key: str) -> str:
+    return next(kv.value for kv in status.values if kv.key == key)
+
+
+@pytest.fixture(scope='module')
+def robot_type() -> tuple[Any, RobotTube]:
+    """Read the shipped robot type as the route-mode nodes read it."""
+    return load_robot_type(str(PAPER_DELAYS), str(PAPER_SCENARIO))
+
+
+def plan_reference(trajectory: TimedTrajectory, start: float) -> TimedTrajectory:
+    """Return the timed reference a tracker rebuilds from the plan (nanosecond stamps)."""
+    msg = plan_message(trajectory, start)
+    start_ns = nanoseconds_from_stamp(msg.header.stamp)
+    return trajectory_from_stamps(
+        [(p.pose.position.x, p.pose.position.y) for p in msg.poses],
+        [(nanoseconds_from_stamp(p.header.stamp) - start_ns) * 1e-9 for p in msg.poses])
+
+
+class Harness(RosHarness):
+    """A route-mode tracker for robot7 and a tester node in their own context and domain."""
+
+    def __init__(self, overrides: Optional[dict[str, Any]] = None) -> None:
+        super().__init__(domain_id(__file__))
+        parameters = {'use_sim_time': True, **ROUTE_MODE, **(overrides or {})}
+        self.tracker = self.add(TrackerNode(
+            context=self.context, namespace=ROBOT,
+            parameter_overrides=[Parameter(k, value=v) for k, v in parameters.items()]),
+            sim_time=True)
+        self.add_tester()
+        self.odom_pub = self.tester.create_publisher(Odometry, f'/{ROBOT}/odom', 10)
+        self.plan_pub = self.tester.create_publisher(Path, f'/{ROBOT}/plan', LATCHED)
+        self.commands: list[Twist] = []
+        self.statuses: list[DiagnosticStatus] = []
+        self.levels: list[float] = []
+        self.logs: list[Log] = []
+        sub = self.tester.create_subscription
+        self.cmd_sub = sub(Twist, f'/{ROBOT}/cmd_vel', self.commands.append, 10)
+        self.status_sub = sub(DiagnosticStatus, f'/{ROBOT}/tracker_status',
+                              self.statuses.append, 10)
+        self.level_sub = sub(Float64, f'/{ROBOT}/tube_level',
+                             lambda m: self.levels.append(m.data), 10)
+        self.log_sub = sub(Log, '/rosout', lambda m: self.logs.append(m)
+                           if m.name == f'{ROBOT}.tracker' else None, 200)
+        self.spin_until(lambda: (self.odom_pub.get_subscription_count() > 0
+                                 and self.clock_pub.get_subscription_count() > 0
+                                 and self.plan_pub.get_subscription_count() > 0
+                                 and self.cmd_sub.get_publisher_count() > 0
+                                 and self.status_sub.get_publisher_count() > 0
+                                 and self.level_sub.get_publisher_count() > 0))
+
+    def publish(self, msg: Path) -> DiagnosticStatus:
+        """Publish a plan; return the status the tracker answers it with (refused: None)."""
+        before = len(self.statuses)
+        self.plan_pub.publish(msg)
+        self.spin_until(lambda: len(self.statuses) > before)
+        return self.statuses[-1]
+
+    def refused(self, msg: Path) -> str:
+        """Publish a plan the tracker refuses; return its logged reason."""
+        before = len(self.logs)
+        self.plan_pub.publish(msg)
+        self.spin_until(lambda: any(m.level == Log.ERROR for m in self.logs[before:]))
+        errors = [m.msg for m in self.logs[before:] if m.level == Log.ERROR]
+        assert len(errors) == 1
+        return errors[0]
+
+    def odom(self, t: float, pose: tuple[float, float, float]) -> Twist:
+        """Lockstep round: /clock, then odometry; return the one command it answers."""
+        self.set_clock(t)
+        before, statuses = len(self.commands), len(self.statuses)
+        msg = Odometry()
+        msg.header.stamp = stamp(t)
+        msg.header.frame_id = f'{ROBOT}/odom'
+        msg.pose.pose.position.x, msg.pose.pose.position.y = float(pose[0]), float(pose[1])
+        msg.pose.pose.orientation.z = math.sin(pose[2] / 2.0)
+        msg.pose.pose.orientation.w = math.cos(pose[2] / 2.0)
+        self.odom_pub.publish(msg)
+        self.spin_until(lambda: len(self.commands) > before and len(self.statuses) > statuses)
+        return self.commands[-1]
+
+
+@pytest.fixture
+def harness_factory():
+    with closing_factory(Harness) as make:
+        yield make
+
+
+@pytest.mark.pure
+@pytest.mark.parametrize('start', [0.0, 48.621524712, 1234.5678])
+def test_the_level_schedule_of_a_paper_plan_is_the_delays_files(
+        robot_type: tuple[Any, RobotTube], start: float) -> None:
+    """Each shipped route's plan (stamped in ns) gives the delays file's tube_levels."""
+    data, tube = robot_type
+    for robot in data.robots:
+        levels = plan_level_schedule(plan_reference(data.trajectories[robot], start), tube)
+        assert levels.shape == data.tube_levels[robot].shape
+        assert levels == pytest.approx(data.tube_levels[robot], rel=1e-12, abs=1e-12)
+
+
+@pytest.mark.pure
+def test_a_plan_the_type_cannot_take_is_refused(robot_type: tuple[Any, RobotTube]) -> None:
+    """A near U-turn without a fillet: its level exceeds the type's cap; key 'plan'."""
+    _, tube = robot_type
+    raw = TimedTrajectory.from_waypoints(np.array([[2.0, 3.0], [5.0, 3.0], [2.0, 3.3]]), 0.2)
+    with pytest.raises(InputError, match=r"key 'plan': its tube level reaches 3\.\d\d .*"
+                                         r"above tube.corner_level_max = 3 "):
+        plan_level_schedule(raw, tube)
+
+
+@pytest.mark.ros
+def test_a_tracker_with_only_a_tube_file_follows_the_plan_in_its_tube(
+        harness_factory, robot_type: tuple[Any, RobotTube]) -> None:
+    """
+    robot7 (in no file) follows a certified route's plan on the simulated robot.
+
+    The level schedule the tracker holds and reports (tracker status and /diagnostics) is
+    the route's, from ``route_reference``; every command is the pure law's on the same
+    odometry with that schedule; the tube level stays <= 1 (the error inside the
+    scheduled tube) from departure to arrival, and the robot arrives.
+    """
+    data, tube = robot_type
+    _, trajectory, levels, _ = route_reference(ROBOT, ROUTE, tube)
+    h = harness_factory()
+    start = 5.0
+    h.set_clock(4.0)
+    status = h.publish(plan_message(trajectory, start))
+    assert status_value(status, 'state') == 'waiting'
+    assert status_value(status, 'plan_start') == '5.000000000'
+    held = h.tracker._controller
+    assert held._levels == pytest.approx(levels, rel=1e-12, abs=1e-12)
+    reference = TrackingController(data, ROBOT, data.departure_tolerance, plan_levels=True)
+    reference.set_reference(held.trajectory, start, levels)
+    simulator = FleetSimulator(tube.scenario, {ROBOT: trajectory}, seed=11)
+    ts = data.sampling_time
+    states, tube_levels = [], []
+    for k in range(int(math.ceil((trajectory.duration + 2.0) / ts)) + 1):
+        t = round(4.5 + ts * k, 9)
+        simulator.step_to(t)
+        x, y, theta = simulator.measured_pose(ROBOT)
+        command = h.odom(t, (x, y, theta))
+        yaw = yaw_from_quaternion(0.0, 0.0, math.sin(theta / 2.0), math.cos(theta / 2.0))
+        expected = reference.step(int(round(t * 1e9)) * 1e-9, (x, y, yaw))
+        assert (command.linear.x, command.angular.z) == (expected.v, expected.w)
+        simulator.command(ROBOT, command.linear.x, command.angular.z, t)
+        status = h.statuses[-1]
+        states.append(status_value(status, 'state'))
+        if states[-1] == 'tracking':
+            tube_levels.append(h.levels[-1])
+            diagnostics = {kv.key: kv.value for s in h.tracker.diagnostics_message().status
+                           if s.name.endswith('tracking') for kv in s.values}
+            assert float(diagnostics['tube_schedule']) == pytest.approx(
+                schedule_level(levels, expected.tau), rel=1e-5)
+    assert states[0] == 'waiting' and states[-1] == 'arrived'
+    assert states.count('tracking') >= int(trajectory.duration / ts) - 1
+    assert max(tube_levels) <= 1.0
+    goal = trajectory.waypoints[-1]
+    assert math.dist(simulator.true_pose(ROBOT)[:2], goal) < 0.2
+
+
+@pytest.mark.ros
+def test_a_malformed_plan_is_refused_with_its_reason_and_the_robot_holds_still(
+        harness_factory, robot_type: tuple[Any, RobotTube]) -> None:
+    """Another speed, another frame, a repeated pose, an untakeable turn: refused, still."""
+    _, tube = robot_type
+    _, trajectory, _, _ = route_reference(ROBOT, ROUTE, tube)
+    h = harness_factory()
+    h.set_clock(1.0)
+
+    def plan(**change: Any) -> Path:
+        msg = plan_message(trajectory, 2.0)
+        if 'frame' in change:
+            msg.header.frame_id = change['frame']
+        if 'slower' in change:
+            for pose in msg.poses[1:]:
+                t = nanoseconds_from_stamp(pose.header.stamp) * 1e-9
+                pose.header.stamp = stamp(2.0 + (t - 2.0) * change['slower'])
+        if 'repeat' in change:
+            msg.poses[3].pose.position = msg.poses[2].pose.position
+        return msg
+
+    u_turn = plan_message(TimedTrajectory.from_waypoints(
+        np.array([[2.0, 3.0], [5.0, 3.0], [2.0, 3.3]]), 0.2), 2.0)
+    cases = [
+        (plan(slower=1.25), "plan refused: plan: segment 0 is timed for 0.160000 m/s, "
+                            "expected the nominal speed 0.2 m/s; holding still"),
+        (plan(frame='odom'), "plan refused: key 'header.frame_id': plan in frame 'odom', "
+                             "expected 'map'; holding still"),
+        (plan(repeat=True), 'plan refused: plan: pose 3 repeats pose 2; expected segments '
+                            'of positive length; holding still'),
+        (u_turn, "plan refused: key 'plan': its tube level reaches 3.19 (departure and "
+                 'corner transients), above tube.corner_level_max = 3 of the robot type'),
+    ]
+    for number, (msg, reason) in enumerate(cases):
+        logged = h.refused(msg)
+        assert logged.startswith(reason), logged
+        assert h.tracker._controller.trajectory is None
+        command = h.odom(round(2.0 + 0.1 * number, 9), (2.0, 3.0, 0.0))   # past the start
+        assert (command.linear.x, command.angular.z) == (0.0, 0.0)
+        assert status_value(h.statuses[-1], 'state') == 'waiting'
+        assert status_value(h.statuses[-1], 'plan_start') == ''
+    # A good plan is taken after them; a malformed one then drops it before departure.
+    status = h.publish(plan_message(trajectory, 3.0))
+    assert status_value(status, 'plan_start') == '3.000000000'
+    logged = h.refused(plan(frame='odom'))
+    assert logged.endswith('holding still (the plan held before is dropped)')
+    command = h.odom(3.0, (2.0, 3.0, 0.0))
+    assert (command.linear.x, command.angular.z) == (0.0, 0.0)
+    assert h.tracker._controller.trajectory is None
+
+
+@pytest.mark.ros
+def test_route_mode_start_up_refusals_name_the_parameter(tmp_path: FilePath) -> None:
+    """Neither file, a delays file with the tube file, no scenario, another type: one line."""
+    other = tmp_path / 'other_scenario.yaml'
+    other.write_text(PAPER_SCENARIO.read_text(encoding='utf-8').replace(
+        'name: paper_indoor', 'name: another_type'), encoding='utf-8')
+    cases = [
+        ({}, "key 'delays_file': no delays file: set -p delays_file:=DELAYS.yaml or start "
+             'with --ros-args --params-file DELAYS.yaml (the output of the offline phase); '
+             'or, in route mode, -p tube_file:=DELAYS.yaml -p scenario_file:=SCENARIO.yaml'),
+        ({**ROUTE_MODE, 'delays_file': str(PAPER_DELAYS)},
+         "key 'delays_file': route mode (tube_file set) takes no delays file"),
+        ({'tube_file': str(PAPER_DELAYS)}, "key 'scenario_file': route mode needs "
+                                           'scenario_file:=PATH'),
+        ({'scenario_file': str(PAPER_SCENARIO)}, "key 'scenario_file': scenario_file is the "
+                                                 'robot type of route mode'),
+        ({**ROUTE_MODE, 'scenario_file': str(other)}, "key 'scenario_digest': the tube file "
+                                                      'was made from scenario digest'),
+        ({**ROUTE_MODE, 'gamma': 0.5}, "unknown parameter 'gamma'"),
+        ({**ROUTE_MODE, 'robot_name': 'bad name'}, "key 'robot_name': expected a ROS name "
+                                                   "token as the robot name, got 'bad name'"),
+    ]
+    harness = RosHarness(domain_id(__file__))
+    try:
+        for overrides, message in cases:
+            with pytest.raises(InputError) as error:
+                TrackerNode(context=harness.context, namespace=ROBOT,
+                            parameter_overrides=[Parameter(k, value=v)
+                                                 for k, v in overrides.items()])
+            assert str(error.value).startswith(message) or message in str(error.value), \
+                str(error.value)
+            assert '\n' not in str(error.value)
+    finally:
+        harness.close()
+
+
+@pytest.mark.ros
+def test_the_route_mode_coordinator_lists_robots_among_its_parameters() -> None:
+    """An unknown override in route mode names every known parameter, robots included."""
+    harness = RosHarness(domain_id(__file__))
+    try:
+        with pytest.raises(InputError) as error:
+            Coordinator(context=harness.context, parameter_overrides=[
+                Parameter('mode', value='route'), Parameter('zzzzqq', value=1)])
+        assert str(error.value) == (
+            "unknown parameter 'zzzzqq' (known: mode, robots, scenario_file, "
+            'start_type_description_service, state_file, tube_file, use_sim_time, '
+            'windows_mode)')
+        with pytest.raises(InputError, match=r"unknown parameter 'robts' \(did you mean "
+                                             r"'robots'\?\)"):
+            Coordinator(context=harness.context, parameter_overrides=[
+                Parameter('mode', value='route'), Parameter('robts', value=['robot1'])])
+    finally:
+        harness.close()
+
+
+@pytest.mark.multiprocess
+def test_main_without_delays_or_tube_file_exits_with_one_line() -> None:
+    """The tracker process with no file at all: status 2, one error line naming both."""
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               ROS_DOMAIN_ID=str(domain_id(__file__)))
+    result = subprocess.run(
+        [sys.executable, '-m', 'skidsync_ros.nodes.tracker', '--ros-args', '-r',
+         f'__ns:=/{ROBOT}'], env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    lines = [line for line in (result.stdout + result.stderr).splitlines() if line.strip()]
+    assert len(lines) == 1 and 'ERROR' in lines[0], lines
+    assert "key 'delays_file': no delays file" in lines[0] and 'tube_file:=' in lines[0]
