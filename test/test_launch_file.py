@@ -146,7 +146,45 @@ def test_trackers_follow_the_scenario(launch_file: Any, tmp_path: Path) -> None:
     assert all(node.parameters['delays_file'] == str(delays) for node in result.nodes)
 
 
+@pytest.mark.pure
+def test_route_mode_starts_trackers_without_a_delays_file(launch_file: Any,
+                                                          ament_prefix: Path) -> None:
+    """mode:=route: coordinator and trackers get the robot type only, for the robots given."""
+    result = run(launch_file, mode='route', robots='robot1, robot3')
+    nodes = by_executable(result)
+    shipped_tube = str(ament_prefix / 'config' / 'paper_delays.yaml')
+    shipped_scenario = str(ament_prefix / 'config' / 'paper_scenario.yaml')
+    robot_type = {'tube_file': shipped_tube, 'scenario_file': shipped_scenario,
+                  'use_sim_time': True}
+    assert nodes['coordinator'][0].parameters == dict(
+        robot_type, mode='route', robots=['robot1', 'robot3'], state_file='')
+    assert [node.namespace for node in nodes['tracker']] == ['/robot1', '/robot3']
+    assert [node.parameters for node in nodes['tracker']] == [
+        dict(robot_type, robot_name='robot1'), dict(robot_type, robot_name='robot3')]
+    assert nodes['simulation'][0].parameters['robot_subset'] == ['robot1', 'robot3']
+    assert nodes['simulation'][0].parameters['delays_file'] == shipped_tube
+    assert nodes['monitor'][0].parameters['delays_file'] == shipped_tube
+    everyone = by_executable(run(launch_file, mode='route'))
+    assert [node.parameters['robot_name'] for node in everyone['tracker']] == \
+        load_scenario(str(PAPER_SCENARIO)).robot_names
+    # A real fleet (no simulation) may name robots the scenario does not place.
+    real = by_executable(run(launch_file, mode='route', robots='amr_a,amr_b',
+                             simulation='false'))
+    assert [node.namespace for node in real['tracker']] == ['/amr_a', '/amr_b']
+    assert real['coordinator'][0].parameters['robots'] == ['amr_a', 'amr_b']
+    assert all('delays_file' not in node.parameters for node in real['tracker'])
+
+
 @pytest.mark.parametrize('arguments, message', [
+    ({'mode': 'route', 'delays_file': str(PAPER_DELAYS)}, 'route mode takes no delays file'),
+    ({'tube_file': str(PAPER_DELAYS)}, 'belong to route mode: add mode:=route'),
+    ({'robots': 'robot1'}, 'belong to route mode: add mode:=route'),
+    ({'mode': 'route', 'scenario': str(MINIMAL_SCENARIO)}, 'scenario and tube_file: give both'),
+    ({'mode': 'route', 'robots': 'robot1,,robot2'}, "expected comma-separated ROS name tokens, "
+                                                    "got '' in"),
+    ({'mode': 'route', 'robots': 'robot1,robot1'}, 'expected distinct names'),
+    ({'mode': 'route', 'robots': 'robot1,robot9'}, r"not \['robot9'\]"),
+    ({'mode': 'routes'}, "argument 'mode' expected one of"),
     ({'scenario': str(MINIMAL_SCENARIO)}, 'give both'),
     ({'delays_file': str(PAPER_DELAYS)}, 'give both'),
     ({'simulation': 'yes'}, 'launch argument simulation: expected true or false'),
@@ -179,7 +217,8 @@ def test_every_argument_is_declared_with_a_description(
     """ros2 launch --show-args lists them; the README's arguments are the declared ones."""
     result = run(launch_file)
     assert set(result.declared) == {'scenario', 'delays_file', 'state_file', 'namespace',
-                                    'simulation', 'pacing', 'seed', 'rviz'}
+                                    'simulation', 'pacing', 'seed', 'rviz', 'mode',
+                                    'tube_file', 'robots'}
     assert all(len(argument.description) > 20 for argument in result.declared.values())
     assert run(launch_file, namespac='x').undeclared == ['namespac']
 
@@ -201,10 +240,12 @@ def test_every_parameter_exists_in_the_node_that_receives_it(
         launch_file: Any, ament_prefix: Path, tmp_path: Path, executable: str,
         namespace: str) -> None:
     """Build each launched node with exactly its launch parameters; each must be declared."""
-    result = run(launch_file, namespace=namespace,
-                 state_file=str(tmp_path / 'grants.json'))
-    assert {node.executable for node in result.nodes} == set(node_classes())
-    launched_nodes = [node for node in result.nodes if node.executable == executable]
+    launched_nodes = []
+    for mode in ('offline', 'route'):        # both modes on one domain
+        result = run(launch_file, namespace=namespace, mode=mode,
+                     state_file=str(tmp_path / f'{mode}_grants.json'))
+        assert {node.executable for node in result.nodes} == set(node_classes())
+        launched_nodes += [node for node in result.nodes if node.executable == executable]
     harness = RosHarness(domain_id(__file__))
     context = harness.context
     try:
@@ -238,24 +279,42 @@ def wait_until(condition: Any, what: str) -> None:
 @pytest.mark.ros
 def test_launched_fleet_is_wired(launch_file: Any, ament_prefix: Path, tmp_path: Path,
                                  namespace: str) -> None:
-    """All launched nodes in one process: each robot's plan, odom, service and pose meet."""
-    result = run(launch_file, namespace=namespace, state_file=str(tmp_path / 'grants.json'))
+    """
+    All launched nodes in one process: each robot's plan, odom, service and pose meet.
+
+    Both modes, one after the other on one domain; in route mode the coordinator also
+    reads each tracker's robot's route.
+    """
     harness = RosHarness(domain_id(__file__))
-    context = harness.context
+    try:
+        for mode in ('offline', 'route'):
+            result = run(launch_file, namespace=namespace, mode=mode,
+                         state_file=str(tmp_path / f'{mode}_grants.json'))
+            check_wiring(harness, result, namespace, mode)
+    finally:
+        harness.close()
+
+
+def check_wiring(harness: RosHarness, result: launch_standin.LaunchResult, namespace: str,
+                 mode: str) -> None:
+    """Build the launched nodes in the harness's context, check their topics meet, end them."""
     nodes: dict[str, Any] = {}
     try:
         for launched in result.nodes:
             nodes[launched.fully_qualified_name] = node_classes()[launched.executable](
-                context=context, namespace=launched.namespace,
+                context=harness.context, namespace=launched.namespace,
                 parameter_overrides=[Parameter(name, value=value)
                                      for name, value in launched.parameters.items()],
                 automatically_declare_parameters_from_overrides=False,
                 cli_args=launched.ros_arguments())
         prefix = f'/{namespace}' if namespace else ''
         monitor = nodes[f'{prefix}/monitor']
+        coordinator = nodes[f'{prefix}/coordinator']
+        assert coordinator.route_mode is (mode == 'route')
         for name, node in nodes.items():
             if not name.endswith('/tracker'):
                 continue
+            assert node.route_mode is (mode == 'route')
             plan, odom = node.resolve_topic_name('plan'), node.resolve_topic_name('odom')
             service = node.resolve_service_name('request_start')
             assert plan.startswith(f'{prefix}/robot')
@@ -268,10 +327,11 @@ def test_launched_fleet_is_wired(launch_file: Any, ament_prefix: Path, tmp_path:
             assert service in dict(monitor.get_service_names_and_types()), f'no {service}'
             pose = odom.rsplit('/', 1)[0] + '/pose'
             assert node.count_subscribers(pose) >= 1, f'the monitor does not read {pose}'
+            route = plan.rsplit('/', 1)[0] + '/route'
+            assert (node.count_subscribers(route) >= 1) is (mode == 'route'), route
     finally:
         for node in nodes.values():
             node.destroy_node()
-        harness.close()
 
 
 @pytest.mark.pure
