@@ -356,7 +356,8 @@ def test_required_keys_cover_the_schema() -> None:
     """Every key of the schema is either tested as required or documented as optional."""
     optional = {'control.slip_band', 'tube', 'tube.corner_level_max', 'tube.lambda_grid',
                 'tube.level_excess_ratio', 'tube.max_turn_rate_degps', 'environment.default_mu',
-                'environment.default_variation', 'environment.areas'}
+                'environment.default_variation', 'environment.areas', 'robot_types',
+                'robots[].type'}
     tested = {re.sub(r'\[\d+\]', '[]', key) for _, key, _ in REQUIRED}
     schema = {f'{section}.{key}' if section else key
               for section, keys in scenario_module._SCHEMA.items() for key in keys}

@@ -14,7 +14,8 @@ Before the windows, the tube's levels are searched on the exact nonlinear plant
 (:mod:`skidsync_ros.core.offline.nonlinear_check`); by default a tube it breaks is refused.
 The tube and those verdicts are cached
 (:class:`skidsync_ros.core.offline.pipeline.TubeCache`), so a
-run that changes only the routes skips the synthesis.
+run that changes only the routes skips the synthesis. A mixed fleet (``robot_types``,
+docs/scenario.md) gets one tube per robot type, each cached under its own sections.
 Progress goes to stderr. Exit status 2 on bad input, with a one-line message and no
 traceback; the output file is written atomically, so it is never left partial.
 """
@@ -110,7 +111,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             progress(f'cache: {cleared.clear()} cached tubes deleted from {cleared.directory}')
         scenario = load_scenario(args.scenario)
         progress(f'scenario {scenario.name!r}: {len(scenario.robots)} robots, '
-                 f'2 gamma = {2 * scenario.gamma:.4f} m')
+                 + (f'2 gamma = {2 * scenario.gamma:.4f} m' if not scenario.mixed else
+                    'robot types ' + ', '.join(
+                        f'{name} (gamma = {view.gamma:.4f} m)'
+                        for name, view in scenario.type_views().items())))
         result = run_offline(scenario, method=args.method, jobs=args.jobs,
                              progress=progress,
                              departure_tolerance=args.departure_tolerance,
@@ -133,7 +137,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print('offline: interrupted; no output written', file=sys.stderr)
         return 130
     print(f'robots (row order): {", ".join(data.robots)}')
-    print(f'gamma = {data.gamma:.4f} m, 2 gamma = {data.safety_distance:.4f} m')
+    if not data.mixed:
+        print(f'gamma = {data.gamma:.4f} m, 2 gamma = {data.safety_distance:.4f} m')
+    else:
+        for name, kind in data.robot_types.items():
+            members = [robot for robot in data.robots if data.type_of(robot) == name]
+            print(f'robot type {name}: gamma = {kind.gamma:.4f} m, lambda = '
+                  f'{kind.tube.contraction:.3f}, robots {", ".join(members) or "none"}')
+        print('safety distance gamma_i + gamma_j of each pair, m:')
+        for index, first in enumerate(data.robots):
+            for second in data.robots[index + 1:]:
+                print(f'  {first} - {second}: {data.pair_safety_distance(first, second):.4f}')
     print('delta_lower [i][j] (hull of forbidden start_j - start_i), s:')
     print(format_matrix(data.delta_lower))
     print('delta_upper, s:')

@@ -37,6 +37,7 @@ that would not load back.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 import math
 from pathlib import Path
@@ -49,7 +50,8 @@ from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.common.intervals import Interval, negate_intervals
 from skidsync_ros.core.io.fileio import atomic_write_text
 from skidsync_ros.core.io.schema import is_number, SchemaReader, show
-from skidsync_ros.core.io.scenario import read_yaml, refuse_duplicate_keys, valid_robot_name
+from skidsync_ros.core.io.scenario import (PER_ROBOT_TYPE, read_yaml, refuse_duplicate_keys,
+                                           refuse_per_type_field, valid_robot_name)
 from skidsync_ros.core.common.trajectory import TimedTrajectory
 
 FORMAT_VERSION = 1
@@ -79,8 +81,46 @@ class TubeData:
 
 
 @dataclass
+class RobotTypeData:
+    """
+    One robot type of a delays file: its footprint radius, loop, tube and limits.
+
+    A single-type file has one, implicitly: its top-level keys
+    (:meth:`DelaysData.type_data` builds it); a mixed fleet's file lists them under
+    ``robot_types``.
+    """
+
+    gamma: float
+    nominal_speed: float
+    delay_steps: int
+    track_gauge: float
+    gear_radius: float
+    tube: TubeData
+    error_box: tuple[float, float, float]
+    speed_min: float
+    speed_max: float
+    yaw_rate_max: float
+
+
+#: The fields of :class:`DelaysData` that a mixed fleet has per robot type.
+PER_TYPE_FIELDS = ('gamma', 'safety_distance', 'nominal_speed', 'delay_steps', 'track_gauge',
+                   'gear_radius', 'tube', 'error_box', 'speed_min', 'speed_max',
+                   'yaw_rate_max')
+_TYPE_DATA_FIELDS = tuple(name for name in PER_TYPE_FIELDS if name != 'safety_distance')
+
+
+@dataclass
 class DelaysData:
-    """Everything the online nodes need from the offline phase."""
+    """
+    Everything the online nodes need from the offline phase.
+
+    A mixed fleet (:meth:`mixed_fleet`, ``robot_types`` in the file) has one
+    :class:`RobotTypeData` per type and each robot's type in ``robot_type``; its
+    per-type fields (:data:`PER_TYPE_FIELDS`) then refuse to be read
+    (:class:`~skidsync_ros.core.io.scenario.MixedFleetError`): the per-robot accessors
+    (:meth:`for_robot`, :meth:`tube_of`, :meth:`gamma_of`, :meth:`pair_safety_distance`)
+    work for both kinds of file.
+    """
 
     robots: list[str]
     gamma: float
@@ -105,6 +145,92 @@ class DelaysData:
     scenario_name: str = ''
     scenario_digest: str = ''
     extra: dict[str, Any] = field(default_factory=dict)
+    robot_types: dict[str, RobotTypeData] = field(default_factory=dict)
+    robot_type: dict[str, str] = field(default_factory=dict)
+
+    def __getattribute__(self, name: str) -> Any:
+        """Refuse a per-type field of a mixed fleet (MixedFleetError)."""
+        value = object.__getattribute__(self, name)
+        if value is PER_ROBOT_TYPE:
+            refuse_per_type_field(self, name, value, None, name,
+                                  list(object.__getattribute__(self, 'robot_types')),
+                                  'DelaysData.for_robot(robot), tube_of, gamma_of or '
+                                  'pair_safety_distance')
+        return value
+
+    @classmethod
+    def mixed_fleet(cls, robot_types: Mapping[str, RobotTypeData],
+                    robot_type: Mapping[str, str], **fleet: Any) -> DelaysData:
+        """
+        Build a mixed fleet's data: its types, each robot's type, the fleet-wide fields.
+
+        ``fleet`` holds every field but :data:`PER_TYPE_FIELDS` (robots, sampling time,
+        matrices, windows, trajectories, levels, ...).
+        """
+        return cls(**{name: PER_ROBOT_TYPE for name in PER_TYPE_FIELDS}, **fleet,
+                   robot_types=dict(robot_types), robot_type=dict(robot_type))
+
+    @property
+    def mixed(self) -> bool:
+        """Return True for a mixed fleet (``robot_types``: each robot has its type)."""
+        return bool(self.robot_types)
+
+    def type_of(self, robot: str) -> str:
+        """Name of ``robot``'s type (``''`` in a single-type file)."""
+        if robot not in self.robots:
+            raise KeyError(robot)
+        return self.robot_type[robot] if self.robot_types else ''
+
+    def type_data(self, type_name: str) -> RobotTypeData:
+        """Return a type's data (``''``: the single type of a single-type file)."""
+        if not self.robot_types:
+            if type_name != '':
+                raise KeyError(type_name)
+            return RobotTypeData(**{name: getattr(self, name) for name in _TYPE_DATA_FIELDS})
+        return self.robot_types[type_name]
+
+    def for_robot(self, robot: str) -> DelaysData:
+        """
+        Return the one-type view of ``robot``: these data with its type's fields.
+
+        For a node that serves one robot (its tracker: gain, tube, nominal speed, limits,
+        motor conversion). The view has every robot, window and trajectory of the fleet,
+        but its ``gamma`` and ``safety_distance`` (2 gamma) are the robot's type's: a
+        pair's distance is :meth:`pair_safety_distance` of the fleet's data. A
+        single-type file is its own view.
+        """
+        if not self.robot_types:
+            if robot not in self.robots:
+                raise KeyError(robot)
+            return self
+        kind = self.robot_types[self.type_of(robot)]
+        fields = {name: getattr(kind, name) for name in _TYPE_DATA_FIELDS}
+        return dataclasses.replace(self, **fields, safety_distance=2.0 * kind.gamma,
+                                   robot_types={}, robot_type={})
+
+    def tube_of(self, robot: str) -> TubeData:
+        """Return the tube and controller of ``robot``'s type."""
+        return self.type_data(self.type_of(robot)).tube
+
+    def gamma_of(self, robot: str) -> float:
+        """Return the footprint radius of ``robot``'s type (eq. 33), metres."""
+        return self.type_data(self.type_of(robot)).gamma
+
+    def levels_of(self, robot: str) -> np.ndarray:
+        """``robot``'s tube-level schedule, rows ``(t, level)`` (its own type's levels)."""
+        return self.tube_levels[robot]
+
+    def pair_safety_distance(self, first: str, second: str) -> float:
+        """
+        Return the distance the pair must keep, metres.
+
+        A single-type file's ``safety_distance`` (2 gamma); in a mixed fleet
+        ``gamma_first + gamma_second`` (the windows were computed with it).
+        """
+        if not self.robot_types:
+            self.type_of(first), self.type_of(second)
+            return float(self.safety_distance)
+        return self.gamma_of(first) + self.gamma_of(second)
 
     def index(self, robot: str) -> int:
         """Row of ``robot`` in the matrices."""
@@ -154,6 +280,25 @@ def delays_to_parameters(data: DelaysData) -> dict[str, Any]:
     for (first, second), intervals in data.windows.items():
         if intervals:
             windows.setdefault(first, {})[second] = [float(v) for iv in intervals for v in iv]
+    if data.mixed:
+        return {
+            'format_version': FORMAT_VERSION,
+            'scenario_name': data.scenario_name,
+            'scenario_digest': data.scenario_digest,
+            'method': data.method,
+            'departure_tolerance': float(data.departure_tolerance),
+            'robots': list(data.robots),
+            'robot_type': {robot: data.robot_type[robot] for robot in data.robots},
+            'sampling_time': float(data.sampling_time),
+            'delta_lower': _flat(data.delta_lower),
+            'delta_upper': _flat(data.delta_upper),
+            'windows': windows,
+            'robot_types': {name: _type_parameters(kind)
+                            for name, kind in data.robot_types.items()},
+            'trajectories': {name: traj.as_flat() for name, traj in data.trajectories.items()},
+            'tube_levels': {name: _flat(table) for name, table in data.tube_levels.items()},
+            **_plain(data.extra),
+        }
     n = data.tube.shape_matrix.shape[0]
     return {
         'format_version': FORMAT_VERSION,
@@ -191,6 +336,34 @@ def delays_to_parameters(data: DelaysData) -> dict[str, Any]:
             'yaw_rate_max': float(data.yaw_rate_max),
         },
         **_plain(data.extra),
+    }
+
+
+def _type_parameters(kind: RobotTypeData) -> dict[str, Any]:
+    """Return the section of one robot type under ``robot_types.<type>`` (plain Python types)."""
+    n = kind.tube.shape_matrix.shape[0]
+    return {
+        'gamma': float(kind.gamma),
+        'nominal_speed': float(kind.nominal_speed),
+        'delay_steps': int(kind.delay_steps),
+        'track_gauge': float(kind.track_gauge),
+        'gear_radius': float(kind.gear_radius),
+        'tube': {
+            'xy': _flat(kind.tube.xy_shape),
+            'K': _flat(kind.tube.gain),
+            'K_shape': [2, int(n)],
+            'P': _flat(kind.tube.shape_matrix),
+            'P_shape': [int(n), int(n)],
+            'lambda': float(kind.tube.contraction),
+            'margin': float(kind.tube.margin),
+            'corner_level_max': float(kind.tube.corner_level_max),
+        },
+        'limits': {
+            'error_box': [float(v) for v in kind.error_box],
+            'speed_min': float(kind.speed_min),
+            'speed_max': float(kind.speed_max),
+            'yaw_rate_max': float(kind.yaw_rate_max),
+        },
     }
 
 
@@ -257,7 +430,10 @@ def write_delays(path: str | Path, data: DelaysData, header: str = '') -> None:
 _KNOWN = ('format_version', 'scenario_name', 'scenario_digest', 'method', 'robots', 'gamma',
           'safety_distance', 'nominal_speed', 'sampling_time', 'delay_steps', 'track_gauge',
           'gear_radius', 'delta_lower', 'delta_upper', 'windows', 'tube', 'trajectories',
-          'tube_levels', 'limits', 'departure_tolerance')
+          'tube_levels', 'limits', 'departure_tolerance', 'robot_types', 'robot_type')
+#: Keys of a robot type's section ``robot_types.<type>`` of a mixed fleet's file.
+_TYPE_KEYS = ('gamma', 'nominal_speed', 'delay_steps', 'track_gauge', 'gear_radius', 'tube',
+              'limits')
 _TUBE_KEYS = ('xy', 'K', 'K_shape', 'P', 'P_shape', 'lambda', 'margin', 'corner_level_max')
 _LIMIT_KEYS = ('error_box', 'speed_min', 'speed_max', 'yaw_rate_max')
 
@@ -449,31 +625,13 @@ def _check_matrices(check: SchemaReader, robots: list[str], lower: np.ndarray, u
                                  second)
 
 
-def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> DelaysData:
+def _parse_type(check: SchemaReader, params: Mapping[str, Any]) -> RobotTypeData:
     """
-    Validate a delays ``ros__parameters`` mapping (nested, or rclpy's dotted names).
+    Read one robot type's keys from ``params`` at ``check``'s path.
 
-    Raises
-    ------
-    InputError
-        naming the file, key and robot of the first mistake.
-
+    The top level of a single-type file, or ``robot_types.<type>`` of a mixed fleet's:
+    delay_steps, tube, limits, nominal_speed, gamma, track_gauge and gear_radius.
     """
-    check = SchemaReader(file)
-    if not isinstance(parameters, Mapping):
-        raise check.fail('ros__parameters', f'expected a mapping, got {show(parameters)}')
-    params = _nest(parameters, check)
-    version = check.get(params, 'format_version')
-    if not (is_number(version) and isinstance(version, (int, np.integer))
-            and version == FORMAT_VERSION):
-        raise check.fail('format_version', f'expected {FORMAT_VERSION}, got {show(version)}')
-    robots = _parse_robots(check, params)
-    n = len(robots)
-    lower = _matrix(check, params, 'delta_lower', (n, n), finite=False)
-    upper = _matrix(check, params, 'delta_upper', (n, n), finite=False)
-    windows = _parse_windows(check, params, robots)
-    _check_matrices(check, robots, lower, upper, windows)
-
     delay_steps = check.integer(check.get(params, 'delay_steps'), 'delay_steps', minimum=0,
                                 maximum=1000, whole_floats=True)
     dim = 3 + 2 * delay_steps
@@ -517,11 +675,62 @@ def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> Delay
                          f'({speed_min:g}) and limits.speed_max ({speed_max:g}), got '
                          f'{nominal_speed:g}')
     gamma = check.get_number(params, 'gamma', positive=True)
-    safety_distance = check.get_number(params, 'safety_distance', positive=True)
-    if safety_distance < 2.0 * gamma * (1.0 - 1e-9):
-        raise check.fail('safety_distance', f'expected at least 2 gamma = {2.0 * gamma:g} m, '
-                         f'got {safety_distance:g}')
+    return RobotTypeData(
+        gamma=gamma, nominal_speed=nominal_speed, delay_steps=int(delay_steps),
+        track_gauge=check.get_number(params, 'track_gauge', positive=True),
+        gear_radius=check.get_number(params, 'gear_radius', positive=True), tube=tube,
+        error_box=(float(box[0]), float(box[1]), float(box[2])), speed_min=speed_min,
+        speed_max=speed_max,
+        yaw_rate_max=at.get_number(limits, 'yaw_rate_max', positive=True))
 
+
+def _parse_robot_types(check: SchemaReader,
+                       params: Mapping[str, Any]) -> dict[str, RobotTypeData]:
+    """Read ``robot_types``: type name -> its section (:func:`_parse_type`)."""
+    value = check.mapping(params['robot_types'], 'robot_types',
+                          'a mapping robot type -> its tube, loop and limits')
+    if not value:
+        raise check.fail('robot_types', 'expected at least one robot type')
+    types: dict[str, RobotTypeData] = {}
+    for name, section in value.items():
+        key = f'robot_types.{name}'
+        if not valid_robot_name(name):
+            raise check.fail(key, 'expected a robot type name that is a ROS name token, got '
+                             f'{show(name)}')
+        at = check.child(key)
+        section = at.mapping(section, '', 'a mapping of the type\'s keys')
+        at.known(section, _TYPE_KEYS)
+        types[str(name)] = _parse_type(at, section)
+    return types
+
+
+def _parse_robot_type_map(check: SchemaReader, params: Mapping[str, Any], robots: list[str],
+                          types: Mapping[str, RobotTypeData]) -> dict[str, str]:
+    """Read ``robot_type``: every robot's type, one of ``robot_types``."""
+    value = check.mapping(check.get(params, 'robot_type', 'mapping robot -> robot type'),
+                          'robot_type', 'a mapping robot -> robot type')
+    for name in value:
+        if name not in robots:
+            raise check.fail(f'robot_type.{name}', 'expected a robot listed in robots',
+                             str(name))
+    known = ', '.join(types)
+    out: dict[str, str] = {}
+    for robot in robots:
+        key = f'robot_type.{robot}'
+        if robot not in value:
+            raise check.fail(key, f'missing robot type: expected one of {known}', robot)
+        kind = value[robot]
+        if not isinstance(kind, str) or kind not in types:
+            raise check.fail(key, f'unknown robot type {show(kind)}: expected one of {known} '
+                             '(robot_types)', robot)
+        out[robot] = kind
+    return out
+
+
+def _parse_references(check: SchemaReader, params: Mapping[str, Any], robots: list[str],
+                      types: Mapping[str, RobotTypeData], robot_type: Mapping[str, str]
+                      ) -> tuple[dict[str, TimedTrajectory], dict[str, np.ndarray]]:
+    """Read ``trajectories`` and ``tube_levels``, each robot against its own type's bounds."""
     trajectories: dict[str, TimedTrajectory] = {}
     levels: dict[str, np.ndarray] = {}
     traj_value = check.mapping(check.get(params, 'trajectories'), 'trajectories',
@@ -534,6 +743,9 @@ def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> Delay
                 raise check.fail(f'{section}.{name}', 'expected a robot listed in robots',
                                  str(name))
     for robot in robots:
+        kind = types[robot_type[robot]]
+        speed_max, corner_level_max = kind.speed_max, kind.tube.corner_level_max
+        prefix = f'robot_types.{robot_type[robot]}.' if robot_type[robot] else ''
         key = f'trajectories.{robot}'
         if robot not in traj_value:
             raise check.fail(key, 'missing trajectory', robot)
@@ -549,7 +761,7 @@ def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> Delay
             speeds = np.hypot(*np.diff(table[:, :2], axis=0).T) / np.diff(table[:, 2])
         if not np.all(speeds <= speed_max * (1.0 + 1e-9)):
             segment = int(np.argmax(~(speeds <= speed_max * (1.0 + 1e-9))))
-            raise check.fail(key, f'expected segment speeds <= limits.speed_max '
+            raise check.fail(key, f'expected segment speeds <= {prefix}limits.speed_max '
                              f'({speed_max:g} m/s), segment {segment} needs '
                              f'{speeds[segment]:g} m/s', robot)
         trajectories[robot] = TimedTrajectory.from_flat(list(flat))
@@ -564,24 +776,58 @@ def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> Delay
             raise check.fail(key, 'expected strictly increasing times', robot)
         if np.any(schedule[:, 1] < 1.0) or np.any(schedule[:, 1] > corner_level_max
                                                   * (1.0 + 1e-9)):
-            raise check.fail(key, f'expected levels in [1, tube.corner_level_max = '
+            raise check.fail(key, f'expected levels in [1, {prefix}tube.corner_level_max = '
                              f'{corner_level_max:g}]', robot)
         levels[robot] = schedule
+    return trajectories, levels
 
-    return DelaysData(
+
+def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> DelaysData:
+    """
+    Validate a delays ``ros__parameters`` mapping (nested, or rclpy's dotted names).
+
+    Raises
+    ------
+    InputError
+        naming the file, key and robot of the first mistake.
+
+    """
+    check = SchemaReader(file)
+    if not isinstance(parameters, Mapping):
+        raise check.fail('ros__parameters', f'expected a mapping, got {show(parameters)}')
+    params = _nest(parameters, check)
+    version = check.get(params, 'format_version')
+    if not (is_number(version) and isinstance(version, (int, np.integer))
+            and version == FORMAT_VERSION):
+        raise check.fail('format_version', f'expected {FORMAT_VERSION}, got {show(version)}')
+    robots = _parse_robots(check, params)
+    n = len(robots)
+    lower = _matrix(check, params, 'delta_lower', (n, n), finite=False)
+    upper = _matrix(check, params, 'delta_upper', (n, n), finite=False)
+    windows = _parse_windows(check, params, robots)
+    _check_matrices(check, robots, lower, upper, windows)
+
+    if 'robot_types' in params:
+        for name in _TYPE_KEYS + ('safety_distance',):
+            if name in params:
+                raise check.fail(name, f'given with robot_types: expected {name} in each robot '
+                                 f'type (robot_types.<type>.{name}), not at the top level')
+        types = _parse_robot_types(check, params)
+        robot_type = _parse_robot_type_map(check, params, robots, types)
+    else:
+        types = {'': _parse_type(check, params)}
+        robot_type = {robot: '' for robot in robots}
+        gamma = types[''].gamma
+        safety_distance = check.get_number(params, 'safety_distance', positive=True)
+        if safety_distance < 2.0 * gamma * (1.0 - 1e-9):
+            raise check.fail('safety_distance', f'expected at least 2 gamma = {2.0 * gamma:g} '
+                             f'm, got {safety_distance:g}')
+    trajectories, levels = _parse_references(check, params, robots, types, robot_type)
+    fleet = dict(
         robots=robots,
-        gamma=gamma,
-        safety_distance=safety_distance,
-        nominal_speed=nominal_speed,
         sampling_time=check.get_number(params, 'sampling_time', positive=True),
-        delay_steps=int(delay_steps),
-        track_gauge=check.get_number(params, 'track_gauge', positive=True),
-        gear_radius=check.get_number(params, 'gear_radius', positive=True),
         delta_lower=lower, delta_upper=upper, windows=windows, trajectories=trajectories,
-        tube_levels=levels, tube=tube, error_box=(float(box[0]), float(box[1]), float(box[2])),
-        speed_min=speed_min,
-        speed_max=speed_max,
-        yaw_rate_max=at.get_number(limits, 'yaw_rate_max', positive=True),
+        tube_levels=levels,
         method=check.string(params.get('method', 'exact'), 'method'),
         departure_tolerance=_departure_tolerance(check, params),
         scenario_name=check.string(params.get('scenario_name', ''), 'scenario_name',
@@ -590,6 +836,11 @@ def parse_delays(parameters: Mapping[str, Any], file: str = '<delays>') -> Delay
                                      nonempty=False),
         extra={k: v for k, v in params.items() if k not in _KNOWN},
     )
+    if '' not in types:
+        return DelaysData.mixed_fleet(types, robot_type, **fleet)
+    single = types['']
+    return DelaysData(safety_distance=safety_distance,
+                      **{name: getattr(single, name) for name in _TYPE_DATA_FIELDS}, **fleet)
 
 
 def _departure_tolerance(check: SchemaReader, params: Mapping[str, Any]) -> float:

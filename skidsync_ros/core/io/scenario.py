@@ -17,6 +17,7 @@ The checks and their messages are those of :class:`~skidsync_ros.core.io.schema.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 import hashlib
 import math
@@ -28,7 +29,7 @@ import numpy as np
 import yaml
 
 from skidsync_ros.core.common.errors import InputError
-from skidsync_ros.core.io.schema import SchemaReader
+from skidsync_ros.core.io.schema import SchemaReader, show
 
 
 @dataclass(frozen=True)
@@ -107,10 +108,80 @@ class Environment:
 
 @dataclass(frozen=True)
 class RobotPlan:
-    """A robot's name and its planned waypoints [x, y] in metres (world frame)."""
+    """
+    A robot's name, its planned waypoints [x, y] in metres (world frame) and its type.
+
+    ``robot_type`` names its entry of the scenario's ``robot_types``; it is ``''`` in a
+    single-type scenario (the top-level sections are the only type).
+    """
 
     name: str
     waypoints: np.ndarray
+    robot_type: str = ''
+
+
+@dataclass(frozen=True)
+class RobotType:
+    """
+    One robot type: the sections its tube and its references depend on.
+
+    The geometry (gamma, eq. 33), the nominal speed vD, the control bounds (slip band,
+    tau_max, odometry noise; the sampling time is the fleet's), the Table I limits, the
+    initial-error box and the tube options. A single-type scenario has one, implicitly:
+    its top-level sections.
+    """
+
+    geometry: RobotGeometry
+    nominal_speed: float
+    control: ControlSpec
+    limits: Limits
+    initial_error: tuple[float, float, float]
+    tube: TubeOptions
+
+    @property
+    def gamma(self) -> float:
+        """Eq. 33 for the type's footprint."""
+        return self.geometry.gamma
+
+
+class MixedFleetError(InputError):
+    """A per-type value of a mixed fleet was read without naming the robot."""
+
+
+class _PerRobotType:
+    """
+    Marker held by a fleet-wide field whose value differs per robot type.
+
+    Reading such a field of a :class:`Scenario` (or of a
+    :class:`~skidsync_ros.core.io.delays.DelaysData`) raises :class:`MixedFleetError`, so
+    that no caller silently uses one type's value for every robot.
+    """
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return '<differs per robot type>'
+
+
+#: The value of every per-type field of a mixed fleet's :class:`Scenario` and
+#: :class:`~skidsync_ros.core.io.delays.DelaysData`.
+PER_ROBOT_TYPE = _PerRobotType()
+
+
+def refuse_per_type_field(owner: Any, name: str, value: Any, file: Optional[str],
+                          key: str, types: Sequence[str], accessor: str) -> Any:
+    """
+    Return ``value``, or raise :class:`MixedFleetError` if it is :data:`PER_ROBOT_TYPE`.
+
+    The message names the file, the key and the robot types, and the per-robot accessor
+    to call instead.
+    """
+    if value is PER_ROBOT_TYPE:
+        raise MixedFleetError(
+            f'{type(owner).__name__}.{name} differs per robot in this mixed fleet (robot '
+            f'types {", ".join(types)}): expected a per-robot access, {accessor}',
+            file=file, key=key)
+    return value
 
 
 @dataclass(frozen=True)
@@ -129,6 +200,23 @@ class Scenario:
     environment: Environment
     robots: tuple[RobotPlan, ...]
     raw: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
+    robot_types: Mapping[str, RobotType] = field(default_factory=dict)
+    fleet: tuple[str, ...] = ()
+
+    def __getattribute__(self, name: str) -> Any:
+        """Refuse a per-type field of a mixed fleet (:class:`MixedFleetError`)."""
+        value = object.__getattribute__(self, name)
+        if value is PER_ROBOT_TYPE:
+            refuse_per_type_field(self, name, value, object.__getattribute__(self, 'source'),
+                                  _FIELD_KEYS.get(name, name),
+                                  list(object.__getattribute__(self, 'robot_types')),
+                                  'Scenario.robot_type_of(robot)')
+        return value
+
+    @property
+    def mixed(self) -> bool:
+        """Return True if the scenario defines ``robot_types`` (each robot names its type)."""
+        return bool(self.robot_types)
 
     @property
     def robot_names(self) -> list[str]:
@@ -137,14 +225,82 @@ class Scenario:
 
     @property
     def gamma(self) -> float:
-        """Eq. 33 for the fleet's footprint."""
+        """Eq. 33 for the fleet's footprint (a mixed fleet: MixedFleetError, use gamma_of)."""
         return self.geometry.gamma
+
+    @property
+    def sampling_time(self) -> float:
+        """Ts, the fleet-wide control period (one for every robot type)."""
+        if self.robot_types:
+            return next(iter(self.robot_types.values())).control.sampling_time
+        return self.control.sampling_time
+
+    def robot_index(self, robot: str) -> int:
+        """Index of ``robot`` in the scenario file's ``robots`` (also in a one-type view)."""
+        return list(self.fleet or self.robot_names).index(robot)
+
+    def robot_type_name(self, robot: str) -> str:
+        """Name of the robot's type (``''`` in a single-type scenario)."""
+        for plan in self.robots:
+            if plan.name == robot:
+                return plan.robot_type
+        raise KeyError(robot)
+
+    def type_view(self, type_name: str) -> Scenario:
+        """
+        Return the one-type scenario of ``type_name``: its sections and its robots only.
+
+        The view has the fields the single-type pipeline reads (``geometry``,
+        ``nominal_speed``, ``control``, ``limits``, ``initial_error``, ``tube``) set to the
+        type's, the robots of that type, and the same name, source, digest, environment
+        and raw document; ``robot_index`` still gives a robot's index in the whole file. A
+        single-type scenario is its own view (type ``''``).
+        """
+        if not self.robot_types:
+            if type_name != '':
+                raise KeyError(type_name)
+            return self
+        kind = self.robot_types[type_name]
+        return dataclasses.replace(
+            self, geometry=kind.geometry, nominal_speed=kind.nominal_speed,
+            control=kind.control, limits=kind.limits, initial_error=kind.initial_error,
+            tube=kind.tube, robot_types={}, fleet=tuple(self.robot_names),
+            robots=tuple(plan for plan in self.robots if plan.robot_type == type_name))
+
+    def type_views(self) -> dict[str, Scenario]:
+        """Every type's one-type view (:meth:`type_view`), in the order of robot_types."""
+        if not self.robot_types:
+            return {'': self}
+        return {name: self.type_view(name) for name in self.robot_types}
+
+    def robot_type_of(self, robot: str) -> Scenario:
+        """Return the one-type view (:meth:`type_view`) of ``robot``'s type."""
+        return self.type_view(self.robot_type_name(robot))
+
+    def gamma_of(self, robot: str) -> float:
+        """Eq. 33 for ``robot``'s footprint (its type's)."""
+        return self.robot_type_of(robot).gamma
+
+    def safety_distance(self, first: str, second: str) -> float:
+        """
+        Return the distance the pair must keep: ``gamma_first + gamma_second``.
+
+        The enclosing circles of the two footprints (eq. 33) are disjoint exactly when
+        the centres are farther apart than the sum of their radii.
+        """
+        return self.gamma_of(first) + self.gamma_of(second)
+
+
+# Scenario keys of the fields that differ per robot type (for MixedFleetError).
+_FIELD_KEYS = {'geometry': 'robot', 'nominal_speed': 'nominal_speed_mps',
+               'control': 'control', 'limits': 'limits', 'initial_error': 'initial_error',
+               'tube': 'tube'}
 
 
 # Keys of every mapping of the schema ('' is the top level; '[]' marks list items).
 _SCHEMA: dict[str, tuple[str, ...]] = {
     '': ('name', 'robot', 'nominal_speed_mps', 'control', 'limits', 'initial_error', 'tube',
-         'environment', 'robots'),
+         'environment', 'robots', 'robot_types'),
     'robot': ('footprint_width_m', 'footprint_length_m', 'track_gauge_m', 'gear_radius_m'),
     'control': ('sampling_time_s', 'max_delay_s', 'slip_band', 'odometry_noise_xy_m',
                 'odometry_noise_theta_rad'),
@@ -155,7 +311,7 @@ _SCHEMA: dict[str, tuple[str, ...]] = {
     'environment': ('bounds_m', 'slip_variation_period_s', 'default_mu', 'default_variation',
                     'areas'),
     'environment.areas[]': ('name', 'polygon_m', 'mu_left', 'mu_right', 'variation'),
-    'robots[]': ('name', 'waypoints_m'),
+    'robots[]': ('name', 'waypoints_m', 'type'),
 }
 
 #: Largest admissible |coordinate| in metres: room for UTM-sized map frames, and far from
@@ -188,7 +344,7 @@ def _section(reader: SchemaReader, data: Mapping[str, Any], key: str,
             return {}
         raise reader.fail(key, 'missing required section')
     section = reader.mapping(data[key], key)
-    reader.known(section, _SCHEMA[reader.key(key)], key)
+    reader.known(section, _SCHEMA[key], key)
     return section
 
 
@@ -232,24 +388,15 @@ def _self_intersection(polygon: np.ndarray) -> Optional[tuple[int, int]]:
     return None
 
 
-def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Scenario:
+def _parse_robot_type(reader: SchemaReader, root: Mapping[str, Any],
+                      sampling_time: Optional[float] = None) -> RobotType:
     """
-    Validate a parsed YAML document and build a :class:`Scenario`.
+    Read one robot type's sections from ``root`` at ``reader``'s path.
 
-    Raises
-    ------
-    InputError
-        for any mistake, naming file, key, robot and waypoint.
-
+    The sections are robot, nominal_speed_mps, control, limits, initial_error and tube.
+    ``sampling_time`` is the fleet's Ts for a type of ``robot_types`` (its ``control`` may
+    not give one); None reads ``control.sampling_time_s`` (a single-type scenario).
     """
-    reader = SchemaReader(file, yaml_hints=True)
-    if data is None:
-        raise reader.fail('<top level>', 'the document is empty: expected a scenario mapping '
-                          '(name, robot, nominal_speed_mps, control, ...)')
-    root = reader.mapping(data, '<top level>')
-    reader.known(root, _SCHEMA[''], strict=False)
-    name = _string(reader, root, 'name')
-
     robot = _section(reader, root, 'robot')
     at = reader.child('robot')
     geometry = RobotGeometry(
@@ -262,8 +409,13 @@ def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Sce
 
     control = _section(reader, root, 'control')
     at = reader.child('control')
+    if sampling_time is not None and 'sampling_time_s' in control:
+        raise at.fail('sampling_time_s', 'the control period is fleet-wide (one period for '
+                      "the coordinator's time grid and the lockstep of every robot): expected "
+                      'it only in the top-level control.sampling_time_s, not per robot type')
     control_spec = ControlSpec(
-        sampling_time=at.get_number(control, 'sampling_time_s', positive=True),
+        sampling_time=(at.get_number(control, 'sampling_time_s', positive=True)
+                       if sampling_time is None else sampling_time),
         max_delay=at.get_number(control, 'max_delay_s', nonnegative=True),
         slip_band=at.get_number(control, 'slip_band', nonnegative=True, default=0.25,
                                 maximum=0.9),
@@ -338,17 +490,95 @@ def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Sce
         raise at.fail('corner_level_max',
                       f'expected a level >= 1, got {tube_options.corner_level_max:g}')
 
-    environment = _parse_environment(reader, root, control_spec.slip_band)
-    robots = _parse_robots(reader, root, environment, geometry.gamma)
+    return RobotType(geometry=geometry, nominal_speed=nominal_speed, control=control_spec,
+                     limits=limits_spec, initial_error=initial_error, tube=tube_options)
 
-    return Scenario(name=name, source=file, digest=digest, geometry=geometry,
-                    nominal_speed=nominal_speed, control=control_spec, limits=limits_spec,
-                    initial_error=initial_error, tube=tube_options, environment=environment,
-                    robots=robots, raw=root)
+
+#: The sections of a robot type (the top level of a single-type scenario).
+_TYPE_SECTIONS = ('robot', 'nominal_speed_mps', 'control', 'limits', 'initial_error', 'tube')
+
+
+def _parse_robot_types(reader: SchemaReader, root: Mapping[str, Any]) -> dict[str, RobotType]:
+    """
+    Read ``robot_types`` and the fleet-wide ``control.sampling_time_s`` of a mixed fleet.
+
+    The top level then holds no type section but ``control`` with the sampling time only.
+    """
+    for key in _TYPE_SECTIONS:
+        if key != 'control' and key in root:
+            raise reader.fail(key, f'given with robot_types: expected {key} in each robot '
+                              f'type (robot_types.<type>.{key}), not at the top level')
+    control = _section(reader, root, 'control')
+    for key in control:
+        if key != 'sampling_time_s':
+            raise reader.fail(f'control.{key}', f'given with robot_types: expected {key} in '
+                              f'each robot type (robot_types.<type>.control.{key}); the top '
+                              'level control holds only the fleet-wide sampling_time_s')
+    sampling_time = reader.child('control').get_number(control, 'sampling_time_s',
+                                                       positive=True)
+    section = reader.mapping(root['robot_types'], 'robot_types',
+                             'a mapping of robot type names to their sections')
+    if not section:
+        raise reader.fail('robot_types', 'expected at least one robot type (or no '
+                          'robot_types: the top-level sections are then the only type)')
+    types: dict[str, RobotType] = {}
+    for type_name, value in section.items():
+        key = f'robot_types.{type_name}'
+        if not valid_robot_name(type_name):
+            raise reader.fail(key, 'expected a robot type name that is a ROS name token (an '
+                              'ASCII letter, then ASCII letters, digits or single '
+                              f'underscores), got {show(type_name)}')
+        at = reader.child(key)
+        at.known(at.mapping(value), _TYPE_SECTIONS)
+        types[type_name] = _parse_robot_type(at, value, sampling_time)
+    return types
+
+
+def parse_scenario(data: Any, file: str = '<scenario>', digest: str = '') -> Scenario:
+    """
+    Validate a parsed YAML document and build a :class:`Scenario`.
+
+    Without ``robot_types`` the top-level sections are the fleet's only robot type; with
+    it, every robot names its type and the per-type fields of the :class:`Scenario` refuse
+    to be read without naming a robot (:class:`MixedFleetError`).
+
+    Raises
+    ------
+    InputError
+        for any mistake, naming file, key, robot and waypoint.
+
+    """
+    reader = SchemaReader(file, yaml_hints=True)
+    if data is None:
+        raise reader.fail('<top level>', 'the document is empty: expected a scenario mapping '
+                          '(name, robot, nominal_speed_mps, control, ...)')
+    root = reader.mapping(data, '<top level>')
+    reader.known(root, _SCHEMA[''], strict=False)
+    name = _string(reader, root, 'name')
+    if 'robot_types' in root:
+        types = _parse_robot_types(reader, root)
+        band = min(kind.control.slip_band for kind in types.values())
+        narrowest = min(types, key=lambda type_name: types[type_name].control.slip_band)
+        environment = _parse_environment(
+            reader, root, band, f' (the narrowest band of the robot types: '
+            f'robot_types.{narrowest}.control.slip_band)')
+        robots = _parse_robots(reader, root, environment, types)
+        return Scenario(name=name, source=file, digest=digest, geometry=PER_ROBOT_TYPE,
+                        nominal_speed=PER_ROBOT_TYPE, control=PER_ROBOT_TYPE,
+                        limits=PER_ROBOT_TYPE, initial_error=PER_ROBOT_TYPE,
+                        tube=PER_ROBOT_TYPE, environment=environment, robots=robots,
+                        raw=root, robot_types=types)
+    single = _parse_robot_type(reader, root)
+    environment = _parse_environment(reader, root, single.control.slip_band)
+    robots = _parse_robots(reader, root, environment, {'': single})
+    return Scenario(name=name, source=file, digest=digest, geometry=single.geometry,
+                    nominal_speed=single.nominal_speed, control=single.control,
+                    limits=single.limits, initial_error=single.initial_error,
+                    tube=single.tube, environment=environment, robots=robots, raw=root)
 
 
 def _parse_environment(reader: SchemaReader, root: Mapping[str, Any],
-                       slip_band: float) -> Environment:
+                       slip_band: float, band_source: str = '') -> Environment:
     env = _section(reader, root, 'environment')
     at = reader.child('environment')
     if 'bounds_m' not in env:
@@ -361,7 +591,8 @@ def _parse_environment(reader: SchemaReader, root: Mapping[str, Any],
     default_mu = at.get_number(env, 'default_mu', positive=True, default=1.0)
     default_variation = at.get_number(env, 'default_variation', nonnegative=True,
                                       default=slip_band)
-    _check_slip_range(at, 'default_mu', default_mu, default_variation, slip_band)
+    _check_slip_range(at, 'default_mu', default_mu, default_variation, slip_band,
+                      band_source)
     areas_value = at.sequence(env.get('areas', []), 'areas',
                               'a list of areas (write [] for none)')
     areas = []
@@ -395,7 +626,7 @@ def _parse_environment(reader: SchemaReader, root: Mapping[str, Any],
         mu_left = item.get_number(area, 'mu_left', positive=True)
         mu_right = item.get_number(area, 'mu_right', positive=True)
         for side, mu in (('mu_left', mu_left), ('mu_right', mu_right)):
-            _check_slip_range(item, side, mu, variation, slip_band)
+            _check_slip_range(item, side, mu, variation, slip_band, band_source)
         areas.append(Area(area_name, polygon, mu_left, mu_right, variation))
     return Environment(bounds=((bounds[0, 0], bounds[0, 1]), (bounds[1, 0], bounds[1, 1])),
                        slip_variation_period=period, default_mu=default_mu,
@@ -403,16 +634,23 @@ def _parse_environment(reader: SchemaReader, root: Mapping[str, Any],
 
 
 def _check_slip_range(reader: SchemaReader, key: str, mu: float, variation: float,
-                      slip_band: float) -> None:
+                      slip_band: float, band_source: str = '') -> None:
     low, high = mu - variation, mu + variation
     if low < 1.0 - slip_band - 1e-12 or high > 1.0 + slip_band + 1e-12:
         raise reader.fail(key, f'expected the sliding coefficient range [{low:g}, {high:g}] '
                                f'inside the slip band [{1.0 - slip_band:g}, '
-                               f'{1.0 + slip_band:g}] that the tube absorbs')
+                               f'{1.0 + slip_band:g}] that the tube absorbs'
+                               f'{band_source}')
 
 
 def _parse_robots(reader: SchemaReader, root: Mapping[str, Any], environment: Environment,
-                  gamma: float) -> tuple[RobotPlan, ...]:
+                  types: Mapping[str, RobotType]) -> tuple[RobotPlan, ...]:
+    """
+    Read ``robots``; ``types`` are the robot types (``{'': type}`` without robot_types).
+
+    In a mixed fleet every robot names one of ``types`` with ``type``; in a single-type
+    scenario no robot may.
+    """
     if 'robots' not in root:
         raise reader.fail('robots', 'missing required list of robots')
     robots_value = reader.sequence(root['robots'], 'robots', 'a list of robots')
@@ -436,6 +674,7 @@ def _parse_robots(reader: SchemaReader, root: Mapping[str, Any], environment: En
                             'names', robot=robot_name)
         seen.add(robot_name)
         at = item.for_robot(robot_name)
+        robot_type = _robot_type(at, robot, types)
         if 'waypoints_m' not in robot:
             raise at.fail('waypoints_m', 'missing required list of waypoints')
         waypoints = at.points(robot['waypoints_m'], 'waypoints_m', robot_name, minimum=0,
@@ -452,34 +691,62 @@ def _parse_robots(reader: SchemaReader, root: Mapping[str, Any], environment: En
             if not (x_min <= x <= x_max and y_min <= y <= y_max):
                 raise at.fail('waypoints_m', f'expected the waypoint ({x:g}, {y:g}) inside '
                               'environment.bounds_m', waypoint=point_index)
-        robots.append(RobotPlan(robot_name, waypoints))
-    _check_ends(reader, robots, gamma)
+        robots.append(RobotPlan(robot_name, waypoints, robot_type))
+    _check_ends(reader, robots, types)
     return tuple(robots)
 
 
-def _check_ends(reader: SchemaReader, robots: Sequence[RobotPlan], gamma: float) -> None:
+def _robot_type(at: SchemaReader, robot: Mapping[str, Any],
+                types: Mapping[str, RobotType]) -> str:
+    """Return the type a robot names (``''`` in a single-type scenario)."""
+    if '' in types:
+        if 'type' in robot:
+            raise at.fail('type', 'a robot type without robot_types: expected no type (the '
+                          'top-level sections are the only robot type), or robot_types '
+                          'defining it')
+        return ''
+    known = ', '.join(types)
+    if 'type' not in robot:
+        raise at.fail('type', f'missing required robot type: expected one of {known} '
+                      '(robot_types)')
+    value = robot['type']
+    if not isinstance(value, str) or value not in types:
+        raise at.fail('type', f'unknown robot type {show(value)}: expected one of {known} '
+                      '(robot_types)')
+    return value
+
+
+def _check_ends(reader: SchemaReader, robots: Sequence[RobotPlan],
+                types: Mapping[str, RobotType]) -> None:
     """
-    Reject starts (and goals) closer than 2 gamma: the footprints would overlap.
+    Reject starts (and goals) closer than the pair's safety distance: the footprints overlap.
 
     Every robot waits at its start before departure and stays at its goal after arrival,
-    so two starts (or two goals) closer than the safety distance 2 gamma collide whatever
-    the departure times.
+    so two starts (or two goals) closer than the safety distance (2 gamma; gamma_i +
+    gamma_j in a mixed fleet) collide whatever the departure times.
     """
     for second in range(len(robots)):
         for first in range(second):
             a, b = robots[first], robots[second]
+            gamma_a, gamma_b = types[a.robot_type].gamma, types[b.robot_type].gamma
+            required = gamma_a + gamma_b
             for label, index in (('start', 0), ('goal', -1)):
                 distance = float(np.hypot(*(a.waypoints[index] - b.waypoints[index])))
-                if distance >= 2.0 * gamma:
+                if distance >= required:
                     continue
                 waypoint = 0 if index == 0 else len(b.waypoints) - 1
                 what = (f'{label} shared with robot {a.name!r}' if distance < 1e-6 else
                         f'{label} {distance:.4g} m from the {label} of robot {a.name!r}')
+                if '' in types:
+                    apart = f'2 gamma = {required:.4f} m apart'
+                else:
+                    apart = (f'gamma_{a.name} + gamma_{b.name} = {gamma_a:.4f} + '
+                             f'{gamma_b:.4f} = {required:.4f} m apart (robot types '
+                             f'{a.robot_type!r} and {b.robot_type!r})')
                 raise reader.fail(f'robots[{second}].waypoints_m',
-                                  f'{what}: expected distinct {label}s at least 2 gamma = '
-                                  f'{2.0 * gamma:.4f} m apart (the paper requires distinct '
-                                  f'starts and goals; closer footprints overlap)',
-                                  robot=b.name, waypoint=waypoint)
+                                  f'{what}: expected distinct {label}s at least {apart} '
+                                  '(the paper requires distinct starts and goals; closer '
+                                  'footprints overlap)', robot=b.name, waypoint=waypoint)
 
 
 def refuse_duplicate_keys(node: Optional[yaml.Node], file: Optional[str]) -> None:

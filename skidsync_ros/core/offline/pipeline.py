@@ -17,6 +17,14 @@ Pipeline for a scenario:
    (:mod:`skidsync_ros.core.offline.nonlinear_check`; refuse, warn or skip);
 6. compute the forbidden windows of every robot pair (:mod:`skidsync_ros.core.offline.windows`)
    and their hulls, the matrices of eq. 36.
+
+A mixed fleet (a scenario with ``robot_types``) runs steps 1 and 5 once per robot type, on
+the type's one-type view (:meth:`skidsync_ros.core.io.scenario.Scenario.type_view`), and
+steps 2-4 for each robot with its own type; step 6 keeps each pair apart by
+``gamma_i + gamma_j`` instead of the paper's 2 gamma (eq. 33 for two footprints: their
+enclosing circles are disjoint exactly then). The functions below that take a scenario
+read one type's sections, so they are given a one-type view (a single-type scenario is
+its own).
 """
 
 from __future__ import annotations
@@ -32,12 +40,12 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from skidsync_ros.core.io.delays import DelaysData, TubeData
+from skidsync_ros.core.io.delays import DelaysData, RobotTypeData, TubeData
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.common.intervals import interval_union
 from skidsync_ros.core.io.fileio import atomic_write_text
 from skidsync_ros.core.offline.nonlinear_check import adversarial_check, LevelResult
-from skidsync_ros.core.io.scenario import Scenario
+from skidsync_ros.core.io.scenario import MixedFleetError, Scenario
 from skidsync_ros.core.common.trajectory import TimedTrajectory, TubePiece, wrap_angle, world_shape
 from skidsync_ros.core.common import model as model_module
 from skidsync_ros.core.offline import lmi, tube as tube_module
@@ -103,7 +111,7 @@ def filleted_waypoints(scenario: Scenario, robot: str, waypoints: np.ndarray) ->
     headings = np.arctan2(deltas[:, 1], deltas[:, 0])
     tangents = np.zeros(len(waypoints))
     arcs: dict[int, np.ndarray] = {}
-    key = f'robots[{scenario.robot_names.index(robot)}].waypoints_m'
+    key = f'robots[{scenario.robot_index(robot)}].waypoints_m'
     for vertex in range(1, len(waypoints) - 1):
         turn = wrap_angle(headings[vertex] - headings[vertex - 1])
         if abs(turn) <= step:
@@ -388,10 +396,16 @@ def widen_windows(windows: dict[tuple[str, str], list[tuple[float, float]]],
 
 @dataclass
 class OfflineResult:
-    """Everything the offline phase computes for a scenario."""
+    """
+    Everything the offline phase computes for a scenario.
+
+    ``tubes`` maps each robot type to its tube (``''`` in a single-type scenario, whose
+    tube is also :attr:`tube`); ``nonlinear`` holds every type's search results, in the
+    order of the types.
+    """
 
     scenario: Scenario
-    tube: Tube
+    tubes: dict[str, Tube]
     trajectories: dict[str, TimedTrajectory]
     levels: dict[str, np.ndarray]
     pieces: dict[str, list[TubePiece]]
@@ -400,30 +414,53 @@ class OfflineResult:
     departure_tolerance: float
     exact_windows: dict[tuple[str, str], list[tuple[float, float]]]
     nonlinear: list[LevelResult] = field(default_factory=list)
+    nonlinear_by_type: dict[str, list[LevelResult]] = field(default_factory=dict)
+
+    @property
+    def tube(self) -> Tube:
+        """Return the fleet's tube; a mixed fleet has one per type (``tubes``, ``tube_of``)."""
+        if self.scenario.mixed:
+            raise MixedFleetError(
+                f'OfflineResult.tube differs per robot in this mixed fleet (robot types '
+                f'{", ".join(self.tubes)}): expected a per-robot access, '
+                'OfflineResult.tube_of(robot)', file=self.scenario.source, key='robot_types')
+        return self.tubes['']
+
+    def tube_of(self, robot: str) -> Tube:
+        """Return the tube of ``robot``'s type."""
+        return self.tubes[self.scenario.robot_type_name(robot)]
 
     def delays_data(self) -> DelaysData:
         """Return the delays-file content (eq. 36 matrices, windows, tube, references)."""
         scenario = self.scenario
         robots = scenario.robot_names
         lower, upper = windows_matrices(robots, self.windows)
-        return DelaysData(
-            robots=robots, gamma=scenario.gamma, safety_distance=2.0 * scenario.gamma,
-            nominal_speed=scenario.nominal_speed,
-            sampling_time=scenario.control.sampling_time,
-            delay_steps=self.tube.model.delay_steps,
-            track_gauge=scenario.geometry.track_gauge,
-            gear_radius=scenario.geometry.gear_radius, delta_lower=lower, delta_upper=upper,
-            windows={pair: list(v) for pair, v in self.windows.items() if v},
-            trajectories=self.trajectories, tube_levels=self.levels,
-            tube=TubeData(gain=self.tube.gain, shape_matrix=self.tube.shape_matrix,
-                          xy_shape=self.tube.xy_shape, contraction=self.tube.contraction,
-                          margin=intersample_margin(scenario),
-                          corner_level_max=self.tube.level_max),
-            error_box=scenario.limits.error_box, speed_min=scenario.limits.speed_min,
-            speed_max=scenario.limits.speed_max, yaw_rate_max=scenario.limits.yaw_rate_max,
-            method=self.method, departure_tolerance=self.departure_tolerance,
-            scenario_name=scenario.name,
-            scenario_digest=scenario.digest)
+        fleet = dict(robots=robots, sampling_time=scenario.sampling_time, delta_lower=lower,
+                     delta_upper=upper,
+                     windows={pair: list(v) for pair, v in self.windows.items() if v},
+                     trajectories=self.trajectories, tube_levels=self.levels,
+                     method=self.method, departure_tolerance=self.departure_tolerance,
+                     scenario_name=scenario.name, scenario_digest=scenario.digest)
+        if not scenario.mixed:
+            return DelaysData(safety_distance=2.0 * scenario.gamma,
+                              **_type_fields(scenario, self.tubes['']), **fleet)
+        types = {name: RobotTypeData(**_type_fields(view, self.tubes[name]))
+                 for name, view in scenario.type_views().items()}
+        return DelaysData.mixed_fleet(
+            types, {plan.name: plan.robot_type for plan in scenario.robots}, **fleet)
+
+
+def _type_fields(view: Scenario, tube: Tube) -> dict[str, Any]:
+    """Return the delays file's per-type values of a one-type view and its tube."""
+    return dict(
+        gamma=view.gamma, nominal_speed=view.nominal_speed,
+        delay_steps=tube.model.delay_steps, track_gauge=view.geometry.track_gauge,
+        gear_radius=view.geometry.gear_radius,
+        tube=TubeData(gain=tube.gain, shape_matrix=tube.shape_matrix,
+                      xy_shape=tube.xy_shape, contraction=tube.contraction,
+                      margin=intersample_margin(view), corner_level_max=tube.level_max),
+        error_box=view.limits.error_box, speed_min=view.limits.speed_min,
+        speed_max=view.limits.speed_max, yaw_rate_max=view.limits.yaw_rate_max)
 
 
 def prepare_references(scenario: Scenario, tube: Tube
@@ -684,47 +721,100 @@ def run_offline(scenario: Scenario, method: str = 'exact', jobs: int = 1,
     if cache is not None and cache.nonlinear_lmi != nonlinear_lmi:
         raise ValueError('the cache is for the other LMI variant')
     say = progress or (lambda message: None)
-    tube: Optional[Tube] = None
-    if cache is not None:
-        tube = cache.load(scenario)
-        if tube is not None:
-            say(f'tube: cached in {cache.path(cache.digest(scenario))} (lambda = '
-                f'{tube.contraction:.3f}); no synthesis')
-    if tube is None:
-        tube = synthesize_tube(scenario, progress=say, nonlinear=nonlinear_lmi,
-                               diagnosis_budget=diagnosis_budget, jobs=jobs)
-        if cache is not None:
-            cache.store(scenario, tube)
-    trajectories, levels = prepare_references(scenario, tube)
-    nonlinear = check_nonlinear(scenario, tube, levels, nonlinear_check, say, cache=cache,
-                                jobs=jobs)
-    margin = intersample_margin(scenario)
-    stop = stop_margin(scenario)
-    pieces = {name: robot_pieces(trajectory, tube, levels[name], margin, stop)
-              for name, trajectory in trajectories.items()}
+    tubes: dict[str, Tube] = {}
+    trajectories: dict[str, TimedTrajectory] = {}
+    levels: dict[str, np.ndarray] = {}
+    pieces: dict[str, list[TubePiece]] = {}
+    nonlinear: dict[str, list[LevelResult]] = {}
+    views = scenario.type_views()
+    for type_name, view in views.items():
+        type_say = say if not type_name else (
+            lambda message, label=type_name: say(f'[{label}] {message}'))
+        try:
+            tube = type_tube(view, type_say, cache, nonlinear_lmi, diagnosis_budget, jobs)
+            type_trajectories, type_levels = prepare_references(view, tube)
+            nonlinear[type_name] = check_nonlinear(view, tube, type_levels, nonlinear_check,
+                                                   type_say, cache=cache, jobs=jobs)
+        except InputError as error:
+            raise _in_robot_type(error, type_name) from None
+        margin = intersample_margin(view)
+        stop = stop_margin(view)
+        for name, trajectory in type_trajectories.items():
+            pieces[name] = robot_pieces(trajectory, tube, type_levels[name], margin, stop)
+        tubes[type_name] = tube
+        trajectories.update(type_trajectories)
+        levels.update(type_levels)
+    # The robots in the scenario's order (the row order of eq. 36), whatever their types.
+    order = scenario.robot_names
+    trajectories = {name: trajectories[name] for name in order}
+    levels = {name: levels[name] for name in order}
+    pieces = {name: pieces[name] for name in order}
     say('tube pieces: ' + ', '.join(f'{name} {len(p)}' for name, p in pieces.items()))
 
     def report(done: int, total: int, label: str) -> None:
         say(f'windows: {done}/{total} robot pairs ({label})')
 
-    windows = fleet_windows(pieces, 2.0 * scenario.gamma, method=method, jobs=jobs,
-                            progress=report, sampling_time=scenario.control.sampling_time,
-                            nominal_speed=scenario.nominal_speed)
+    gammas = {name: scenario.gamma_of(name) for name in order}
+    windows = fleet_windows(pieces, gammas=gammas, method=method, jobs=jobs, progress=report,
+                            sampling_time=scenario.sampling_time,
+                            nominal_speed=min(view.nominal_speed for view in views.values()))
     for (first, second), intervals in windows.items():
         if any(lo == -math.inf and hi == math.inf for lo, hi in intervals):
+            distance = ('2 gamma' if not scenario.mixed else
+                        f'gamma_{first} + gamma_{second} = '
+                        f'{scenario.safety_distance(first, second):.4f} m')
             raise InputError(f'robots {first!r} and {second!r} conflict at every departure '
                              'offset (their starts or goals are too close): expected them at '
-                             'least 2 gamma plus their tubes apart', file=scenario.source,
+                             f'least {distance} plus their tubes apart', file=scenario.source,
                              key='robots', robot=second)
-    tolerance = (default_departure_tolerance(windows, scenario.control.sampling_time)
+    tolerance = (default_departure_tolerance(windows, scenario.sampling_time)
                  if departure_tolerance is None else float(departure_tolerance))
     if tolerance < 0.0 or not math.isfinite(tolerance):
         raise InputError(f'expected a finite departure tolerance >= 0 s, got {tolerance}')
     say(f'departure tolerance: {tolerance:.2f} s (windows widened by it)')
-    return OfflineResult(scenario=scenario, tube=tube, trajectories=trajectories,
+    return OfflineResult(scenario=scenario, tubes=tubes, trajectories=trajectories,
                          levels=levels, pieces=pieces, windows=widen_windows(windows, tolerance),
                          method=method, departure_tolerance=tolerance, exact_windows=windows,
-                         nonlinear=nonlinear)
+                         nonlinear=[result for results in nonlinear.values()
+                                    for result in results],
+                         nonlinear_by_type=nonlinear)
+
+
+def _in_robot_type(error: InputError, type_name: str) -> InputError:
+    """
+    Return ``error`` with its key inside ``robot_types.<type>`` (unchanged for one type).
+
+    The one-type view names its own sections (``control.slip_band``, ``tube``); in a mixed
+    fleet they are the type's. A key of a robot (``robots[2].waypoints_m``) is kept; a
+    refusal of the tube itself (no key) names the type.
+    """
+    if not type_name or (error.key or '').startswith('robots'):
+        return error
+    key = f'robot_types.{type_name}' + (f'.{error.key}' if error.key else '')
+    return type(error)(error.detail, file=error.file, key=key, robot=error.robot,
+                       waypoint=error.waypoint)
+
+
+def type_tube(view: Scenario, say: Progress, cache: Optional[TubeCache] = None,
+              nonlinear_lmi: bool = False, diagnosis_budget: Optional[float] = None,
+              jobs: int = 1) -> Tube:
+    """
+    Return the tube of a one-type view: cached (:class:`TubeCache`), else synthesised.
+
+    The cache key is the view's :func:`tube_digest`, so each robot type has its own entry
+    (its sections, not the fleet's, decide it), and a synthesised tube is stored under it.
+    """
+    if cache is not None:
+        tube = cache.load(view)
+        if tube is not None:
+            say(f'tube: cached in {cache.path(cache.digest(view))} (lambda = '
+                f'{tube.contraction:.3f}); no synthesis')
+            return tube
+    tube = synthesize_tube(view, progress=say, nonlinear=nonlinear_lmi,
+                           diagnosis_budget=diagnosis_budget, jobs=jobs)
+    if cache is not None:
+        cache.store(view, tube)
+    return tube
 
 
 def scenario_tube_pieces(scenario: Scenario

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from concurrent.futures import as_completed, ProcessPoolExecutor
 import math
-from typing import Callable, Optional, Sequence
+from typing import Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -204,32 +204,53 @@ def solved_piece_pairs(pieces_i: Sequence[TubePiece], pieces_j: Sequence[TubePie
 _WORKER_STATE: dict[str, object] = {}
 
 
-def _init_worker(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: float,
-                 method: str, sampling_time: Optional[float],
-                 nominal_speed: Optional[float], skip_covered: bool = True) -> None:
+def pair_safety_distance(gamma_i: float, gamma_j: float) -> float:
+    """
+    Return the distance a pair of robots must keep: ``gamma_i + gamma_j``.
+
+    Eq. 33 gives one footprint's enclosing radius gamma; the paper's fleet shares one
+    footprint and keeps 2 gamma. Two footprints of radii gamma_i and gamma_j have disjoint
+    enclosing circles exactly when their centres are farther apart than the sum (for one
+    footprint the sum is 2 gamma, bit for bit).
+    """
+    return float(gamma_i) + float(gamma_j)
+
+
+def _init_worker(pieces_by_robot: dict[str, list[TubePiece]], method: str,
+                 sampling_time: Optional[float], nominal_speed: Optional[float],
+                 skip_covered: bool = True) -> None:
     """Prepare every robot's pieces once per process."""
     _WORKER_STATE.update(
         robots={name: RobotPieces(pieces) for name, pieces in pieces_by_robot.items()},
-        options=(float(safety_distance), method, sampling_time, nominal_speed,
-                 skip_covered))
+        options=(method, sampling_time, nominal_speed, skip_covered))
 
 
-def _worker_pair(first: str, second: str) -> tuple[str, str, list[Interval]]:
-    """Windows of one robot pair from the process's prepared state."""
+def _worker_pair(first: str, second: str,
+                 safety_distance: float) -> tuple[str, str, list[Interval]]:
+    """Windows of one robot pair, at its safety distance, from the process's prepared state."""
     robots = _WORKER_STATE['robots']
     options = _WORKER_STATE['options']
     assert isinstance(robots, dict) and isinstance(options, tuple)
-    return first, second, _robot_pair_windows(robots[first], robots[second], *options)
+    return first, second, _robot_pair_windows(robots[first], robots[second], safety_distance,
+                                              *options)
 
 
-def fleet_windows(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: float,
+def fleet_windows(pieces_by_robot: dict[str, list[TubePiece]],
+                  safety_distance: Optional[float] = None,
                   method: str = 'exact', jobs: int = 1,
                   progress: Optional[ProgressCallback] = None,
                   sampling_time: Optional[float] = None,
                   nominal_speed: Optional[float] = None,
-                  skip_covered: bool = True) -> dict[tuple[str, str], list[Interval]]:
+                  skip_covered: bool = True,
+                  gammas: Optional[Mapping[str, float]] = None
+                  ) -> dict[tuple[str, str], list[Interval]]:
     """
     Windows of every ordered robot pair (eqs. 22-36 for a fleet).
+
+    Either every pair keeps ``safety_distance`` (the paper's 2 gamma), or, with
+    ``gammas`` (robot -> footprint radius, eq. 33; a mixed fleet), the pair (i, j) keeps
+    :func:`pair_safety_distance` ``gamma_i + gamma_j``, as route mode does
+    (:mod:`skidsync_ros.core.online.routes`). Exactly one of the two is given.
 
     Each unordered pair (i, j), i before j in dict order, is computed once with
     :func:`pair_windows`; ``(j, i)`` is filled by antisymmetry (:func:`negate_intervals`:
@@ -242,13 +263,30 @@ def fleet_windows(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: 
     process as ``progress(done_pairs, total_pairs, 'first-second')`` after each pair.
     ``skip_covered`` is passed on to :func:`pair_windows`.
     """
-    check_safety_distance(safety_distance)
+    if (safety_distance is None) == (gammas is None):
+        raise InputError('expected either one safety distance for every pair or the gammas '
+                         'of the robots, not both or neither', key='safety_distance')
+    if safety_distance is not None:
+        check_safety_distance(safety_distance)
+    robots = list(pieces_by_robot)
+    if gammas is not None:
+        missing = [name for name in robots if name not in gammas]
+        if missing:
+            raise InputError('expected a gamma for every robot, missing', key='gammas',
+                             robot=missing[0])
     _check_method(method, sampling_time, nominal_speed)
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise InputError(f'jobs must be a positive integer, got {jobs!r}', key='jobs')
-    robots = list(pieces_by_robot)
     pairs = [(robots[a], robots[b]) for a in range(len(robots))
              for b in range(a + 1, len(robots))]
+    distances: dict[tuple[str, str], float] = {}
+    for first, second in pairs:
+        if gammas is None:
+            distance = float(safety_distance or 0.0)
+        else:
+            distance = pair_safety_distance(gammas[first], gammas[second])
+        check_safety_distance(distance)
+        distances[(first, second)] = distance
     found: dict[tuple[str, str], list[Interval]] = {}
 
     def record(first: str, second: str, windows: list[Interval]) -> None:
@@ -257,19 +295,20 @@ def fleet_windows(pieces_by_robot: dict[str, list[TubePiece]], safety_distance: 
             progress(len(found), len(pairs), f'{first}-{second}')
 
     state = ({name: list(pieces) for name, pieces in pieces_by_robot.items()},
-             float(safety_distance), method, sampling_time, nominal_speed, bool(skip_covered))
+             method, sampling_time, nominal_speed, bool(skip_covered))
     if jobs == 1 or len(pairs) <= 1:
         _init_worker(*state)
         try:
             for first, second in pairs:
-                record(*_worker_pair(first, second))
+                record(*_worker_pair(first, second, distances[(first, second)]))
         finally:
             _WORKER_STATE.clear()
     else:
         with ProcessPoolExecutor(max_workers=min(jobs, len(pairs)),
                                  mp_context=pool_context(), initializer=_init_worker,
                                  initargs=state) as pool:
-            futures = [pool.submit(_worker_pair, first, second) for first, second in pairs]
+            futures = [pool.submit(_worker_pair, first, second, distances[(first, second)])
+                       for first, second in pairs]
             for future in as_completed(futures):
                 record(*future.result())
     result: dict[tuple[str, str], list[Interval]] = {}
