@@ -31,6 +31,7 @@ from std_msgs.msg import Float64
 
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.common.trajectory import TimedTrajectory
+from skidsync_ros.core.offline.tube import level_profile
 from skidsync_ros.core.online.control import (schedule_level, trajectory_from_stamps,
                                               TrackingController, yaw_from_quaternion)
 from skidsync_ros.core.online.plans import load_robot_type, plan_level_schedule
@@ -138,16 +139,71 @@ def harness_factory():
         yield make
 
 
+#: Plan starts: sim time, and wall-clock seconds (a real fleet's, near 1.7e9 s).
+STARTS = [0.0, 48.621524712, 1234.5678, 1_765_000_000.123456789]
+
+
 @pytest.mark.pure
-@pytest.mark.parametrize('start', [0.0, 48.621524712, 1234.5678])
+@pytest.mark.parametrize('start', STARTS)
 def test_the_level_schedule_of_a_paper_plan_is_the_delays_files(
         robot_type: tuple[Any, RobotTube], start: float) -> None:
-    """Each shipped route's plan (stamped in ns) gives the delays file's tube_levels."""
+    """Each shipped route's plan, as the tracker reads it, gives the file's tube_levels."""
     data, tube = robot_type
     for robot in data.robots:
-        levels = plan_level_schedule(plan_reference(data.trajectories[robot], start), tube)
-        assert levels.shape == data.tube_levels[robot].shape
-        assert levels == pytest.approx(data.tube_levels[robot], rel=1e-12, abs=1e-12)
+        plan = plan_reference(data.trajectories[robot], start)
+        levels = plan_level_schedule(plan.waypoints, tube)
+        assert np.array_equal(levels, data.tube_levels[robot])
+
+
+@pytest.mark.pure
+def test_the_level_schedule_of_random_plans_is_the_certified_one(
+        robot_type: tuple[Any, RobotTube]) -> None:
+    """
+    Seeded random routes (2-5 segments, turns up to 45 deg): the plan's schedule is exact.
+
+    Each certifiable route's ``route_reference`` schedule equals the one the tracker
+    derives from its plan, bit for bit, from a sim-time and a wall-clock start.
+    """
+    _, tube = robot_type
+    rng = np.random.default_rng(20261218)
+    checked = 0
+    for _ in range(25):
+        heading = rng.uniform(-math.pi, math.pi)
+        points = [np.array([20.0, 20.0])]
+        for segment in range(int(rng.integers(2, 6))):
+            if segment:
+                heading += rng.uniform(-math.radians(45.0), math.radians(45.0))
+            points.append(points[-1] + rng.uniform(2.0, 4.0) * np.array(
+                [math.cos(heading), math.sin(heading)]))
+        try:
+            _, trajectory, levels, _ = route_reference(ROBOT, np.round(points, 4), tube)
+        except InputError:
+            continue                        # a corner too sharp for its segments
+        checked += 1
+        for start in (STARTS[1], STARTS[-1] + rng.uniform(0.0, 1e6)):
+            plan = plan_reference(trajectory, start)
+            assert np.array_equal(plan_level_schedule(plan.waypoints, tube), levels)
+    assert checked >= 10
+
+
+@pytest.mark.pure
+def test_the_schedule_comes_from_the_poses_not_the_wall_clock_stamps(
+        robot_type: tuple[Any, RobotTube]) -> None:
+    """
+    The stamps of a wall-clock plan, taken as its times, would give a far higher schedule.
+
+    ``start + t_k`` in float seconds near 1.7e9 s is rounded to 0.2 us: gaps between the
+    heading blends of the arc's waypoints, each counted as two yaw-rate changes by the
+    level rule. The tracker times the poses at vD instead (core/online/plans.py).
+    """
+    _, tube = robot_type
+    _, trajectory, levels, _ = route_reference(ROBOT, ROUTE, tube)
+    plan = plan_reference(trajectory, STARTS[-1])
+    assert np.abs(plan.times - trajectory.times).max() > 1e-8         # rounded stamps
+    from_stamps = level_profile(tube.tube, plan, tube.scenario.initial_error,
+                                tube.scenario.tube.level_excess_ratio)
+    assert from_stamps[:, 1].max() > 200.0 and levels[:, 1].max() < 3.0
+    assert np.array_equal(plan_level_schedule(plan.waypoints, tube), levels)
 
 
 @pytest.mark.pure
@@ -157,7 +213,38 @@ def test_a_plan_the_type_cannot_take_is_refused(robot_type: tuple[Any, RobotTube
     raw = TimedTrajectory.from_waypoints(np.array([[2.0, 3.0], [5.0, 3.0], [2.0, 3.3]]), 0.2)
     with pytest.raises(InputError, match=r"key 'plan': its tube level reaches 3\.\d\d .*"
                                          r"above tube.corner_level_max = 3 "):
-        plan_level_schedule(raw, tube)
+        plan_level_schedule(raw.waypoints, tube)
+
+
+@pytest.mark.pure
+def test_the_controller_takes_each_plans_schedule(robot_type: tuple[Any, RobotTube]) -> None:
+    """plan_levels: a robot in no file, a schedule with every plan, bad schedules refused."""
+    data, tube = robot_type
+    with pytest.raises(InputError, match="robot 'robot7': unknown robot"):
+        TrackingController(data, ROBOT)
+    controller = TrackingController(data, ROBOT, plan_levels=True)
+    assert math.isnan(controller.level_at(0.0))
+    _, trajectory, levels, _ = route_reference(ROBOT, ROUTE, tube)
+    with pytest.raises(InputError, match="key 'tube_levels', robot 'robot7': expected the "
+                                         "plan's level schedule"):
+        controller.set_reference(trajectory, 1.0)
+    for bad, message in [(levels[:, :1], 'expected a level schedule of rows'),
+                         (levels[1:], 'expected times from 0 s'),
+                         (levels[::-1], 'expected times from 0 s'),
+                         (np.array([[0.0, 0.5]]), 'expected levels >= 1'),
+                         (np.array([[0.0, math.nan]]), 'expected finite')]:
+        with pytest.raises(InputError, match=message):
+            controller.set_reference(trajectory, 1.0, bad)
+    controller.set_reference(trajectory, 1.0, levels)
+    for row in range(len(levels)):
+        assert controller.level_at(float(levels[row, 0])) == levels[row, 1]
+        assert controller.level_at(float(levels[row, 0]) - 1e-9) == levels[max(row - 1, 0), 1]
+    controller.clear_reference()
+    assert math.isnan(controller.level_at(0.0))
+    # Offline mode: the delays file's schedule, unless a plan brings its own.
+    offline = TrackingController(data, 'robot1')
+    offline.set_reference(data.trajectories['robot1'], 0.0)
+    assert offline.level_at(5.0) == data.level_at('robot1', 5.0)
 
 
 @pytest.mark.ros
@@ -166,48 +253,53 @@ def test_a_tracker_with_only_a_tube_file_follows_the_plan_in_its_tube(
     """
     robot7 (in no file) follows a certified route's plan on the simulated robot.
 
-    The level schedule the tracker holds and reports (tracker status and /diagnostics) is
-    the route's, from ``route_reference``; every command is the pure law's on the same
-    odometry with that schedule; the tube level stays <= 1 (the error inside the
-    scheduled tube) from departure to arrival, and the robot arrives.
+    Twice, on one tracker: a plan starting at 5 s (sim time) and one at 1765000000 s (a
+    wall clock's seconds, where the stamps round to 0.2 us). The level schedule the
+    tracker holds and reports (/diagnostics ``tube_schedule``) is the route's, from
+    ``route_reference``; every command is the pure law's on the same odometry with that
+    schedule; the tube level stays <= 1 (the error inside the scheduled tube) from
+    departure to arrival, and the robot arrives.
     """
     data, tube = robot_type
     _, trajectory, levels, _ = route_reference(ROBOT, ROUTE, tube)
     h = harness_factory()
-    start = 5.0
-    h.set_clock(4.0)
-    status = h.publish(plan_message(trajectory, start))
-    assert status_value(status, 'state') == 'waiting'
-    assert status_value(status, 'plan_start') == '5.000000000'
-    held = h.tracker._controller
-    assert held._levels == pytest.approx(levels, rel=1e-12, abs=1e-12)
-    reference = TrackingController(data, ROBOT, data.departure_tolerance, plan_levels=True)
-    reference.set_reference(held.trajectory, start, levels)
-    simulator = FleetSimulator(tube.scenario, {ROBOT: trajectory}, seed=11)
     ts = data.sampling_time
-    states, tube_levels = [], []
-    for k in range(int(math.ceil((trajectory.duration + 2.0) / ts)) + 1):
-        t = round(4.5 + ts * k, 9)
-        simulator.step_to(t)
-        x, y, theta = simulator.measured_pose(ROBOT)
-        command = h.odom(t, (x, y, theta))
-        yaw = yaw_from_quaternion(0.0, 0.0, math.sin(theta / 2.0), math.cos(theta / 2.0))
-        expected = reference.step(int(round(t * 1e9)) * 1e-9, (x, y, yaw))
-        assert (command.linear.x, command.angular.z) == (expected.v, expected.w)
-        simulator.command(ROBOT, command.linear.x, command.angular.z, t)
-        status = h.statuses[-1]
-        states.append(status_value(status, 'state'))
-        if states[-1] == 'tracking':
-            tube_levels.append(h.levels[-1])
-            diagnostics = {kv.key: kv.value for s in h.tracker.diagnostics_message().status
-                           if s.name.endswith('tracking') for kv in s.values}
-            assert float(diagnostics['tube_schedule']) == pytest.approx(
-                schedule_level(levels, expected.tau), rel=1e-5)
-    assert states[0] == 'waiting' and states[-1] == 'arrived'
-    assert states.count('tracking') >= int(trajectory.duration / ts) - 1
-    assert max(tube_levels) <= 1.0
-    goal = trajectory.waypoints[-1]
-    assert math.dist(simulator.true_pose(ROBOT)[:2], goal) < 0.2
+    for run, start in enumerate((5.0, 1_765_000_000.0)):
+        h.set_clock(start - 1.0)
+        status = h.publish(plan_message(trajectory, start))
+        assert status_value(status, 'state') == 'waiting'
+        assert status_value(status, 'plan_start') == f'{start:.9f}'
+        held = h.tracker._controller
+        assert np.array_equal(held._levels, levels)
+        reference = TrackingController(data, ROBOT, data.departure_tolerance,
+                                       plan_levels=True)
+        reference.set_reference(held.trajectory, start, levels)
+        # The simulated robot's own time starts at 0 (its physics steps from there).
+        simulator = FleetSimulator(tube.scenario, {ROBOT: trajectory}, seed=11 + run)
+        states, tube_levels = [], []
+        for k in range(int(math.ceil((trajectory.duration + 2.0) / ts)) + 1):
+            local = round(0.5 + ts * k, 9)
+            t = start - 0.5 + ts * k
+            simulator.step_to(local)
+            x, y, theta = simulator.measured_pose(ROBOT)
+            command = h.odom(t, (x, y, theta))
+            yaw = yaw_from_quaternion(0.0, 0.0, math.sin(theta / 2.0), math.cos(theta / 2.0))
+            expected = reference.step(nanoseconds_from_stamp(stamp(t)) * 1e-9, (x, y, yaw))
+            assert (command.linear.x, command.angular.z) == (expected.v, expected.w)
+            simulator.command(ROBOT, command.linear.x, command.angular.z, local)
+            states.append(status_value(h.statuses[-1], 'state'))
+            if states[-1] == 'tracking':
+                tube_levels.append(h.levels[-1])
+                diagnostics = {kv.key: kv.value
+                               for s in h.tracker.diagnostics_message().status
+                               if s.name.endswith('tracking') for kv in s.values}
+                assert float(diagnostics['tube_schedule']) == pytest.approx(
+                    schedule_level(levels, expected.tau), rel=1e-5)
+        assert states[0] == 'waiting' and states[-1] == 'arrived'
+        assert states.count('tracking') >= int(trajectory.duration / ts) - 1
+        assert max(tube_levels) <= 1.0
+        goal = trajectory.waypoints[-1]
+        assert math.dist(simulator.true_pose(ROBOT)[:2], goal) < 0.2
 
 
 @pytest.mark.ros

@@ -16,8 +16,8 @@ controller. Two ways to start it:
   and control parameters are used, its robots, routes and windows are not) and
   ``scenario_file`` (the type's scenario), read by
   :func:`skidsync_ros.core.online.plans.load_robot_type`. The robot needs no route of its
-  own anywhere: each plan's level schedule is derived from the plan's poses and times by
-  the offline phase's rule (:func:`skidsync_ros.core.online.plans.plan_level_schedule`);
+  own anywhere: each plan's level schedule is derived from the plan's poses (timed at vD)
+  by the offline phase's rule (:func:`skidsync_ros.core.online.plans.plan_level_schedule`);
   a plan that is not in frame ``map`` or whose level would exceed the type's cap is
   refused, naming why; a refused plan drops the plan held unless the robot has departed
   on it (offline mode keeps the plan held).
@@ -134,7 +134,6 @@ from skidsync_ros.core.online.control import (ControlOutput, MISSED_DEPARTURE, S
                                               TrackingController, trajectory_from_stamps, WAITING,
                                               yaw_from_quaternion)
 from skidsync_ros.core.common.errors import InputError
-from skidsync_ros.core.common.trajectory import TimedTrajectory
 from skidsync_ros.core.io.delays import DelaysData
 from skidsync_ros.core.io.scenario import valid_robot_name
 from skidsync_ros.core.io.schema import SchemaReader
@@ -259,7 +258,7 @@ class TrackerNode(Node):
         #: Route mode: a tube file, no delays file; each plan brings its level schedule.
         self.route_mode = bool(values['tube_file'])
         #: Route mode: the level schedule of a plan's timed reference (None offline).
-        self._plan_levels: Optional[Callable[[TimedTrajectory], np.ndarray]] = None
+        self._plan_levels: Optional[Callable[[np.ndarray], np.ndarray]] = None
         if self.route_mode:
             self._data = self._load_robot_type(values['tube_file'], values['scenario_file'])
         else:
@@ -494,7 +493,8 @@ class TrackerNode(Node):
                 check_plan_frames(msg)
             trajectory = trajectory_from_stamps(positions, [dt * 1e-9 for dt in offsets],
                                                 self._data.nominal_speed)
-            levels = None if self._plan_levels is None else self._plan_levels(trajectory)
+            levels = (None if self._plan_levels is None
+                      else self._plan_levels(trajectory.waypoints))
         except InputError as error:
             if self.route_mode:
                 self._refuse_route_plan(error)

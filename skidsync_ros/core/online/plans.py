@@ -10,19 +10,32 @@ besides the plan:
   scenario: its tube, controller and control parameters; its routes and windows are not
   used) and the type's scenario, as the coordinator's route mode reads them;
 * :func:`plan_level_schedule`: the guaranteed tube-level schedule ``c(tau)`` of the plan,
-  by the offline phase's own rule (:func:`skidsync_ros.core.offline.tube.level_profile`,
-  the one :func:`skidsync_ros.core.offline.pipeline.prepare_references` applies to every
-  filleted, timed reference) applied to the plan's poses and times, with the same cap
+  by the offline phase's own steps after the fillet
+  (:func:`skidsync_ros.core.offline.pipeline.prepare_references`: the poses timed at vD by
+  ``TimedTrajectory.from_waypoints``, then
+  :func:`skidsync_ros.core.offline.tube.level_profile`), with the same cap
   ``tube.corner_level_max``.
 
 The plan is the certified reference itself (the coordinator stamps the filleted waypoints
 of :func:`skidsync_ros.core.online.routes.route_reference` from the granted start), so its
-schedule is the one the coordinator certified: for the shipped scenario's routes it equals
-the delays file's ``tube_levels`` (test/test_tracker_route.py). No corner is filleted here:
-the plan's poses are already the filleted ones.
+schedule is the one the coordinator certified, bit for bit (test/test_tracker_route.py:
+the shipped routes against the delays file's ``tube_levels``, seeded random routes against
+``route_reference``). No corner is filleted here: the plan's poses are already the
+filleted ones.
+
+Departure from reading the plan's stamps: the schedule is computed from the poses timed
+at vD, not from the stamps (the tracker has checked that the stamps time every segment at
+vD, to a relative 1e-3). A stamp is ``start + t_k`` rounded to a float and then to a
+nanosecond: on a wall clock (start near 1.7e9 s) that rounding is up to 0.2 us, which
+opens gaps of that size between the heading blends of the filleted arc's waypoints, and
+the level rule (which adds an injection wherever the feed-forward yaw rate changes) then
+counts every gap twice: the schedule of the route used in the tests reached 230 instead
+of 3 from such stamps.
 """
 
 from __future__ import annotations
+
+from typing import Sequence
 
 import numpy as np
 
@@ -63,14 +76,18 @@ def load_robot_type(tube_file: str, scenario_file: str) -> tuple[DelaysData, Rob
     return data, RobotTube(scenario, tube_from_delays(data, scenario))
 
 
-def plan_level_schedule(trajectory: TimedTrajectory, robot_tube: RobotTube) -> np.ndarray:
+def plan_level_schedule(positions: Sequence[Sequence[float]] | np.ndarray,
+                        robot_tube: RobotTube) -> np.ndarray:
     """
     Return the guaranteed tube-level schedule ``c(tau)`` of a plan, rows ``(tau, c)``.
 
-    The offline phase's rule (design.md, tube levels;
+    ``positions`` are the plan's (x, y) poses (checked already: at least two, finite,
+    no repeated pose). They are timed at the type's vD, as
+    :func:`~skidsync_ros.core.offline.pipeline.prepare_references` times the filleted
+    waypoints, and the offline phase's rule applies (design.md, tube levels;
     :func:`~skidsync_ros.core.offline.tube.level_profile`): the departure level of the
     type's initial-error box contracting at lambda per period, plus the injections where
-    the plan's feed-forward yaw rate changes, rows merged by the type's
+    the feed-forward yaw rate changes, rows merged by the type's
     ``tube.level_excess_ratio``. A row holds from its time to the next one's.
 
     Raises
@@ -81,7 +98,9 @@ def plan_level_schedule(trajectory: TimedTrajectory, robot_tube: RobotTube) -> n
 
     """
     scenario = robot_tube.scenario
-    profile = level_profile(robot_tube.tube, trajectory, scenario.initial_error,
+    reference = TimedTrajectory.from_waypoints(np.asarray(positions, dtype=float),
+                                               scenario.nominal_speed)
+    profile = level_profile(robot_tube.tube, reference, scenario.initial_error,
                             scenario.tube.level_excess_ratio)
     highest = float(profile[:, 1].max())
     if highest > robot_tube.tube.level_max:
