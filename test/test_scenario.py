@@ -865,3 +865,183 @@ def test_regression(path: Path) -> None:
         assert str(info.value).startswith(str(path))
         for fragment in fragments:
             assert fragment in str(info.value), str(info.value)
+
+
+# --- robot types (mixed fleets) -----------------------------------------------------------
+
+MIXED_EXAMPLE = ROOT / 'config' / 'examples' / 'mixed_scenario.yaml'
+
+
+def mixed_example() -> dict[str, Any]:
+    """Return the mixed-fleet example (two robot types) as a fresh Python structure."""
+    return yaml.safe_load(MIXED_EXAMPLE.read_text(encoding='utf-8'))
+
+
+def rejected_mixed(tmp_path: Path, change: Callable[[dict[str, Any]], None],
+                   key: Optional[str], *expected: str, robot: Optional[str] = None,
+                   waypoint: Optional[int] = None) -> str:
+    """Apply ``change`` to the mixed example, write it, and check the InputError."""
+    document = mixed_example()
+    change(document)
+    return rejected(write(tmp_path, document), key, *expected, robot=robot,
+                    waypoint=waypoint)
+
+
+def test_mixed_example_loads_with_one_view_per_type() -> None:
+    """Each robot gets its type's sections; the pair distance is gamma_i + gamma_j."""
+    scenario = load_scenario(MIXED_EXAMPLE)
+    assert scenario.mixed and list(scenario.robot_types) == ['paper', 'large']
+    assert [plan.robot_type for plan in scenario.robots] == ['paper', 'large', 'paper',
+                                                             'large']
+    large = scenario.robot_type_of('robot2')
+    assert not large.mixed and large.robot_names == ['robot2', 'robot4']
+    assert large.gamma == pytest.approx(math.hypot(0.35, 0.45), rel=1e-15)
+    assert large.geometry.footprint_width == 0.7 and large.control.sampling_time == 0.1
+    assert large.robot_index('robot4') == 3     # the index in the whole file
+    paper = scenario.type_view('paper')
+    assert paper.gamma == pytest.approx(math.hypot(0.25, 0.35), rel=1e-15)
+    assert scenario.gamma_of('robot1') == paper.gamma
+    assert scenario.safety_distance('robot1', 'robot2') == paper.gamma + large.gamma
+    assert scenario.safety_distance('robot2', 'robot4') == 2.0 * large.gamma
+    assert scenario.sampling_time == 0.1
+    assert_invariants(large)
+    assert_invariants(paper)
+
+
+@pytest.mark.parametrize('name', ['geometry', 'gamma', 'nominal_speed', 'control', 'limits',
+                                  'initial_error', 'tube'])
+def test_mixed_fleet_refuses_the_fleet_wide_type_fields(name: str) -> None:
+    """Reading one type's field on a mixed fleet names the per-robot accessor instead."""
+    scenario = load_scenario(MIXED_EXAMPLE)
+    with pytest.raises(scenario_module.MixedFleetError) as info:
+        getattr(scenario, name)
+    message = str(info.value)
+    assert message.startswith(str(MIXED_EXAMPLE)) and '\n' not in message
+    assert 'robot types paper, large' in message
+    assert 'Scenario.robot_type_of(robot)' in message
+
+
+def test_single_type_scenario_is_its_own_view() -> None:
+    """Without robot_types the top-level sections are the only type: views are the scenario."""
+    scenario = load_scenario(EXAMPLE)
+    assert not scenario.mixed and scenario.robot_type_of('r2') is scenario
+    assert scenario.type_views() == {'': scenario}
+    assert scenario.robot_type_name('r1') == ''
+    assert scenario.gamma_of('r1') == scenario.gamma
+    assert scenario.safety_distance('r1', 'r2') == 2.0 * scenario.gamma
+    assert scenario.sampling_time == scenario.control.sampling_time
+
+
+def test_type_without_robot_types_is_refused(tmp_path: Path) -> None:
+    def change(document: dict[str, Any]) -> None:
+        document['robots'][1]['type'] = 'paper'
+
+    rejected_change(tmp_path, change, 'robots[1].type', 'a robot type without robot_types',
+                    'expected no type', robot='r2')
+
+
+def test_robot_without_type_is_refused_in_a_mixed_fleet(tmp_path: Path) -> None:
+    rejected_mixed(tmp_path, lambda doc: doc['robots'][2].pop('type'), 'robots[2].type',
+                   'missing required robot type: expected one of paper, large (robot_types)',
+                   robot='robot3')
+
+
+def test_unknown_type_names_the_robot_the_key_and_the_types(tmp_path: Path) -> None:
+    def change(document: dict[str, Any]) -> None:
+        document['robots'][1]['type'] = 'huge'
+
+    rejected_mixed(tmp_path, change, 'robots[1].type',
+                   "unknown robot type 'huge': expected one of paper, large (robot_types)",
+                   robot='robot2')
+
+
+def test_per_type_sampling_time_is_refused(tmp_path: Path) -> None:
+    def change(document: dict[str, Any]) -> None:
+        document['robot_types']['large']['control']['sampling_time_s'] = 0.05
+
+    rejected_mixed(tmp_path, change, 'robot_types.large.control.sampling_time_s',
+                   'the control period is fleet-wide', 'top-level control.sampling_time_s')
+
+
+def test_fleet_sampling_time_is_required_in_a_mixed_fleet(tmp_path: Path) -> None:
+    rejected_mixed(tmp_path, lambda doc: doc['control'].pop('sampling_time_s'),
+                   'control.sampling_time_s', 'missing required number')
+
+
+def test_top_level_type_section_is_refused_with_robot_types(tmp_path: Path) -> None:
+    def change(document: dict[str, Any]) -> None:
+        document['nominal_speed_mps'] = 0.2
+
+    rejected_mixed(tmp_path, change, 'nominal_speed_mps', 'given with robot_types',
+                   'robot_types.<type>.nominal_speed_mps')
+
+
+def test_top_level_control_bound_is_refused_with_robot_types(tmp_path: Path) -> None:
+    def change(document: dict[str, Any]) -> None:
+        document['control']['max_delay_s'] = 0.4
+
+    rejected_mixed(tmp_path, change, 'control.max_delay_s', 'given with robot_types',
+                   'robot_types.<type>.control.max_delay_s', 'fleet-wide sampling_time_s')
+
+
+def test_empty_robot_types_is_refused(tmp_path: Path) -> None:
+    def change(document: dict[str, Any]) -> None:
+        document['robot_types'] = {}
+
+    rejected_mixed(tmp_path, change, 'robot_types', 'expected at least one robot type')
+
+
+def test_robot_type_name_must_be_a_name_token(tmp_path: Path) -> None:
+    def change(document: dict[str, Any]) -> None:
+        document['robot_types']['big one'] = document['robot_types'].pop('large')
+
+    rejected_mixed(tmp_path, change, 'robot_types.big one', 'ROS name token',
+                   "got 'big one'")
+
+
+def test_type_section_keys_are_checked_at_their_full_path(tmp_path: Path) -> None:
+    def misspelt(document: dict[str, Any]) -> None:
+        document['robot_types']['large']['limitz'] = document['robot_types']['large'].pop(
+            'limits')
+
+    rejected_mixed(tmp_path, misspelt, 'robot_types.large.limitz', 'unknown key',
+                   "did you mean 'limits'?")
+
+    def missing(document: dict[str, Any]) -> None:
+        del document['robot_types']['large']['initial_error']
+
+    rejected_mixed(tmp_path, missing, 'robot_types.large.initial_error',
+                   'missing required section')
+
+    def slow(document: dict[str, Any]) -> None:
+        document['robot_types']['large']['nominal_speed_mps'] = 0.5
+
+    rejected_mixed(tmp_path, slow, 'robot_types.large.nominal_speed_mps',
+                   'strictly between limits.speed_min_mps')
+
+
+def test_mixed_starts_keep_gamma_i_plus_gamma_j(tmp_path: Path) -> None:
+    """1.0 m between a paper robot's and a large robot's starts is below 0.4301 + 0.5701."""
+    def change(document: dict[str, Any]) -> None:
+        document['robots'][3]['waypoints_m'][0] = [2.0, 2.0]   # robot1 starts at (1, 2)
+
+    rejected_mixed(tmp_path, change, 'robots[3].waypoints_m', 'start 1 m from the start of '
+                   "robot 'robot1'", 'gamma_robot1 + gamma_robot4 = 0.4301 + 0.5701 = 1.0002 '
+                   "m apart (robot types 'paper' and 'large')", robot='robot4', waypoint=0)
+
+    def fine(document: dict[str, Any]) -> None:
+        document['robots'][3]['type'] = 'paper'    # 1.0 m > 2 gamma = 0.8602 m
+
+    document = mixed_example()
+    change(document)
+    fine(document)
+    load_scenario(write(tmp_path, document, 'fine.yaml'))
+
+
+def test_floor_must_lie_in_the_narrowest_band(tmp_path: Path) -> None:
+    def change(document: dict[str, Any]) -> None:
+        document['robot_types']['large']['control']['slip_band'] = 0.08
+
+    rejected_mixed(tmp_path, change, 'environment.areas[0].mu_left',
+                   'inside the slip band [0.92, 1.08]',
+                   'narrowest band of the robot types: robot_types.large.control.slip_band')
