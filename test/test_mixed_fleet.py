@@ -23,8 +23,10 @@ types here share the paper robot's tracks, loop and bounds, so their tube is the
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from pathlib import Path
+import pickle
 import shutil
 from typing import Any
 
@@ -427,3 +429,25 @@ def test_single_type_scenario_gives_the_shipped_file_byte_for_byte(
     assert status == 0
     written = (tmp_path / 'config' / 'paper_delays.yaml').read_bytes()
     assert written == PAPER_DELAYS.read_bytes()
+
+
+def test_pool_gives_the_same_mixed_windows(mixed_pair: OfflineResult) -> None:
+    """Two worker processes, each pair at its own distance: the windows of one process."""
+    gammas = {name: mixed_pair.scenario.gamma_of(name) for name in mixed_pair.pieces}
+    pieces = dict(mixed_pair.pieces)
+    pieces['c'] = [dataclasses.replace(piece, start=piece.start + [0.0, 1.5],
+                                       end=piece.end + [0.0, 1.5])
+                   for piece in mixed_pair.pieces['b']]
+    gammas['c'] = gammas['b']
+    one = fleet_windows(pieces, gammas=gammas)
+    assert fleet_windows(pieces, gammas=gammas, jobs=2) == one
+    assert one[('a', 'b')] == mixed_pair.exact_windows[('a', 'b')]
+
+
+def test_a_mixed_scenario_pickles_and_copies_still_refusing() -> None:
+    """Worker processes and copies keep the per-type marker: no field answers for one type."""
+    scenario = load_scenario(MIXED_EXAMPLE)
+    for twin in (pickle.loads(pickle.dumps(scenario)), copy.deepcopy(scenario)):
+        with pytest.raises(MixedFleetError):
+            twin.nominal_speed
+        assert twin.gamma_of('robot2') == scenario.gamma_of('robot2')

@@ -162,6 +162,10 @@ class _PerRobotType:
     def __repr__(self) -> str:
         return '<differs per robot type>'
 
+    def __reduce__(self) -> str:
+        # Pickled and copied as the module's one marker, so that ``is`` still finds it.
+        return 'PER_ROBOT_TYPE'
+
 
 #: The value of every per-type field of a mixed fleet's :class:`Scenario` and
 #: :class:`~skidsync_ros.core.io.delays.DelaysData`.
