@@ -4,7 +4,9 @@
 # sqrt(0.35^2 + 0.45^2) = 0.5701 m against the paper robot's 0.4301 m. Its tracks, speed,
 # bounds and tube options are the paper robot's, so its tube is the same (it is still
 # synthesised, and cached, under its own sections). A pair keeps gamma_i + gamma_j:
-# 0.8602 m for two paper robots, 1.0002 m for a mixed pair, 1.1402 m for two large ones.
+# 0.8602 m for two paper robots, 1.0002 m for a mixed pair, 1.1402 m for two large ones
+# (offline config/examples/mixed_scenario.yaml -o mixed_delays.yaml --nonlinear-check warn
+# prints them; the paper tube breaks the nonlinear check as in config/paper_scenario.yaml).
 name: mixed_indoor
 
 control:
