@@ -138,10 +138,10 @@ def _segment_minimum(a0: np.ndarray, a1: np.ndarray) -> tuple[float, float]:
 
 
 def padded_minimum(first: TimedTrajectory, start_first: float,
-                    second: TimedTrajectory, start_second: float,
-                    radius_first: Optional['TubeRadius'] = None,
-                    radius_second: Optional['TubeRadius'] = None
-                    ) -> tuple[float, float, np.ndarray, np.ndarray]:
+                   second: TimedTrajectory, start_second: float,
+                   radius_first: Optional['TubeRadius'] = None,
+                   radius_second: Optional['TubeRadius'] = None
+                   ) -> tuple[float, float, np.ndarray, np.ndarray]:
     """
     Exact minimum over time of ``|c_1(t) - c_2(t)| - r_1(t) - r_2(t)``.
 
@@ -189,7 +189,7 @@ def nominal_approach(first: str, second: str, trajectories: Mapping[str, TimedTr
                      starts: Mapping[str, float], safety_distance: float) -> PairApproach:
     """Return the exact closest approach of two references departing at ``starts``."""
     distance, t, p, q = padded_minimum(trajectories[first], float(starts[first]),
-                                        trajectories[second], float(starts[second]))
+                                       trajectories[second], float(starts[second]))
     return PairApproach(first, second, float(distance), float(t), (float(p[0]), float(p[1])),
                         (float(q[0]), float(q[1])), float(safety_distance))
 
