@@ -388,6 +388,43 @@ def test_pruning_is_conservative() -> None:
     assert pruned > 10
 
 
+def test_vectorised_capsule_test_equals_the_scalar_one() -> None:
+    """
+    Random robots and capsules placed exactly at their threshold (up to a few ulps).
+
+    The vectorised pre-check must keep exactly the pairs of the scalar one
+    (``pieces_may_conflict``), including pairs whose segment distance is the threshold
+    itself, collinear and zero-length segments.
+    """
+    rng = np.random.default_rng(20261218)
+    boundary = 0
+    for trial in range(30):
+        first = [TubePiece(a, a + rng.normal(0.0, 1.0, 2) * (trial % 5 != 0), 0.0, 5.0,
+                           world_shape(Q_XY, rng.uniform(-3, 3)), float(rng.uniform(0, 0.1)),
+                           0)
+                 for a in rng.uniform(0.0, 6.0, size=(8, 2))]
+        second = []
+        for p in first[:4]:     # segments parallel to p at the capsule threshold
+            reach = (SAFETY + p.margin + 0.01 + math.sqrt(np.linalg.eigvalsh(p.shape).max())
+                     + math.sqrt(np.linalg.eigvalsh(Q_XY).max()))
+            direction = np.asarray(p.end) - np.asarray(p.start)
+            length = float(np.hypot(*direction))
+            normal = (np.array([-direction[1], direction[0]]) / length if length > 0.0
+                      else np.array([0.0, 1.0]))
+            for ulps in (-2, 0, 2):
+                shift = reach + ulps * np.spacing(reach)
+                second.append(TubePiece(np.asarray(p.start) + shift * normal,
+                                        np.asarray(p.end) + shift * normal, 0.0, 5.0, Q_XY,
+                                        0.01, 0))
+                boundary += 1
+        second += [TubePiece(c, c + rng.normal(0.0, 2.0, 2), 0.0, 5.0, Q_XY, 0.01, 0)
+                   for c in rng.uniform(0.0, 6.0, size=(8, 2))]
+        expected = [(a, b) for a, p in enumerate(first) for b, q in enumerate(second)
+                    if pieces_may_conflict(p, q, SAFETY)]
+        assert candidate_piece_pairs(first, second, SAFETY) == expected
+    assert boundary > 100
+
+
 def test_candidate_piece_pairs_match_the_pairwise_check() -> None:
     pieces = _fleet_pieces()
     for first, second in (('r1', 'r2'), ('r1', 'r3'), ('r2', 'r4')):
@@ -418,21 +455,35 @@ def test_nearly_tangent_parallel_tubes(gap: float, conflict: bool) -> None:
         assert found == []
 
 
+@pytest.mark.parametrize('solver', exact_module.SOLVERS)
 @pytest.mark.parametrize('name', ['perpendicular', 'no_conflict'])
-def test_rescue_path_when_the_solver_fails(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_rescue_path_when_the_solver_fails(name: str, solver: str,
+                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """If Clarabel fails once, the distance problem decides and the result is unchanged."""
     spec_i, spec_j = BRUTE_CASES[name]
     piece_i, piece_j = make_pieces(**spec_i)[0], make_pieces(**spec_j)[0]
-    expected = piece_pair_window(piece_i, piece_j, SAFETY)
-    real_solve = exact_module._solve
+    expected = piece_pair_window(piece_i, piece_j, SAFETY, solver)
     calls = {'count': 0}
+    if solver == 'cvxpy':
+        real_solve = exact_module._solve
 
-    def flaky(problem: object) -> Optional[bool]:
-        calls['count'] += 1
-        return None if calls['count'] == 1 else real_solve(problem)
+        def flaky(problem: object) -> Optional[bool]:
+            calls['count'] += 1
+            return None if calls['count'] == 1 else real_solve(problem)
 
-    monkeypatch.setattr(exact_module, '_solve', flaky)
-    rescued = piece_pair_window(piece_i, piece_j, SAFETY)
+        monkeypatch.setattr(exact_module, '_solve', flaky)
+    else:
+        real_direct = exact_module.ConicForm.solve
+
+        def flaky_direct(form: exact_module.ConicForm, values: np.ndarray
+                         ) -> tuple[str, Optional[np.ndarray], float]:
+            calls['count'] += 1
+            if calls['count'] == 1:
+                return 'NumericalError', None, math.nan
+            return real_direct(form, values)
+
+        monkeypatch.setattr(exact_module.ConicForm, 'solve', flaky_direct)
+    rescued = piece_pair_window(piece_i, piece_j, SAFETY, solver)
     assert calls['count'] >= 2
     if expected is None:
         assert rescued is None

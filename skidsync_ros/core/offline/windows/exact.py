@@ -9,15 +9,28 @@ second-order cone programs, stacked into one cvxpy problem (DPP, one parameter v
 built once per process) and solved with Clarabel; every offset in between is forbidden.
 :class:`StackedProblem` carries the near-tangent rescue that the paper method's slice
 problem reuses (docs/windows.md, "The exact window" and "Solving").
+
+cvxpy compiles each problem once; :class:`ConicForm` then applies a new parameter vector
+to the compiled conic data with the same sparse products cvxpy uses and calls Clarabel
+directly (``solver='direct'``, the default), which gives bit for bit the data, and so the
+solution, of ``problem.solve(solver=cp.CLARABEL)`` (``solver='cvxpy'``, kept as the
+reference) without cvxpy's per-solve overhead (docs/windows.md, "Solving").
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
-from typing import Optional
+from typing import Callable, Iterator, Optional, Sequence
 
+import clarabel
 import cvxpy as cp
+from cvxpy.lin_ops.lin_op import CONSTANT_ID
+from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import dims_to_solver_cones
 import numpy as np
+import scipy.sparse as sp
+
+from skidsync_ros.core.common.errors import InputError
 
 from skidsync_ros.core.common.trajectory import TubePiece
 from skidsync_ros.core.io.delays import Interval
@@ -29,6 +42,119 @@ from skidsync_ros.core.offline.windows.pieces import (conflict_threshold, prepar
 #: It can only forbid more (the safe side).
 RESCUE_SLACK = 1e-6
 
+#: How the SOCPs are solved: ``'direct'`` (:class:`ConicForm`, the default) or
+#: ``'cvxpy'`` (``problem.solve``, the reference). Both give the same bits.
+SOLVERS = ('direct', 'cvxpy')
+_DEFAULT_SOLVER = ['direct']
+
+
+def check_solver(solver: Optional[str]) -> str:
+    """Return ``solver`` (None: the current default of :func:`windows_solver`) or refuse it."""
+    chosen = _DEFAULT_SOLVER[0] if solver is None else solver
+    if chosen not in SOLVERS:
+        raise InputError(f'unknown SOCP solver path {chosen!r}; expected one of {SOLVERS}',
+                         key='solver')
+    return chosen
+
+
+@contextlib.contextmanager
+def windows_solver(solver: str) -> Iterator[None]:
+    """
+    Make ``solver`` the default path of every SOCP in this process within the block.
+
+    For benchmarks and tests that run whole computations (``fleet_windows`` with
+    ``jobs = 1``, ``certify_route``) on the cvxpy reference path; worker processes
+    started by a spawn pool do not inherit it.
+    """
+    previous = _DEFAULT_SOLVER[0]
+    _DEFAULT_SOLVER[0] = check_solver(solver)
+    try:
+        yield
+    finally:
+        _DEFAULT_SOLVER[0] = previous
+
+
+#: Clarabel's status names, as cvxpy maps them for these problems (anything else,
+#: including ``AlmostSolved``, is unreliable: the rescue path decides).
+_SOLVED, _INFEASIBLE = 'Solved', 'PrimalInfeasible'
+
+
+class ConicForm:
+    """
+    A DPP problem's conic data for Clarabel, with new parameters applied without cvxpy.
+
+    Built once from cvxpy's own compilation (``problem.get_problem_data``): the sparse
+    tensors that map the parameter vector to the objective ``q`` and the constraint data
+    ``(A, b)`` of ``A x + s = b, s in K``, their sparsity pattern and the cones. Each
+    :meth:`solve` repeats the products cvxpy's ``ParamConeProg.apply_parameters`` does
+    (the same scipy calls on the same arrays, so the same floating-point operations) and
+    passes the result to ``clarabel.DefaultSolver`` with cvxpy's default settings, as
+    cvxpy's Clarabel interface does with ``warm_start=False``; ``test_conic_form.py``
+    checks the data and the solutions bit for bit against cvxpy.
+    """
+
+    def __init__(self, problem: cp.Problem, parameter: cp.Parameter,
+                 probe: np.ndarray) -> None:
+        parameter.value = probe
+        data, _, _ = problem.get_problem_data(cp.CLARABEL)
+        program = data[cp.settings.PARAM_PROB]
+        if program.P is not None or program.lb_tensor is not None \
+                or program.ub_tensor is not None or set(program.param_id_to_col) != {
+                    parameter.id, CONSTANT_ID}:
+            raise ValueError('ConicForm expects a linear conic problem of one parameter')
+        program.reduced_A.cache(False)
+        if program.reduced_A.mapping_nonzero is not None:
+            raise ValueError('ConicForm expects no explicit zeros kept in A')
+        indices, indptr, shape = program.reduced_A.problem_data_index
+        self._size = int(program.total_param_size) + 1
+        self._column = int(program.param_id_to_col[parameter.id])
+        self._constant = int(program.param_id_to_col[CONSTANT_ID])
+        self._length = int(parameter.size)
+        self._tensor = program.reduced_A.reduced_mat
+        self._cost = program.q.tocsr()
+        self._rows, variables = int(shape[0]), int(shape[1]) - 1
+        # Columns of the CSC data in order: the variables', then the offset's (b).
+        self._split = int(indptr[-2])
+        self._a_indices, self._a_indptr = indices[:self._split].copy(), indptr[:-1].copy()
+        self._b_rows = indices[self._split:].copy()
+        self._a_shape = (self._rows, variables)
+        self._quadratic = sp.triu(sp.csc_array((variables, variables))).tocsc()
+        self._cones = dims_to_solver_cones(program.cone_dims)
+        self._offsets = dict(program.var_id_to_col)
+
+    def data(self, values: np.ndarray) -> tuple[np.ndarray, float, sp.csc_array, np.ndarray]:
+        """Return ``(q, d, A, b)`` for the parameter ``values``, as cvxpy passes them."""
+        vector = np.zeros(self._size)
+        vector[self._column:self._column + self._length] = values
+        vector[self._constant] = 1
+        flat = self._tensor @ vector
+        # cvxpy negates A after slicing it from the CSC array (ConicSolver.apply).
+        matrix = sp.csc_array((-flat[:self._split], self._a_indices, self._a_indptr),
+                              shape=self._a_shape)
+        offset = np.zeros(self._rows)
+        offset[self._b_rows] = flat[self._split:]
+        cost = self._cost @ vector
+        return cost[:-1], float(cost[-1]), matrix, offset
+
+    def solve(self, values: np.ndarray) -> tuple[str, Optional[np.ndarray], float]:
+        """Return Clarabel's status, its primal solution and cvxpy's objective value."""
+        cost, constant, matrix, offset = self.data(values)
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        solution = clarabel.DefaultSolver(self._quadratic, cost, matrix, offset, self._cones,
+                                          settings).solve()
+        status = str(solution.status)
+        if status != _SOLVED:
+            return status, None, float('nan')
+        return status, np.asarray(solution.x), float(solution.obj_val + constant)
+
+    def load(self, variables: Sequence[cp.Variable], solution: np.ndarray) -> None:
+        """Store the solution's values in scalar ``variables``, as cvxpy would."""
+        for variable in variables:
+            column = self._offsets[variable.id]
+            variable.save_value(np.asarray(solution[column:column + variable.size]).reshape(
+                variable.shape, order='F'))
+
 
 class StackedProblem:
     """
@@ -39,6 +165,8 @@ class StackedProblem:
     inaccurate on ``problem`` (near-tangent sets), :meth:`run` decides with ``distance``:
     farther than the threshold means no conflict; otherwise ``problem`` is re-solved with
     the threshold raised to ``distance + RESCUE_SLACK`` so that the set has an interior.
+    Subclasses build both problems, then call :meth:`_compile`; after a successful
+    :meth:`run` the variables of ``problem`` hold the solution on either solver path.
     """
 
     RADIUS = 0      # index of the threshold in the parameter vector (set by subclasses)
@@ -47,31 +175,70 @@ class StackedProblem:
         self.values = cp.Parameter(size)
         self.problem: cp.Problem
         self.distance: cp.Problem
+        self._forms: Optional[tuple[ConicForm, ConicForm]] = None
+        self._variables: list[cp.Variable] = []
 
     def _build_distance(self, gap: cp.Expression, bounds: list[cp.Constraint]) -> None:
         level = cp.Variable()
         self.distance = cp.Problem(cp.Minimize(level), bounds + [cp.norm(gap, 2) <= level])
         assert self.distance.is_dpp()
 
-    def run(self, values: np.ndarray) -> bool:
-        """Solve for ``values``; True if the conflict set is non-empty (solution loaded)."""
-        self.values.value = values
-        status = _solve(self.problem)
+    def _conic_forms(self) -> tuple[ConicForm, ConicForm]:
+        """Compile ``problem`` and ``distance`` once for the direct path (on first use)."""
+        if self._forms is None:
+            probe = np.ones(self.values.size)
+            self._forms = (ConicForm(self.problem, self.values, probe),
+                           ConicForm(self.distance, self.values, probe))
+            self._variables = self.problem.variables()
+        return self._forms
+
+    def run(self, values: np.ndarray, solver: Optional[str] = None) -> bool:
+        """
+        Solve for ``values``; True if the conflict set is non-empty (solution loaded).
+
+        ``solver``: ``'direct'`` (:class:`ConicForm`) or ``'cvxpy'``; None takes the
+        default of :func:`windows_solver`. Both paths give the same bits.
+        """
+        if check_solver(solver) == 'cvxpy':
+            return self._run(values, self._solve_cvxpy)
+        return self._run(values, self._solve_direct)
+
+    def _run(self, values: np.ndarray,
+             solve: Callable[[np.ndarray, bool], tuple[Optional[bool], float]]) -> bool:
+        status, _ = solve(values, False)
         if status is not None:
             return status
-        if not _solve(self.distance):
+        found, closest = solve(values, True)
+        if not found:
             raise RuntimeError('forbidden-window distance problem failed')
-        closest = float(self.distance.value)
         radius = float(values[self.RADIUS])
         if closest > radius + RESCUE_SLACK:
             return False
         widened = values.copy()
         widened[self.RADIUS] = max(radius, closest + RESCUE_SLACK)
-        self.values.value = widened
-        status = _solve(self.problem)
+        status, _ = solve(widened, False)
         if status is None:
             raise RuntimeError('forbidden-window SOCP failed even with a widened threshold')
         return status
+
+    def _solve_cvxpy(self, values: np.ndarray, distance: bool) -> tuple[Optional[bool], float]:
+        """Solve by the reference path, ``problem.solve`` (:func:`_solve`): status, value."""
+        self.values.value = values
+        problem = self.distance if distance else self.problem
+        status = _solve(problem)
+        return status, float(problem.value) if status else float('nan')
+
+    def _solve_direct(self, values: np.ndarray, distance: bool) -> tuple[Optional[bool], float]:
+        """Solve by the direct path (:class:`ConicForm`): the same status, solution, value."""
+        form = self._conic_forms()[1 if distance else 0]
+        status, solution, value = form.solve(values)
+        if status == _INFEASIBLE:
+            return False, float('nan')
+        if solution is None:
+            return None, float('nan')
+        if not distance:
+            form.load(self._variables, solution)
+        return True, value
 
 
 class _PairProblem(StackedProblem):
@@ -116,17 +283,18 @@ class _PairProblem(StackedProblem):
         self._build_distance(gaps[2], bounds[2])
 
     def extremes(self, piece_i: PreparedPiece, piece_j: PreparedPiece, radius: float,
-                 cost_alpha: float, cost_beta: float
+                 cost_alpha: float, cost_beta: float, solver: Optional[str] = None
                  ) -> Optional[tuple[tuple[float, float], tuple[float, float]]]:
         """
         Return ((alpha, beta) at the min, (alpha, beta) at the max), None if no conflict.
 
         An unbounded (stationary) piece sits at its start: its displacement is zero.
+        ``solver`` as in :meth:`StackedProblem.run`.
         """
         values = np.concatenate([piece_i.start - piece_j.start, piece_i.displacement,
                                  piece_j.displacement, piece_i.root.ravel(),
                                  piece_j.root.ravel(), [radius, cost_alpha, cost_beta]])
-        if not self.run(values):
+        if not self.run(values, solver):
             return None
         return ((unit_fraction(self.alphas[0].value), unit_fraction(self.betas[0].value)),
                 (unit_fraction(self.alphas[1].value), unit_fraction(self.betas[1].value)))
@@ -163,8 +331,8 @@ def unit_fraction(value: object) -> float:
     return min(max(float(np.asarray(value)), 0.0), 1.0)
 
 
-def piece_pair_window(piece_i: TubePiece, piece_j: TubePiece,
-                      safety_distance: float) -> Optional[Interval]:
+def piece_pair_window(piece_i: TubePiece, piece_j: TubePiece, safety_distance: float,
+                      solver: Optional[str] = None) -> Optional[Interval]:
     """
     Exact forbidden interval of ``Delta = start_j - start_i`` for one piece pair.
 
@@ -183,19 +351,23 @@ def piece_pair_window(piece_i: TubePiece, piece_j: TubePiece,
     - two unbounded pieces: a static distance check (costs 0, a feasibility problem); the
       window is ``(t_start_i - t_end_j, t_end_i - t_start_j)``.
 
-    A dwell piece with finite times (start == end) needs no special case.
+    A dwell piece with finite times (start == end) needs no special case. ``solver``:
+    ``'direct'`` or ``'cvxpy'`` (:data:`SOLVERS`; None: the default of
+    :func:`windows_solver`), the same window to the bit.
     """
-    return exact_window(prepare_piece(piece_i), prepare_piece(piece_j), safety_distance)
+    return exact_window(prepare_piece(piece_i), prepare_piece(piece_j), safety_distance,
+                        solver)
 
 
-def exact_window(piece_i: PreparedPiece, piece_j: PreparedPiece,
-                 safety_distance: float) -> Optional[Interval]:
+def exact_window(piece_i: PreparedPiece, piece_j: PreparedPiece, safety_distance: float,
+                 solver: Optional[str] = None) -> Optional[Interval]:
     """:func:`piece_pair_window` on prepared pieces."""
     radius = conflict_threshold(piece_i, piece_j, safety_distance)
     problem = _pair_problem()
+    solver = check_solver(solver)
 
     def extremes(cost_alpha: float, cost_beta: float) -> Optional[tuple[float, float]]:
-        found = problem.extremes(piece_i, piece_j, radius, cost_alpha, cost_beta)
+        found = problem.extremes(piece_i, piece_j, radius, cost_alpha, cost_beta, solver)
         if found is None:
             return None
         (alpha_lo, beta_lo), (alpha_hi, beta_hi) = found

@@ -13,9 +13,7 @@ bound").
 from __future__ import annotations
 
 import math
-from typing import Optional
-
-import numpy as np
+from typing import Optional, Sequence
 
 from skidsync_ros.core.io.delays import Interval
 from skidsync_ros.core.offline.windows.pieces import (conflict_threshold, PreparedPiece,
@@ -30,8 +28,8 @@ from skidsync_ros.core.offline.windows.pieces import (conflict_threshold, Prepar
 OUTER_PAD = 1e-6
 
 
-def _disc_extremes(offset: np.ndarray, dir_i: np.ndarray, dir_j: np.ndarray, radius: float,
-                   cost: tuple[float, float]) -> Optional[tuple[float, float]]:
+def _disc_extremes(offset: Sequence[float], dir_i: Sequence[float], dir_j: Sequence[float],
+                   radius: float, cost: tuple[float, float]) -> Optional[tuple[float, float]]:
     """
     Min and max of ``cost @ z`` over ``{z in [0, 1]^2: ||offset + M z|| <= radius}``.
 
@@ -95,21 +93,22 @@ def _disc_extremes(offset: np.ndarray, dir_i: np.ndarray, dir_j: np.ndarray, rad
     return low, high
 
 
-def _outer_metric(piece_i: PreparedPiece, piece_j: PreparedPiece, radius: float) -> np.ndarray:
+def _outer_metric(piece_i: PreparedPiece, piece_j: PreparedPiece, radius: float
+                  ) -> tuple[float, float, float]:
     """
-    Return S with ``||S x|| <= 1`` on an ellipse that contains ``E_i + E_j + ball(radius)``.
+    Return S (upper triangular) with ``||S x|| <= 1`` on an ellipse containing the sum.
 
-    ``E(W_i) + E(W_j) + E(r^2 I)`` (Minkowski sum) lies in ``E(sum_k W_k / w_k)`` for any
-    positive weights summing to 1 (support functions and Cauchy-Schwarz; Boyd et al.,
-    LMIs in System and Control Theory, sect. 3.7.4); the weights ``w_k ~ sqrt(tr W_k)``
-    minimise the trace. S is the upper Cholesky factor of the inverse shape.
+    The sum is ``E_i + E_j + ball(radius)`` (Minkowski); ``E(W_i) + E(W_j) + E(r^2 I)``
+    lies in ``E(sum_k W_k / w_k)`` for any positive weights summing to 1 (support
+    functions and Cauchy-Schwarz; Boyd et al., LMIs in System and Control Theory,
+    sect. 3.7.4); the weights ``w_k ~ sqrt(tr W_k)`` minimise the trace. S is the upper
+    Cholesky factor of the inverse shape, returned as ``(S00, S01, S11)``. Plain floats
+    from the prepared pieces' entries (this runs for every candidate piece pair).
     """
-    # Shapes as (xx, xy, yy), plain floats (this runs for every candidate piece pair).
-    shapes = [(float(s[0, 0]), 0.5 * float(s[0, 1] + s[1, 0]), float(s[1, 1]))
-              for s in (piece_i.piece.shape, piece_j.piece.shape)]
-    shapes.append((radius * radius, 0.0, radius * radius))
-    sizes = [math.sqrt(max(xx + yy, 0.0)) for xx, _, yy in shapes]
-    total = sum(sizes)
+    ball = radius * radius
+    shapes = (piece_i.entries, piece_j.entries, (ball, 0.0, ball))
+    sizes = (piece_i.size, piece_j.size, math.sqrt(max(ball + ball, 0.0)))
+    total = sizes[0] + sizes[1] + sizes[2]
     xx = xy = yy = 0.0
     for (s_xx, s_xy, s_yy), size in zip(shapes, sizes):
         if size > 0.0:
@@ -117,7 +116,16 @@ def _outer_metric(piece_i: PreparedPiece, piece_j: PreparedPiece, radius: float)
             xx, xy, yy = xx + s_xx * weight, xy + s_xy * weight, yy + s_yy * weight
     determinant = xx * yy - xy * xy     # > 0: the ball term alone is positive definite
     p, q, r = yy / determinant, -xy / determinant, xx / determinant   # the inverse shape
-    return np.array([[math.sqrt(p), q / math.sqrt(p)], [0.0, math.sqrt(max(r - q * q / p, 0.0))]])
+    return math.sqrt(p), q / math.sqrt(p), math.sqrt(max(r - q * q / p, 0.0))
+
+
+def _mapped(s00: float, s01: float, s11: float, piece: PreparedPiece) -> tuple[float, float]:
+    """Return ``S @ displacement`` of a piece (zero for an unbounded one), plain floats."""
+    if not piece.bounded:
+        return 0.0, 0.0
+    dx = float(piece.end[0]) - float(piece.start[0])
+    dy = float(piece.end[1]) - float(piece.start[1])
+    return s00 * dx + s01 * dy, s11 * dy
 
 
 def outer_window(piece_i: PreparedPiece, piece_j: PreparedPiece,
@@ -136,10 +144,13 @@ def outer_window(piece_i: PreparedPiece, piece_j: PreparedPiece,
     :func:`~skidsync_ros.core.offline.windows.fleet.pair_windows`); never used as a window
     itself.
     """
-    metric = _outer_metric(piece_i, piece_j,
-                           conflict_threshold(piece_i, piece_j, safety_distance))
-    offset = metric @ (piece_i.start - piece_j.start)
-    dir_i, dir_j = metric @ piece_i.displacement, metric @ piece_j.displacement
+    s00, s01, s11 = _outer_metric(piece_i, piece_j,
+                                  conflict_threshold(piece_i, piece_j, safety_distance))
+    start_i, start_j = piece_i.start, piece_j.start
+    gap_x = float(start_i[0]) - float(start_j[0])
+    gap_y = float(start_i[1]) - float(start_j[1])
+    offset = (s00 * gap_x + s01 * gap_y, s11 * gap_y)
+    dir_i, dir_j = _mapped(s00, s01, s11, piece_i), _mapped(s00, s01, s11, piece_j)
     window = window_of_times(
         piece_i, piece_j,
         lambda cost_alpha, cost_beta: _disc_extremes(offset, dir_i, dir_j, 1.0,

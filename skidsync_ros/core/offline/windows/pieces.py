@@ -40,6 +40,8 @@ class PreparedPiece:
     high: np.ndarray
     bounded: bool           # both time bounds finite
     dwell: bool             # start == end
+    entries: tuple[float, float, float] = (0.0, 0.0, 0.0)    # shape (xx, xy, yy), floats
+    size: float = 0.0       # sqrt(trace(shape)), the outer bound's weight
 
     @property
     def span(self) -> float:
@@ -93,13 +95,16 @@ def prepare_piece(piece: TubePiece) -> PreparedPiece:
                          'bound but moves (only dwell pieces may be unbounded in time)')
     root, reach = _square_root(piece.shape)
     low, high = piece.bounding_box()
+    shape = piece.shape
+    entries = (float(shape[0, 0]), 0.5 * float(shape[0, 1] + shape[1, 0]), float(shape[1, 1]))
     return PreparedPiece(piece, start, end, root, reach, np.asarray(low, float),
-                         np.asarray(high, float), bounded, dwell)
+                         np.asarray(high, float), bounded, dwell, entries,
+                         math.sqrt(max(entries[0] + entries[2], 0.0)))
 
 
 class RobotPieces:
     """
-    One robot's prepared pieces, their bounding boxes as arrays, and their swept box.
+    One robot's prepared pieces, their bounding boxes and capsules as arrays, and their swept box.
 
     Prepared once, a robot's pieces serve every pair it is in (the offline pool prepares
     each robot once per process; route mode keeps a grant's with the grant). The swept
@@ -112,6 +117,11 @@ class RobotPieces:
         self.pieces = [prepare_piece(piece) for piece in pieces]
         self.low = np.array([p.low for p in self.pieces]).reshape(-1, 2)
         self.high = np.array([p.high for p in self.pieces]).reshape(-1, 2)
+        # Per piece, for the vectorised capsule test: segment ends, margins, capsule radii.
+        self.starts = np.array([p.start for p in self.pieces]).reshape(-1, 2)
+        self.ends = np.array([p.end for p in self.pieces]).reshape(-1, 2)
+        self.margins = np.array([float(p.piece.margin) for p in self.pieces])
+        self.reaches = np.array([p.reach for p in self.pieces])
         self.swept_low: Optional[np.ndarray] = self.low.min(axis=0) if self.pieces else None
         self.swept_high: Optional[np.ndarray] = (self.high.max(axis=0) if self.pieces
                                                  else None)
@@ -169,3 +179,49 @@ def window_of_times(piece_i: PreparedPiece, piece_j: PreparedPiece,
     if extremes(0.0, 0.0) is None:
         return None
     return (times_i[0] - times_j[1], times_i[1] - times_j[0])
+
+
+def largest_generalized_eigenvalue(shape: np.ndarray, base: np.ndarray) -> float:
+    """
+    Largest lambda with ``det(shape - lambda base) = 0``, 2 x 2, ``base`` positive definite.
+
+    It is the smallest s with ``shape <= s base`` (Loewner order): the factor by which the
+    ellipse ``E(base)`` must grow to contain ``E(shape)``, as the tube pieces' shapes are
+    built (eqs. 24-25: a piece's shape covers the rotated tube of every heading it
+    spans). Closed form: the roots of ``det(B) l^2 - t l + det(W) = 0`` with
+    ``t = w00 b11 + w11 b00 - 2 w01 b01``; the larger one is taken in the form without
+    cancellation. Both matrices are symmetrised first.
+
+    Raises
+    ------
+    InputError
+        ``base`` not symmetric positive definite, or a non-finite entry.
+
+    """
+    w00, w01, w11 = (float(shape[0, 0]), 0.5 * float(shape[0, 1] + shape[1, 0]),
+                     float(shape[1, 1]))
+    b00, b01, b11 = float(base[0, 0]), 0.5 * float(base[0, 1] + base[1, 0]), float(base[1, 1])
+    if not all(math.isfinite(v) for v in (w00, w01, w11, b00, b01, b11)):
+        raise InputError('expected finite 2 x 2 shapes')
+    det_b = b00 * b11 - b01 * b01
+    if not (b00 > 0.0 and det_b > 0.0):
+        raise InputError(f'expected a positive definite base shape, got '
+                         f'{[[b00, b01], [b01, b11]]}')
+    trace = w00 * b11 + w11 * b00 - 2.0 * w01 * b01
+    det_w = w00 * w11 - w01 * w01
+    root = math.sqrt(max(trace * trace - 4.0 * det_b * det_w, 0.0))
+    if trace >= 0.0:
+        return (trace + root) / (2.0 * det_b)
+    # Both roots are negative or of opposite signs; the larger is the one closer to 0.
+    return (2.0 * det_w) / (trace - root)   # trace - root < 0 here
+
+
+def contain_factor(base: np.ndarray, others: Sequence[np.ndarray]) -> float:
+    """
+    Smallest s >= 1 with ``W <= s base`` for every W in ``others`` (ellipse cover).
+
+    :func:`largest_generalized_eigenvalue` for each W, at least 1; the closed form of
+    ``_contain_factor`` in core/offline/pipeline.py (which takes the eigenvalues of
+    ``base^-1/2 W base^-1/2`` with numpy), equal to it up to rounding.
+    """
+    return max([1.0] + [largest_generalized_eigenvalue(shape, base) for shape in others])

@@ -109,15 +109,78 @@ def swept_boxes_apart(robot_i: RobotPieces, robot_j: RobotPieces,
                 or np.any(robot_j.swept_low > robot_i.swept_high + safety_distance))
 
 
+#: Half-width (relative to ``1 + reach``) of the band around the capsule test's threshold
+#: in which :func:`candidate_pairs` repeats the test in plain floats
+#: (:func:`segment_distance`), so that its decisions are exactly those of the scalar test.
+CAPSULE_BAND = 1e-9
+
+
+def segment_distances(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray
+                      ) -> np.ndarray:
+    """
+    :func:`segment_distance` of the segments ``[a[k], b[k]]`` and ``[c[k], d[k]]``, (n,).
+
+    The same formulae element-wise (numpy's ``hypot`` may differ from ``math.hypot`` in
+    the last bit, which :func:`candidate_pairs` allows for).
+    """
+    ax, ay, bx, by = a[:, 0], a[:, 1], b[:, 0], b[:, 1]
+    cx, cy, dx, dy = c[:, 0], c[:, 1], d[:, 0], d[:, 1]
+
+    def orientation(px: np.ndarray, py: np.ndarray, qx: np.ndarray, qy: np.ndarray,
+                    rx: np.ndarray, ry: np.ndarray) -> np.ndarray:
+        return (qx - px) * (ry - py) - (qy - py) * (rx - px)
+
+    def to_segment(px: np.ndarray, py: np.ndarray, sx: np.ndarray, sy: np.ndarray,
+                   ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
+        ux, uy = ex - sx, ey - sy
+        length2 = ux * ux + uy * uy
+        with np.errstate(divide='ignore', invalid='ignore'):
+            s = np.where(length2 == 0.0, 0.0,
+                         np.clip(((px - sx) * ux + (py - sy) * uy) / length2, 0.0, 1.0))
+        return np.hypot(px - sx - s * ux, py - sy - s * uy)
+
+    crossing = ((orientation(ax, ay, bx, by, cx, cy) * orientation(ax, ay, bx, by, dx, dy)
+                 < 0.0)
+                & (orientation(cx, cy, dx, dy, ax, ay) * orientation(cx, cy, dx, dy, bx, by)
+                   < 0.0))
+    nearest = np.minimum(np.minimum(to_segment(ax, ay, cx, cy, dx, dy),
+                                    to_segment(bx, by, cx, cy, dx, dy)),
+                         np.minimum(to_segment(cx, cy, ax, ay, bx, by),
+                                    to_segment(dx, dy, ax, ay, bx, by)))
+    return np.where(crossing, 0.0, nearest)
+
+
 def candidate_pairs(robot_i: RobotPieces, robot_j: RobotPieces,
                     safety_distance: float) -> list[tuple[int, int]]:
-    """Index pairs that pass the pre-check: boxes vectorised, then capsules."""
+    """
+    Index pairs that pass the pre-check: boxes, then capsules, both vectorised.
+
+    The capsule test (:func:`_capsules_meet`) is evaluated for all box survivors at once;
+    a pair whose distance lies within :data:`CAPSULE_BAND` of its threshold is decided
+    again in plain floats, so the pairs are exactly those of the scalar test.
+    """
     apart = (np.any(robot_i.low[:, None, :] > robot_j.high[None, :, :] + safety_distance,
                     axis=2)
              | np.any(robot_j.low[None, :, :] > robot_i.high[:, None, :] + safety_distance,
                       axis=2))
-    return [(int(a), int(b)) for a, b in np.argwhere(~apart)
-            if _capsules_meet(robot_i.pieces[a], robot_j.pieces[b], safety_distance)]
+    kept = np.argwhere(~apart)
+    if kept.size == 0:
+        return []
+    first, second = kept[:, 0], kept[:, 1]
+    # The threshold in the scalar test's order of operations (conflict_threshold + reaches).
+    reach = (((safety_distance + robot_i.margins[first]) + robot_j.margins[second])
+             + robot_i.reaches[first]) + robot_j.reaches[second]
+    distance = segment_distances(robot_i.starts[first], robot_i.ends[first],
+                                 robot_j.starts[second], robot_j.ends[second])
+    band = CAPSULE_BAND * (1.0 + reach)
+    pairs = []
+    for k in np.flatnonzero(distance <= reach + band):
+        a, b = int(first[k]), int(second[k])
+        if distance[k] >= reach[k] - band[k] and not _capsules_meet(
+                robot_i.pieces[a], robot_j.pieces[b], safety_distance):
+            continue
+        pairs.append((a, b))
+    return pairs
 
 
 def candidate_piece_pairs(pieces_i: Sequence[TubePiece], pieces_j: Sequence[TubePiece],
