@@ -80,6 +80,8 @@ DOMAIN_RANGES: dict[str, tuple[int, ...]] = {
     # Not converted yet: test_protocol_adversarial.py passes these ids by hand.
     'test_protocol_adversarial': tuple(range(140, 150)),
     'test_route_mode': tuple(range(220, 230)),
+    # Passed to the experiment tool as --domain-ids (its own lock claims them).
+    'test_experiment_routes': tuple(range(10, 20)),
     'test_tracker_route': tuple(range(181, 186)),
 }
 #: Largest DDS domain id ROS 2 accepts.

@@ -31,6 +31,7 @@ from skidsync_ros.core.online.scheduler import MODES
 from skidsync_ros.tools.experiment.outputs import (make_output_dir, remove_if_empty,
                                                    write_outputs)
 from skidsync_ros.tools.experiment.processes import parse_domain_ids, RunError
+from skidsync_ros.tools.experiment.routes_run import ROUTES_MODES, ROUTES_SCENARIO, run_routes
 from skidsync_ros.tools.experiment.runner import Experiment, prepare_delays, RunOutcome
 
 EXIT_CLAIM_FAILED = 1
@@ -52,8 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog='experiment', description='The paper\'s experiment (Sect. IV) '
                      'end to end: offline phase, then runs through the real nodes over DDS '
                      'in lockstep sim time, then tables, figures, bags and a report.')
-    parser.add_argument('--scenario', default=DEFAULT_SCENARIO,
-                        help=f'scenario YAML file (default {DEFAULT_SCENARIO})')
+    parser.add_argument('--scenario', default=None,
+                        help=f'scenario YAML file (default {DEFAULT_SCENARIO}; with --routes '
+                        f'{ROUTES_SCENARIO})')
     parser.add_argument('--delays', default=None,
                         help='delays file to reuse when it matches the scenario (default: '
                         'the scenario\'s name with "scenario" replaced by "delays")')
@@ -94,6 +96,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--safety-stop', action='store_true',
                         help='let the monitor stop robots on an alarm (default: advisory)')
     parser.add_argument('--quiet', action='store_true', help='no progress output')
+    routes = parser.add_argument_group('route mode end to end (--routes online; '
+                                       'docs/route-mode.md, "End-to-end run")')
+    routes.add_argument('--routes', choices=ROUTES_MODES, default=None,
+                        help='online: the coordinator in route mode, every robot driving '
+                        '--tasks random warehouse tasks, each route certified at its request')
+    routes.add_argument('--robots', type=int, default=None,
+                        help='with --routes: the first N robots of the scenario (default all)')
+    routes.add_argument('--tasks', type=int, default=3,
+                        help='with --routes: tasks per robot (default 3)')
+    routes.add_argument('--sim-limit', type=float, default=3600.0,
+                        help='with --routes: stop at this sim time, s (default 3600)')
+    routes.add_argument('--dwell', type=float, default=2.0,
+                        help='with --routes: sim seconds from an arrival to the next request '
+                        '(default 2)')
+    routes.add_argument('--retry-wait', type=float, default=5.0,
+                        help='with --routes: sim seconds before a refused request '
+                        '(no_feasible_start...) is made again (default 5)')
     return parser
 
 
@@ -133,6 +152,16 @@ def check_arguments(args: argparse.Namespace) -> None:
         raise InputError(f'expected a run between 1 and {args.runs}, got {args.snapshot_run}',
                          key='--snapshot-run')
     parse_domain_ids(args.domain_ids)
+    if args.routes is not None:
+        if not 1 <= args.tasks <= 1000:
+            raise InputError(f'expected 1 to 1000 tasks, got {args.tasks}', key='--tasks')
+        if args.robots is not None and args.robots < 1:
+            raise InputError(f'expected at least 1 robot, got {args.robots}', key='--robots')
+        for key, value in (('--sim-limit', args.sim_limit), ('--dwell', args.dwell),
+                           ('--retry-wait', args.retry_wait)):
+            if not math.isfinite(value) or value < 0.0 or (key != '--dwell' and value == 0.0):
+                raise InputError(f'expected a finite number > 0 (--dwell: >= 0), got {value}',
+                                 key=key)
 
 
 def find_scenario(name: str) -> Path:
@@ -143,7 +172,7 @@ def find_scenario(name: str) -> Path:
     failing that, in ``share/skidsync_ros/config`` of an installed package (``ros2 run``).
     """
     path = Path(name)
-    if path.exists() or name != DEFAULT_SCENARIO:
+    if path.exists() or name not in (DEFAULT_SCENARIO, ROUTES_SCENARIO):
         return path
     try:
         from ament_index_python.packages import get_package_share_directory
@@ -170,6 +199,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     command = 'experiment ' + ' '.join(sys.argv[1:] if argv is None else list(argv))
     try:
         out_dir: Optional[Path] = None
+        if args.scenario is None:
+            args.scenario = DEFAULT_SCENARIO if args.routes is None else ROUTES_SCENARIO
+        if args.routes is not None:
+            return _main_routes(args, command, say)
         try:
             check_arguments(args)
             scenario_path = find_scenario(args.scenario)
@@ -209,6 +242,22 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return EXIT_INTERRUPTED
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def _main_routes(args: argparse.Namespace, command: str, say: Any) -> int:
+    """Run ``--routes online`` (:func:`routes_run.run_routes`); bad input: status 2."""
+    out_dir: Optional[Path] = None
+    try:
+        check_arguments(args)
+        args.scenario = str(find_scenario(args.scenario))
+        out_dir = make_output_dir(args.output)
+        say(f'output in {out_dir}')
+        return run_routes(args, out_dir, command, say)
+    except (InputError, OSError) as error:
+        print(f'experiment: error: {error}', file=sys.stderr)
+        if out_dir is not None:
+            remove_if_empty(out_dir)
+        return EXIT_BAD_INPUT
 
 
 def console_main() -> None:
