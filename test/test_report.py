@@ -27,6 +27,9 @@ from skidsync_ros.core.io.bagio import (plain_json, PlanSample, read_bag, Record
                                         ScheduleSample, Series, StatusRecord, topic_types,
                                         write_bag)
 from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.online import baselines
+from skidsync_ros.core.report.comparison import (compare_run, comparison_json,
+                                                 NoCoordinationRun, RunComparison)
 
 from support.fixtures import make_delays
 
@@ -348,6 +351,140 @@ def test_figures_are_written(delays, tmp_path: Path) -> None:
     assert names == ['d.png', 'e.png', 'g.png', 's.png', 'v.png']
     for name in names:
         assert_png(tmp_path / name)
+
+
+# ------------------------------------------------------------------------ baselines
+
+
+def free_comparison(delays, run: int, requests: dict[str, float]) -> RunComparison:
+    """Build a comparison by hand: the 'closed loop' is the references sampled every 0.1 s."""
+    times = np.arange(0.0, 50.0, 0.1)
+    positions = {robot: np.array([delays.trajectories[robot].position_at(t - start)
+                                  for t in times]) for robot, start in requests.items()}
+    safety = baselines.uniform_safety(delays)
+    closed = baselines.closed_loop_approaches(times, positions, safety)
+    nominal = baselines.nominal_approaches(delays.trajectories, requests, safety)
+    distances = np.linalg.norm(positions['robot1'] - positions['robot2'], axis=1)
+    free = NoCoordinationRun(dict(requests), times, ('robot1-robot2',), distances[:, None],
+                             tuple(closed), tuple(nominal))
+    durations = {robot: delays.trajectories[robot].duration for robot in requests}
+    granted = dict(requests, robot2=requests['robot1'] + WINDOW[1])
+    schedules = {'granted': baselines.schedule_of('granted', requests, granted, durations),
+                 'hull': baselines.hull_schedule(delays, requests),
+                 'zones': baselines.schedule_of('zones', requests, {}, durations,
+                                                'no feasible departure (stand-in)'),
+                 'none': baselines.no_coordination_schedule(delays, requests)}
+    return RunComparison(run, free, schedules)
+
+
+def test_pair_closest_approaches(delays) -> None:
+    """Each pair's minimum over the common stamps, with its time."""
+    found = report.pair_closest_approaches(make_recording())
+    distance, time = found['robot1-robot2']
+    assert distance == pytest.approx(expected_min_distance(), abs=1e-12)
+    assert distance == report.closest_approach(make_recording())[0]
+    assert 0.0 < time < 40.0
+
+
+def test_baseline_section_names_the_pairs_that_would_have_come_closer(delays) -> None:
+    """The table row per run and pair, the verdicts, the methods side by side."""
+    close = free_comparison(delays, 1, {'robot1': 0.0, 'robot2': 1.3})
+    apart = free_comparison(delays, 2, {'robot1': 0.0, 'robot2': 20.0})
+    assert [p.label for p in close.no_coordination.closer_pairs] == ['robot1-robot2']
+    assert apart.no_coordination.closer_pairs == []
+    coordinated = {1: {'robot1-robot2': (2.5, 30.0)}, 2: {'robot1-robot2': (2.6, 31.0)}}
+    text = report.baseline_markdown([close, apart], coordinated)
+    worst = close.no_coordination.closed_loop[0]
+    assert worst.distance < delays.safety_distance
+    assert (f'1 of 2 runs would have had a pair closer than its safety distance: run 1 '
+            f'robot1-robot2 {worst.distance:.4f} m at t = {worst.time:.1f} s.') in text
+    assert (f'| 1 | robot1-robot2 | 2.5000 | {worst.distance:.4f} | {worst.time:.1f} | '
+            f'{close.no_coordination.nominal[0].distance:.4f} | 0.8602 | CLOSER than '
+            'safety |') in text
+    assert '| 2 | robot1-robot2 | 2.6000 |' in text and text.count('| apart |') == 1
+    wait = WINDOW[1] - 1.3 + WINDOW[1] - 20.0
+    assert f'| coordinator (granted) | 2 of 2 | {wait:.2f} |' in text
+    assert '| conflict-zone reservation | 0 of 2 | n/a |' in text
+    assert '| no coordination | 2 of 2 | 0.00 | 0.00 |' in text
+    assert '- run 1 conflict-zone reservation: no feasible departure (stand-in)' in text
+    page = report.report_markdown('T', [], [], [], delays, {}, [], baseline=text)
+    assert page.index('## Without coordination') < page.index('## Artefacts')
+
+
+def test_baselines_csv_round_trips(delays) -> None:
+    """A row per run, method and robot; a refused method keeps its reason."""
+    comparison = free_comparison(delays, 4, {'robot1': 0.0, 'robot2': 1.3})
+    rows = list(csv.DictReader(io.StringIO(report.baselines_csv([comparison]))))
+    assert tuple(rows[0]) == report.BASELINE_COLUMNS and len(rows) == 8
+    hull = [r for r in rows if r['method'] == 'hull' and r['robot'] == 'robot2'][0]
+    assert float(hull['start_time']) == comparison.schedules['hull'].starts['robot2']
+    assert float(hull['wait']) == pytest.approx(WINDOW[1] - 1.3)
+    zones = [r for r in rows if r['method'] == 'zones']
+    assert all(r['start_time'] == '' and 'stand-in' in r['note'] for r in zones)
+
+
+def test_comparison_json_is_plain(delays) -> None:
+    """summary.json's baselines entry: the pairs, the closer ones, every schedule."""
+    entry = comparison_json(free_comparison(delays, 1, {'robot1': 0.0, 'robot2': 1.3}))
+    json.dumps(entry, allow_nan=False)
+    assert entry['no_coordination']['closer_pairs'] == ['robot1-robot2']
+    assert set(entry['schedules']) == {'granted', 'hull', 'zones', 'none'}
+    assert entry['schedules']['zones']['makespan'] is None
+
+
+def test_no_coordination_figure_is_written(delays, tmp_path: Path) -> None:
+    """The baseline figure is a readable, non-trivial PNG."""
+    comparisons = [free_comparison(delays, 1, {'robot1': 0.0, 'robot2': 1.3}),
+                   free_comparison(delays, 2, {'robot1': 0.0, 'robot2': 20.0})]
+    report.plot_no_coordination(comparisons, {1: {'robot1-robot2': (2.5, 30.0)}},
+                                tmp_path / 'b.png')
+    assert_png(tmp_path / 'b.png')
+
+
+def test_comparison_formats_without_matplotlib() -> None:
+    """The comparison and its tables load without matplotlib (the figures alone draw)."""
+    light = loaded_after('import skidsync_ros.core.report.comparison\n'
+                         'from skidsync_ros.core import report\nreport.baseline_markdown')
+    assert 'numpy' in light and 'matplotlib' not in light
+
+
+PAPER = REPO / 'config'
+
+
+def test_no_coordination_on_the_paper_scenario() -> None:
+    """
+    Run 10's requests of docs/results: without coordination robot2 and robot3 collide.
+
+    The pure closed loop with the coordinator's starts keeps 2 gamma; with every robot
+    departing at its request, the same processes bring robot2 and robot3 closer than it.
+    """
+    from skidsync_ros.core.io.delays import load_delays
+    from skidsync_ros.core.io.scenario import load_scenario
+    from skidsync_ros.core.sim.closed_loop import simulate_fleet
+    scenario = load_scenario(PAPER / 'paper_scenario.yaml')
+    delays = load_delays(PAPER / 'paper_delays.yaml')
+    requests = {'robot1': 0.0, 'robot2': 41.8, 'robot3': 17.3}
+    exact = baselines.exact_schedule(delays, requests)
+    assert exact.waits['robot2'] > 10.0 and exact.waits['robot3'] == 0.0
+    compared = compare_run(10, delays, scenario, requests, exact.starts, seed=21)
+    free = compared.no_coordination
+    assert [p.label for p in free.closer_pairs] == ['robot2-robot3']
+    assert free.nominal[2].closer_than_safety
+    assert compared.schedules['none'].starts == requests
+    assert compared.schedules['granted'].starts == exact.starts
+    assert compared.schedules['hull'].starts == exact.starts       # one window per pair
+    zones = compared.schedules['zones']
+    assert zones.starts and zones.makespan >= exact.makespan
+    # the closest approach is the minimum of the true positions, recomputed
+    sim = simulate_fleet(delays, scenario, requests, 21, plan_times={
+        robot: t + delays.sampling_time for robot, t in requests.items()})
+    gap = np.linalg.norm(sim.traces['robot2'].true_poses[:, :2]
+                         - sim.traces['robot3'].true_poses[:, :2], axis=1)
+    assert free.closed_loop[2].distance == float(gap.min())
+    assert free.closed_loop[2].time == float(sim.times[int(np.argmin(gap))])
+    coordinated = simulate_fleet(delays, scenario, exact.starts, 21, plan_times={
+        robot: t + delays.sampling_time for robot, t in requests.items()})
+    assert coordinated.min_distance >= delays.safety_distance
 
 
 # ------------------------------------------------------------------------ bags

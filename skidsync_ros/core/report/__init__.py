@@ -8,6 +8,10 @@ The experiment's report (paper Sect. IV, Figs. 3-6), in three modules.
 - :mod:`~skidsync_ros.core.report.figures`: Figs. 3-6 and the schedule chart (matplotlib,
   the only module of the package that imports it).
 
+:mod:`~skidsync_ros.core.report.comparison` runs the baselines for a run's requests (the
+closed loop without coordination, the hull and zone-reservation schedules); its names are
+not attributes of the package.
+
 Importing this package imports none of them, so ``metrics`` and ``tables`` load without
 matplotlib. For the callers written before the split, each public name of the three
 modules is also an attribute of the package, resolved from its module on first use
@@ -24,13 +28,16 @@ from typing import Any
 #: Module of each public name offered as an attribute of the package.
 HOMES: dict[str, tuple[str, ...]] = {
     'metrics': ('CLAIM_KEYS', 'GrantRecord', 'RunMetrics', 'Claim', 'pose_distances',
-                'closest_approach', 'monitor_discrepancy', 'compute_metrics', 'run_claims',
+                'closest_approach', 'pair_closest_approaches', 'monitor_discrepancy',
+                'compute_metrics', 'run_claims',
                 'evaluate_claims', 'all_passed', 'format_number', 'forbidden_starts',
                 'metrics_json', 'claims_json'),
     'tables': ('timing_table_markdown', 'TIMING_COLUMNS', 'timing_table_csv',
-               'delta_matrices_markdown', 'deltas_csv', 'table_markdown', 'report_markdown'),
+               'delta_matrices_markdown', 'deltas_csv', 'table_markdown', 'report_markdown',
+               'baseline_markdown', 'BASELINE_COLUMNS', 'baselines_csv'),
     'figures': ('COLOURS', 'BOUND_COLOUR', 'FIGURE_FILES', 'save_figure', 'plot_distances',
-                'plot_tracking_errors', 'plot_velocities', 'plot_snapshot', 'plot_schedule'),
+                'plot_tracking_errors', 'plot_velocities', 'plot_snapshot', 'plot_schedule',
+                'plot_no_coordination'),
 }
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import io
 import math
 import os
-from typing import Any, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence, TYPE_CHECKING
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -23,8 +23,12 @@ from skidsync_ros.core.io.fileio import atomic_write_bytes
 from skidsync_ros.core.online.monitoring import circle_points, tube_ellipse
 from skidsync_ros.core.report.metrics import forbidden_starts, GrantRecord, pose_distances
 
+if TYPE_CHECKING:     # drawing a comparison needs none of the closed loop's modules
+    from skidsync_ros.core.report.comparison import RunComparison
+
 __all__ = ('COLOURS', 'BOUND_COLOUR', 'FIGURE_FILES', 'save_figure', 'plot_distances',
-           'plot_tracking_errors', 'plot_velocities', 'plot_snapshot', 'plot_schedule')
+           'plot_tracking_errors', 'plot_velocities', 'plot_snapshot', 'plot_schedule',
+           'plot_no_coordination')
 
 #: Colours of the robots in every figure (Fig. 6: blue, red, green for robots 1-3).
 COLOURS = ('#1f77b4', '#d62728', '#2ca02c', '#ff7f0e', '#9467bd', '#8c564b', '#e377c2',
@@ -36,6 +40,7 @@ FIGURE_FILES = {
     'velocities': 'fig5_velocities.png',
     'snapshot': 'fig6_snapshot.png',
     'schedule': 'schedule.png',
+    'no_coordination': 'baseline_no_coordination.png',
 }
 
 
@@ -254,5 +259,71 @@ def plot_schedule(runs: Sequence[tuple[int, Sequence[GrantRecord]]], delays: Del
     axes[0].set_title('Schedule: request (v), wait (dotted), travel (bar), arrival (x); '
                       'shaded: forbidden starts, outlined: the binding window', fontsize=9)
     axes[-1].set_xlabel('sim time [s]')
+    figure.tight_layout()
+    save_figure(figure, path)
+
+
+def plot_no_coordination(comparisons: Sequence['RunComparison'],
+                         coordinated: Mapping[int, Mapping[str, tuple[float, float]]],
+                         path: str | os.PathLike[str]) -> None:
+    """
+    Draw the baseline figure: what the coordinator prevented, for the same requests.
+
+    Left: every pair's closest approach in every run, as coordinated (the recorded run,
+    circles) and without coordination (the pure closed loop, crosses; red when closer than
+    the pair's safety distance), with the safety distance. Right: the pair distances over
+    time of the run without coordination that came closest, its minimum marked.
+    """
+    figure = Figure(figsize=(12, 5))
+    left, right = figure.subplots(1, 2)
+    labels = list(dict.fromkeys(p.label for c in comparisons
+                                for p in c.no_coordination.closed_loop))
+    width = 0.8 / max(1, len(labels))
+    safeties: set[float] = set()
+    for column, label in enumerate(labels):
+        offset = (column - 0.5 * (len(labels) - 1)) * width
+        for comparison in comparisons:
+            x = comparison.run + offset
+            pair = next((p for p in comparison.no_coordination.closed_loop if p.label == label),
+                        None)
+            if pair is None:
+                continue
+            safeties.add(pair.safety_distance)
+            mine = coordinated.get(comparison.run, {}).get(label, (math.nan, math.nan))[0]
+            first = comparison is comparisons[0]
+            left.plot(x, mine, 'o', color=_colour(column), ms=6,
+                      label=f'{label} coordinated' if first else None)
+            left.plot(x, pair.distance, 'x', ms=8, mew=2,
+                      color=BOUND_COLOUR if pair.closer_than_safety else _colour(column),
+                      label=f'{label} no coordination' if first else None)
+            left.plot([x, x], [mine, pair.distance], ':', color=_colour(column), lw=0.8)
+    for safety in sorted(safeties):
+        left.axhline(safety, color=BOUND_COLOUR, lw=1.5, label=f'safety {safety:.3f} m')
+    left.set_xlabel('run')
+    left.set_ylabel('closest approach of the pair [m]')
+    left.set_title('Closest approach per pair: coordinated (o) vs no coordination (x)',
+                   fontsize=9)
+    left.set_ylim(bottom=0.0)
+    left.grid(True, alpha=0.3)
+    left.legend(loc='best', fontsize=7)
+    closest = [(c, c.no_coordination.closest) for c in comparisons
+               if c.no_coordination.closest is not None]
+    if closest:
+        comparison, pair = min(closest, key=lambda item: item[1].distance)
+        free = comparison.no_coordination
+        for column, label in enumerate(free.labels):
+            right.plot(free.times, free.distances[:, column], color=_colour(column), lw=1.0,
+                       label=label)
+        right.axhline(pair.safety_distance, color=BOUND_COLOUR, lw=1.5,
+                      label=f'safety {pair.safety_distance:.3f} m')
+        right.plot(pair.time, pair.distance, 'kx', ms=9, mew=2,
+                   label=f'{pair.label}: {pair.distance:.3f} m at {pair.time:.1f} s')
+        right.set_title(f'Run {comparison.run} without coordination: pair distances',
+                        fontsize=9)
+        right.set_ylim(bottom=0.0)
+        right.legend(loc='upper right', fontsize=7)
+    right.set_xlabel('sim time [s]')
+    right.set_ylabel('distance between centres [m]')
+    right.grid(True, alpha=0.3)
     figure.tight_layout()
     save_figure(figure, path)

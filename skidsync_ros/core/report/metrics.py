@@ -39,7 +39,8 @@ from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.online.monitoring import pair_labels
 
 __all__ = ('CLAIM_KEYS', 'GrantRecord', 'RunMetrics', 'Claim', 'pose_distances',
-           'closest_approach', 'monitor_discrepancy', 'compute_metrics', 'run_claims',
+           'closest_approach', 'pair_closest_approaches', 'monitor_discrepancy',
+           'compute_metrics', 'run_claims',
            'evaluate_claims', 'all_passed', 'format_number', 'forbidden_starts',
            'metrics_json', 'claims_json')
 
@@ -188,6 +189,21 @@ def closest_approach(recording: Recording) -> tuple[float, str, int]:
         return math.inf, '', -1
     row, column = np.unravel_index(int(np.argmin(distances)), distances.shape)
     return float(distances[row, column]), labels[column], int(times[row])
+
+
+def pair_closest_approaches(recording: Recording) -> dict[str, tuple[float, float]]:
+    """
+    Return each pair's smallest distance of a run and its sim time: label -> (m, s).
+
+    From the true poses at the common stamps (:func:`pose_distances`); a pair without a
+    common stamp gets (inf, nan).
+    """
+    times, labels, distances = pose_distances(recording)
+    if distances.shape[0] == 0:
+        return {label: (math.inf, math.nan) for label in labels}
+    rows = np.argmin(distances, axis=0)
+    return {label: (float(distances[row, column]), float(times[row]) * 1e-9)
+            for column, (label, row) in enumerate(zip(labels, rows))}
 
 
 def monitor_discrepancy(recording: Recording) -> float:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import csv
 import io
 import math
-from typing import Mapping, Optional, Sequence
+from typing import Mapping, Optional, Sequence, TYPE_CHECKING
 
 import numpy as np
 
@@ -22,8 +22,12 @@ from skidsync_ros.core.io.delays import DelaysData
 from skidsync_ros.core.report.metrics import (all_passed, Claim, format_number, GrantRecord,
                                               RunMetrics)
 
+if TYPE_CHECKING:     # the comparison runs the closed loop; formatting it needs none of that
+    from skidsync_ros.core.report.comparison import RunComparison
+
 __all__ = ('timing_table_markdown', 'TIMING_COLUMNS', 'timing_table_csv',
-           'delta_matrices_markdown', 'deltas_csv', 'table_markdown', 'report_markdown')
+           'delta_matrices_markdown', 'deltas_csv', 'table_markdown', 'report_markdown',
+           'baseline_markdown', 'BASELINE_COLUMNS', 'baselines_csv')
 
 
 def timing_table_markdown(runs: Sequence[tuple[int, Sequence[GrantRecord]]],
@@ -135,8 +139,12 @@ def table_markdown(runs: Sequence[tuple[int, Sequence[GrantRecord]]],
 def report_markdown(title: str, setup: Sequence[tuple[str, str]], claims: Sequence[Claim],
                     runs: Sequence[RunMetrics], delays: DelaysData,
                     links: Mapping[str, str], bags: Sequence[str],
-                    notes: Sequence[str] = ()) -> str:
-    """Format report.md: set-up, each claim with its measured value and verdict, links."""
+                    notes: Sequence[str] = (), baseline: str = '') -> str:
+    """
+    Format report.md: set-up, each claim with its measured value and verdict, links.
+
+    ``baseline`` is the baselines' section (:func:`baseline_markdown`), after the runs.
+    """
     verdict = 'PASS' if all_passed(claims) else 'FAIL'
     lines = [f'# {title}', '', f'**Overall: {verdict}** ({len(runs)} runs)', '', '## Set-up',
              '']
@@ -168,7 +176,10 @@ def report_markdown(title: str, setup: Sequence[tuple[str, str]], claims: Sequen
               f'{delays.gamma:.4f} m). Table I: |ex| <= {delays.error_box[0]:g} m, |ey| <= '
               f'{delays.error_box[1]:g} m, |eth| <= {math.degrees(delays.error_box[2]):g} deg, '
               f'v in [{delays.speed_min:g}, {delays.speed_max:g}] m/s, |w| <= '
-              f'{math.degrees(delays.yaw_rate_max):g} deg/s.', '', '## Artefacts', '']
+              f'{math.degrees(delays.yaw_rate_max):g} deg/s.', '']
+    if baseline:
+        lines += [baseline.rstrip(), '']
+    lines += ['## Artefacts', '']
     lines += [f'- [{label}]({target})' for label, target in links.items()]
     lines += [f'- bag: [{bag}]({bag})' for bag in bags]
     figures = [(label, target) for label, target in links.items() if target.endswith('.png')]
@@ -189,3 +200,103 @@ def _cell(text: str) -> str:
 
 def _degrees(value: float) -> float:
     return math.degrees(value) if not math.isnan(value) else math.nan
+
+
+#: Labels of the schedule methods in the report.
+METHOD_LABELS = {
+    'granted': 'coordinator (granted)',
+    'hull': 'hull windows (eq. 36)',
+    'zones': 'conflict-zone reservation',
+    'none': 'no coordination',
+}
+
+
+def baseline_markdown(comparisons: Sequence['RunComparison'],
+                      coordinated: Mapping[int, Mapping[str, tuple[float, float]]],
+                      windows_mode: str = 'exact') -> str:
+    """
+    Format the baselines' section of report.md: what no coordination would have given.
+
+    ``coordinated[run][pair]`` is the run's recorded closest approach (m, s)
+    (:func:`~skidsync_ros.core.report.metrics.pair_closest_approaches`). Two tables: every
+    pair's closest approach with and without coordination against its safety distance,
+    and the schedules of every method side by side (waits, makespan, throughput).
+    """
+    closer = [(c.run, p) for c in comparisons for p in c.no_coordination.closer_pairs]
+    runs_closer = sorted({run for run, _ in closer})
+    lines = ['## Without coordination (baseline)', '',
+             'For the same requests, every robot departing at its request: the pure closed '
+             'loop (the nodes\' code in lockstep) with the run\'s simulation seed and slip and '
+             'delay modes, and the exact closest approach of the nominal references alone. '
+             f'{len(runs_closer)} of {len(comparisons)} runs would have had a pair closer '
+             'than its safety distance'
+             + (': ' + '; '.join(f'run {run} {p.label} {p.distance:.4f} m at t = '
+                                 f'{p.time:.1f} s' for run, p in closer) if closer else '')
+             + '.', '',
+             '| run | pair | coordinated min [m] | no coordination min [m] | at t [s] '
+             '| nominal references min [m] | safety distance [m] | without coordination |',
+             '|---:|---|---:|---:|---:|---:|---:|---|']
+    for comparison in comparisons:
+        free = comparison.no_coordination
+        recorded = coordinated.get(comparison.run, {})
+        for pair, nominal in zip(free.closed_loop, free.nominal):
+            mine = recorded.get(pair.label, (math.nan, math.nan))[0]
+            verdict = 'CLOSER than safety' if pair.closer_than_safety else 'apart'
+            lines.append(f'| {comparison.run} | {pair.label} | {format_number(mine, 4)} | '
+                         f'{format_number(pair.distance, 4)} | {format_number(pair.time, 1)} '
+                         f'| {format_number(nominal.distance, 4)} | '
+                         f'{pair.safety_distance:.4f} | {verdict} |')
+    lines += ['', '### Schedules side by side (same requests)', '',
+              f'The coordinator granted with the {windows_mode} windows; the hull is the '
+              'exact scheduler with the hull windows of eq. 36; conflict-zone reservation '
+              'grants first come first served the earliest start at which the robot holds '
+              'the lock of every zone of its route while it is in it (docs/baselines.md). '
+              'Makespan: last planned arrival minus first request; throughput: tasks (one '
+              'per robot) per hour of makespan, the mean over the runs.', '',
+              '| method | runs scheduled | total wait [s] | max wait [s] | mean makespan [s] '
+              '| mean throughput [tasks/h] |', '|---|---:|---:|---:|---:|---:|']
+    methods = list(dict.fromkeys(name for c in comparisons for name in c.schedules))
+    for method in methods:
+        schedules = [c.schedules[method] for c in comparisons if method in c.schedules]
+        done = [s for s in schedules if s.starts]
+        label = METHOD_LABELS.get(method, method)
+        if not done:
+            lines.append(f'| {label} | 0 of {len(schedules)} | n/a | n/a | n/a | n/a |')
+            continue
+        lines.append(
+            f'| {label} | {len(done)} of {len(schedules)} | '
+            f'{format_number(sum(s.total_wait for s in done), 2)} | '
+            f'{format_number(max(s.max_wait for s in done), 2)} | '
+            f'{format_number(float(np.mean([s.makespan for s in done])), 2)} | '
+            f'{format_number(float(np.mean([s.throughput_per_hour for s in done])), 1)} |')
+    refused = [f'run {c.run} {METHOD_LABELS.get(name, name)}: {s.note}'
+               for c in comparisons for name, s in c.schedules.items() if not s.starts]
+    if refused:
+        lines += [''] + [f'- {text}' for text in refused]
+    lines.append('')
+    lines.append('Per run and robot: [baselines.csv](baselines.csv); every pair\'s closest '
+                 'approach with its positions: summary.json (`baselines`).')
+    return '\n'.join(lines) + '\n'
+
+
+BASELINE_COLUMNS = ('run', 'method', 'robot', 'request_time', 'start_time', 'wait',
+                    'finish_time', 'makespan', 'throughput_per_hour', 'note')
+
+
+def baselines_csv(comparisons: Sequence['RunComparison']) -> str:
+    """Format every method's schedule of every run as CSV (:data:`BASELINE_COLUMNS`)."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator='\n')
+    writer.writerow(BASELINE_COLUMNS)
+    for comparison in comparisons:
+        for method, schedule in comparison.schedules.items():
+            for robot, request in schedule.requests.items():
+                if schedule.starts:
+                    writer.writerow([comparison.run, method, robot, repr(request),
+                                     repr(schedule.starts[robot]), repr(schedule.waits[robot]),
+                                     repr(schedule.finishes[robot]), repr(schedule.makespan),
+                                     repr(schedule.throughput_per_hour), ''])
+                else:
+                    writer.writerow([comparison.run, method, robot, repr(request), '', '', '',
+                                     '', '', schedule.note])
+    return buffer.getvalue()

@@ -4,7 +4,9 @@ The experiment's outputs: the output directory, tables, figures, summary.json, r
 Everything is written atomically (:func:`skidsync_ros.core.io.fileio.atomic_write_text`)
 into ``DIR/<UTC timestamp>/``; the layout of each file is in ``docs/experiment.md``. The
 numbers come from :mod:`skidsync_ros.core.report.metrics` on the arrays read back from each
-run's bag.
+run's bag; the baseline column (what no coordination, the hull windows and conflict-zone
+reservation would have given for the same requests) from
+:mod:`skidsync_ros.core.report.comparison`, computed here with the pure closed loop.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from typing import Optional, Sequence, TYPE_CHECKING
 
 from skidsync_ros.core.io.bagio import plain_json
 from skidsync_ros.core.io.fileio import atomic_write_text
-from skidsync_ros.core.report import figures, metrics, tables
+from skidsync_ros.core.report import comparison, figures, metrics, tables
 
 if TYPE_CHECKING:       # the runner imports nothing from here; no import at run time
     from skidsync_ros.tools.experiment.runner import Experiment, RunOutcome
@@ -72,6 +74,32 @@ def remove_if_empty(directory: Path) -> None:
         pass
 
 
+def baseline_comparisons(experiment: 'Experiment', outcomes: Sequence['RunOutcome']
+                         ) -> list[comparison.RunComparison]:
+    """
+    Run the baselines for the requests of every run (``docs/baselines.md``).
+
+    The requests are the coordinator's clock at each request, the closed loop without
+    coordination uses the run's simulation seed and slip and delay modes. A run without
+    grants has no baseline.
+    """
+    data, args = experiment.data, experiment.args
+    margin = comparison.stop_margin_of(experiment.scenario)
+    result = []
+    for outcome in outcomes:
+        if not outcome.grants:
+            continue
+        requests = {grant.robot: grant.request_time for grant in outcome.grants}
+        granted = {grant.robot: grant.start_time for grant in outcome.grants}
+        result.append(comparison.compare_run(
+            outcome.plan.run, data, experiment.scenario, requests, granted,
+            outcome.plan.sim_seed, args.slip_mode, args.delay_mode, stop_margin=margin))
+    closer = comparison.closer_runs(result)
+    experiment.say(f'baselines: without coordination {len({run for run, _ in closer})} of '
+                   f'{len(result)} runs would have had a pair closer than its safety distance')
+    return result
+
+
 def write_outputs(experiment: 'Experiment', outcomes: Sequence['RunOutcome'], how: str,
                   command: str) -> bool:
     """Write tables, figures, summary.json and report.md; return whether all claims held."""
@@ -81,6 +109,9 @@ def write_outputs(experiment: 'Experiment', outcomes: Sequence['RunOutcome'], ho
     run_metrics = [metrics.compute_metrics(o.plan.run, o.recording, data, o.grants)
                    for o in outcomes]
     claims = metrics.evaluate_claims(run_metrics, data)
+    comparisons = baseline_comparisons(experiment, outcomes)
+    coordinated = {o.plan.run: metrics.pair_closest_approaches(o.recording) for o in outcomes}
+    by_run = {c.run: c for c in comparisons}
     timing = [(o.plan.run, o.grants) for o in outcomes]
     atomic_write_text(out / 'table.md', tables.table_markdown(timing, data))
     atomic_write_text(out / 'table.csv', tables.timing_table_csv(timing, data))
@@ -102,6 +133,8 @@ def write_outputs(experiment: 'Experiment', outcomes: Sequence['RunOutcome'], ho
     figures.plot_snapshot(chosen.run, outcome.recording, data, outcome.grants, t_ns, pair,
                           out / files['snapshot'])
     figures.plot_schedule(timing, data, out / files['schedule'])
+    figures.plot_no_coordination(comparisons, coordinated, out / files['no_coordination'])
+    atomic_write_text(out / 'baselines.csv', tables.baselines_csv(comparisons))
     notes = [f'run {o.plan.run}: {note}' for o in outcomes for note in o.notes]
     per_run_claims = {m.run: metrics.run_claims(m, data) for m in run_metrics}
     runs_json = []
@@ -112,6 +145,8 @@ def write_outputs(experiment: 'Experiment', outcomes: Sequence['RunOutcome'], ho
             'simulation_seed': o.plan.sim_seed, 'end_time': o.plan.end_ns * 1e-9,
             'wall_time': o.wall_time, 'safety_alarms': o.alarms,
             'grants': [vars(g) for g in o.grants], 'notes': o.notes}))
+        if m.run in by_run:
+            entry['baselines'] = comparison.comparison_json(by_run[m.run])
         runs_json.append(entry)
     summary = {
         'format': 'skidsync_ros experiment summary', 'format_version': 1,
@@ -132,6 +167,10 @@ def write_outputs(experiment: 'Experiment', outcomes: Sequence['RunOutcome'], ho
         'simulation': {'slip_mode': args.slip_mode, 'delay_mode': args.delay_mode,
                        'tail': args.tail},
         'snapshot_run': chosen.run, 'runs': runs_json,
+        'no_coordination_closer': [
+            {'run': run, 'pair': pair.label, 'distance': pair.distance, 'time': pair.time,
+             'safety_distance': pair.safety_distance}
+            for run, pair in comparison.closer_runs(comparisons)],
         'claims': metrics.claims_json(claims), 'passed': metrics.all_passed(claims),
         'software': software_versions(),
         'wall_time': time.monotonic() - experiment.started,
@@ -145,7 +184,9 @@ def write_outputs(experiment: 'Experiment', outcomes: Sequence['RunOutcome'], ho
              'Fig. 4 analogue: tracking errors': files['tracking_errors'],
              'Fig. 5 analogue: velocities': files['velocities'],
              f'Fig. 6 analogue: snapshot of run {chosen.run}': files['snapshot'],
-             'schedule chart': files['schedule']}
+             'schedule chart': files['schedule'],
+             'baselines per run and robot (CSV)': 'baselines.csv',
+             'baseline: closest approach without coordination': files['no_coordination']}
     setup = [('command', f'`{command}`'),
              ('scenario', f'{experiment.args.scenario} ({experiment.scenario.name}, sha256 '
                           f'{experiment.scenario.digest[:12]})'),
@@ -157,11 +198,15 @@ def write_outputs(experiment: 'Experiment', outcomes: Sequence['RunOutcome'], ho
                           'instant'),
              ('simulation', f'lockstep, slip {args.slip_mode}, delay {args.delay_mode}, '
                             f'{args.tail:g} s after the last planned arrival'),
+             ('baselines', 'for the same requests: no coordination (the pure closed loop, '
+                           'each run\'s simulation seed), the hull windows, conflict-zone '
+                           'reservation (docs/baselines.md)'),
              ('monitor', 'safety stop on' if args.safety_stop else 'advisory (safety stop '
                                                                    'off)'),
              ('software', ', '.join(f'{k} {v}' for k, v in software_versions().items()))]
     title = f'Experiment report: {experiment.scenario.name} (paper Sect. IV)'
     bags = [f'bags/run_{o.plan.run:02d}' for o in outcomes]
     atomic_write_text(out / 'report.md', tables.report_markdown(
-        title, setup, claims, run_metrics, data, links, bags, notes))
+        title, setup, claims, run_metrics, data, links, bags, notes,
+        tables.baseline_markdown(comparisons, coordinated, args.windows)))
     return metrics.all_passed(claims)
