@@ -13,12 +13,13 @@ noise, seeded).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from pathlib import Path as FilePath
 import subprocess
 import sys
-from typing import Any, Optional
+from typing import Any, Iterator, Optional
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import Twist
@@ -31,6 +32,7 @@ from std_msgs.msg import Float64
 
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.common.trajectory import TimedTrajectory
+from skidsync_ros.core.io.delays import DelaysData, PER_TYPE_FIELDS, write_delays
 from skidsync_ros.core.offline.tube import level_profile
 from skidsync_ros.core.online.control import (schedule_level, trajectory_from_stamps,
                                               TrackingController, yaw_from_quaternion)
@@ -40,6 +42,7 @@ from skidsync_ros.core.sim.physics import FleetSimulator
 from skidsync_ros.nodes.coordinator import Coordinator, plan_message
 from skidsync_ros.nodes.rosconv import LATCHED, nanoseconds_from_stamp
 from skidsync_ros.nodes.tracker import TrackerNode
+from support.fixtures import make_delays
 from support.ros_harness import closing_factory, domain_id, RosHarness, stamp
 
 ROOT = FilePath(__file__).resolve().parents[1]
@@ -353,60 +356,101 @@ def test_a_malformed_plan_is_refused_with_its_reason_and_the_robot_holds_still(
     assert h.tracker._controller.trajectory is None
 
 
+@pytest.fixture(scope='module')
+def construction() -> Iterator[RosHarness]:
+    """One context for the tests that only build nodes (one domain id for all of them)."""
+    harness = RosHarness(domain_id(__file__))
+    yield harness
+    harness.close()
+
+
+def mixed_delays() -> DelaysData:
+    """A mixed fleet's delays data: robot1 of type slow, robot2 of type fast (0.3 m/s)."""
+    base = make_delays({'robot1': [[0.0, 0.0], [2.0, 0.0]], 'robot2': [[5.0, 5.0], [7.0, 5.0]]})
+    slow = base.type_data('')
+    fast = dataclasses.replace(slow, nominal_speed=0.3, speed_max=0.5,
+                               tube=dataclasses.replace(slow.tube, gain=2.0 * slow.tube.gain))
+    fleet = {item.name: getattr(base, item.name) for item in dataclasses.fields(DelaysData)
+             if item.name not in (*PER_TYPE_FIELDS, 'robot_types', 'robot_type')}
+    fleet['trajectories'] = dict(fleet['trajectories'], robot2=TimedTrajectory.from_waypoints(
+        np.array([[5.0, 5.0], [7.0, 5.0]]), 0.3))
+    return DelaysData.mixed_fleet({'slow': slow, 'fast': fast},
+                                  {'robot1': 'slow', 'robot2': 'fast'}, **fleet)
+
+
 @pytest.mark.ros
-def test_route_mode_start_up_refusals_name_the_parameter(tmp_path: FilePath) -> None:
-    """Neither file, a delays file with the tube file, no scenario, another type: one line."""
+def test_route_mode_start_up_refusals_name_the_parameter(
+        construction: RosHarness, tmp_path: FilePath) -> None:
+    """Neither file, both, no scenario, another type, a mixed file, a delays key: one line."""
     other = tmp_path / 'other_scenario.yaml'
     other.write_text(PAPER_SCENARIO.read_text(encoding='utf-8').replace(
         'name: paper_indoor', 'name: another_type'), encoding='utf-8')
+    mixed = tmp_path / 'mixed_delays.yaml'
+    write_delays(mixed, mixed_delays())
     cases = [
         ({}, "key 'delays_file': no delays file: set -p delays_file:=DELAYS.yaml or start "
              'with --ros-args --params-file DELAYS.yaml (the output of the offline phase); '
-             'or, in route mode, -p tube_file:=DELAYS.yaml -p scenario_file:=SCENARIO.yaml'),
+             'or, in route mode, -p tube_file:=DELAYS.yaml -p scenario_file:=SCENARIO.yaml '
+             '(the robot type)'),
         ({**ROUTE_MODE, 'delays_file': str(PAPER_DELAYS)},
          "key 'delays_file': route mode (tube_file set) takes no delays file"),
         ({'tube_file': str(PAPER_DELAYS)}, "key 'scenario_file': route mode needs "
                                            'scenario_file:=PATH'),
         ({'scenario_file': str(PAPER_SCENARIO)}, "key 'scenario_file': scenario_file is the "
                                                  'robot type of route mode'),
-        ({**ROUTE_MODE, 'scenario_file': str(other)}, "key 'scenario_digest': the tube file "
-                                                      'was made from scenario digest'),
+        ({**ROUTE_MODE, 'scenario_file': str(other)},
+         f"{PAPER_DELAYS}, key 'scenario_digest': the tube file was made from scenario "
+         'digest'),
+        ({**ROUTE_MODE, 'tube_file': str(mixed)},
+         f"{mixed}, key 'robot_types': a mixed fleet's file (robot types ['slow', 'fast'])"),
         ({**ROUTE_MODE, 'gamma': 0.5}, "unknown parameter 'gamma'"),
         ({**ROUTE_MODE, 'robot_name': 'bad name'}, "key 'robot_name': expected a ROS name "
                                                    "token as the robot name, got 'bad name'"),
     ]
-    harness = RosHarness(domain_id(__file__))
-    try:
-        for overrides, message in cases:
-            with pytest.raises(InputError) as error:
-                TrackerNode(context=harness.context, namespace=ROBOT,
-                            parameter_overrides=[Parameter(k, value=v)
-                                                 for k, v in overrides.items()])
-            assert str(error.value).startswith(message) or message in str(error.value), \
-                str(error.value)
-            assert '\n' not in str(error.value)
-    finally:
-        harness.close()
+    for overrides, message in cases:
+        with pytest.raises(InputError) as error:
+            TrackerNode(context=construction.context, namespace=ROBOT,
+                        parameter_overrides=[Parameter(k, value=v)
+                                             for k, v in overrides.items()])
+        assert str(error.value).startswith(message), str(error.value)
+        assert '\n' not in str(error.value)
 
 
 @pytest.mark.ros
-def test_the_route_mode_coordinator_lists_robots_among_its_parameters() -> None:
+def test_an_offline_tracker_of_a_mixed_fleet_takes_its_robots_type(
+        construction: RosHarness, tmp_path: FilePath) -> None:
+    """A mixed fleet's delays file: each tracker gets its own type's vD, gain and limits."""
+    data = mixed_delays()
+    path = tmp_path / 'mixed_delays.yaml'
+    write_delays(path, data)
+    for robot, kind in (('robot1', 'slow'), ('robot2', 'fast')):
+        node = TrackerNode(context=construction.context, namespace=robot,
+                           parameter_overrides=[Parameter('delays_file', value=str(path))])
+        try:
+            expected = data.type_data(kind)
+            assert node._data.nominal_speed == expected.nominal_speed
+            assert node._data.speed_max == expected.speed_max
+            assert np.array_equal(node._controller._gain, expected.tube.gain)
+            assert node._controller.level_at(0.0) == data.level_at(robot, 0.0)
+        finally:
+            node.destroy_node()
+
+
+@pytest.mark.ros
+def test_the_route_mode_coordinator_lists_robots_among_its_parameters(
+        construction: RosHarness) -> None:
     """An unknown override in route mode names every known parameter, robots included."""
-    harness = RosHarness(domain_id(__file__))
-    try:
-        with pytest.raises(InputError) as error:
-            Coordinator(context=harness.context, parameter_overrides=[
-                Parameter('mode', value='route'), Parameter('zzzzqq', value=1)])
-        assert str(error.value) == (
-            "unknown parameter 'zzzzqq' (known: mode, robots, scenario_file, "
-            'start_type_description_service, state_file, tube_file, use_sim_time, '
-            'windows_mode)')
-        with pytest.raises(InputError, match=r"unknown parameter 'robts' \(did you mean "
-                                             r"'robots'\?\)"):
-            Coordinator(context=harness.context, parameter_overrides=[
-                Parameter('mode', value='route'), Parameter('robts', value=['robot1'])])
-    finally:
-        harness.close()
+    with pytest.raises(InputError) as error:
+        Coordinator(context=construction.context, parameter_overrides=[
+            Parameter('mode', value='route'), Parameter('zzzzqq', value=1)])
+    assert str(error.value) == (
+        "unknown parameter 'zzzzqq' (known: mode, robots, scenario_file, "
+        'start_type_description_service, state_file, tube_file, use_sim_time, '
+        'windows_mode)')
+    with pytest.raises(InputError, match=r"unknown parameter 'robts' \(did you mean "
+                                         r"'robots'\?\)"):
+        Coordinator(context=construction.context, parameter_overrides=[
+            Parameter('mode', value='route'), Parameter('robts', value=['robot1'])])
 
 
 @pytest.mark.multiprocess

@@ -8,9 +8,11 @@ controller. Two ways to start it:
 - offline mode: the delays file, read with the package's loader
   (:func:`skidsync_ros.nodes.runtime.delays_from_node`): the ``delays_file`` parameter, or
   the ``--params-file DELAYS.yaml`` of the command line (then what rcl parsed must agree
-  with the file). The robot must be one of its robots; the level schedule c(tau) is the
-  file's, and a plan that differs from the file's trajectory of the robot is followed with
-  a warning (the windows do not cover it);
+  with the file). The robot must be one of its robots; the controller is its robot
+  type's (in a mixed fleet's file,
+  :meth:`~skidsync_ros.core.io.delays.DelaysData.for_robot`), the level schedule c(tau)
+  is the file's, and a plan that differs from the file's trajectory of the robot is
+  followed with a warning (the windows do not cover it);
 - route mode (docs/route-mode.md, "The tracker in route mode"): ``tube_file`` (a delays
   file of the robot type, as the coordinator's route mode takes it: its controller, tube
   and control parameters are used, its robots, routes and windows are not) and
@@ -281,6 +283,9 @@ class TrackerNode(Node):
             raise InputError(f'expected a ROS name token as the robot name, got {robot!r}',
                              key='robot_name')
         self._robot = robot
+        if not self.route_mode and robot in self._data.robots:
+            # A mixed fleet's file: this robot's type (gain, tube, vD, limits, R, G).
+            self._data = self._data.for_robot(robot)
         self._odom_timeout = PARAMETERS.number(values['odom_timeout'], 'odom_timeout',
                                                **SECONDS['odom_timeout'])
         tolerance = PARAMETERS.number(values['departure_tolerance'], 'departure_tolerance',

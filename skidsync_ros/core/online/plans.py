@@ -60,13 +60,18 @@ def load_robot_type(tube_file: str, scenario_file: str) -> tuple[DelaysData, Rob
     Raises
     ------
     InputError
-        an oversized or bad tube or scenario file, or a tube file made from another
-            scenario (key ``scenario_digest``, naming the tube file), or a tube that does
-            not belong to the scenario (:func:`~skidsync_ros.core.online.routes.tube_from_delays`).
+        an oversized or bad tube or scenario file, a mixed fleet's file (key
+            ``robot_types``), a tube file made from another scenario (key
+            ``scenario_digest``, naming the tube file), or a tube that does not belong to
+            the scenario (:func:`~skidsync_ros.core.online.routes.tube_from_delays`).
 
     """
     check_delays_size(tube_file)
     data = load_delays(tube_file)
+    if data.mixed:
+        raise InputError(f'a mixed fleet\'s file (robot types {list(data.robot_types)}): '
+                         'expected the delays file of one robot type (route mode takes one)',
+                         file=tube_file, key='robot_types')
     scenario = load_scenario(scenario_file)
     if data.scenario_digest != scenario.digest:
         raise InputError(f'the tube file was made from scenario digest '
