@@ -365,7 +365,7 @@ def construction() -> Iterator[RosHarness]:
 
 
 def mixed_delays() -> DelaysData:
-    """A mixed fleet's delays data: robot1 of type slow, robot2 of type fast (0.3 m/s)."""
+    """Build a mixed fleet's delays data: robot1 of type slow, robot2 of fast (0.3 m/s)."""
     base = make_delays({'robot1': [[0.0, 0.0], [2.0, 0.0]], 'robot2': [[5.0, 5.0], [7.0, 5.0]]})
     slow = base.type_data('')
     fast = dataclasses.replace(slow, nominal_speed=0.3, speed_max=0.5,
