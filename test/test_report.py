@@ -374,7 +374,8 @@ def free_comparison(delays, run: int, requests: dict[str, float]) -> RunComparis
                  'zones': baselines.schedule_of('zones', requests, {}, durations,
                                                 'no feasible departure (stand-in)'),
                  'none': baselines.no_coordination_schedule(delays, requests)}
-    return RunComparison(run, free, schedules)
+    replay = tuple(dataclasses.replace(p, distance=2.4) for p in closed)
+    return RunComparison(run, free, schedules, replay)
 
 
 def test_pair_closest_approaches(delays) -> None:
@@ -398,10 +399,10 @@ def test_baseline_section_names_the_pairs_that_would_have_come_closer(delays) ->
     assert worst.distance < delays.safety_distance
     assert (f'1 of 2 runs would have had a pair closer than its safety distance: run 1 '
             f'robot1-robot2 {worst.distance:.4f} m at t = {worst.time:.1f} s.') in text
-    assert (f'| 1 | robot1-robot2 | 2.5000 | {worst.distance:.4f} | {worst.time:.1f} | '
+    assert (f'| 1 | robot1-robot2 | 2.5000 | 2.4000 | {worst.distance:.4f} | {worst.time:.1f} | '
             f'{close.no_coordination.nominal[0].distance:.4f} | 0.8602 | CLOSER than '
             'safety |') in text
-    assert '| 2 | robot1-robot2 | 2.6000 |' in text and text.count('| apart |') == 1
+    assert '| 2 | robot1-robot2 | 2.6000 | 2.4000 |' in text and text.count('| apart |') == 1
     wait = WINDOW[1] - 1.3 + WINDOW[1] - 20.0
     assert f'| coordinator (granted) | 2 of 2 | {wait:.2f} |' in text
     assert '| conflict-zone reservation | 0 of 2 | n/a |' in text
@@ -485,6 +486,36 @@ def test_no_coordination_on_the_paper_scenario() -> None:
     coordinated = simulate_fleet(delays, scenario, exact.starts, 21, plan_times={
         robot: t + delays.sampling_time for robot, t in requests.items()})
     assert coordinated.min_distance >= delays.safety_distance
+    replayed = [p.distance for p in compared.replay]
+    assert min(replayed) == coordinated.min_distance and len(replayed) == 3
+
+
+def test_outputs_run_the_baselines_for_each_run_with_grants() -> None:
+    """outputs.baseline_comparisons: the run's requests, grants, seed and end; no grants: none."""
+    from types import SimpleNamespace
+    from skidsync_ros.core.io.delays import load_delays
+    from skidsync_ros.core.io.scenario import load_scenario
+    from skidsync_ros.tools.experiment import outputs
+    delays = load_delays(PAPER / 'paper_delays.yaml')
+    said: list[str] = []
+    experiment = SimpleNamespace(
+        data=delays, scenario=load_scenario(PAPER / 'paper_scenario.yaml'), say=said.append,
+        args=SimpleNamespace(slip_mode='random', delay_mode='random'))
+    requests = {'robot1': 0.0, 'robot2': 41.8, 'robot3': 17.3}
+    starts = baselines.exact_schedule(delays, requests).starts
+    grants = [report.GrantRecord(robot, t, t, starts[robot], starts[robot] - t)
+              for robot, t in requests.items()]
+    plan = SimpleNamespace(run=10, sim_seed=21, end_ns=140 * 10 ** 9)
+    outcomes = [SimpleNamespace(plan=plan, grants=grants),
+                SimpleNamespace(plan=SimpleNamespace(run=11, sim_seed=3, end_ns=10 ** 9),
+                                grants=[])]
+    found = outputs.baseline_comparisons(experiment, outcomes)
+    assert [c.run for c in found] == [10]
+    assert found[0].schedules['granted'].starts == starts
+    assert found[0].no_coordination.times[-1] == pytest.approx(140.0)
+    assert [p.label for p in found[0].no_coordination.closer_pairs] == ['robot2-robot3']
+    assert said == ['baselines: without coordination 1 of 1 runs would have had a pair closer '
+                    'than its safety distance']
 
 
 # ------------------------------------------------------------------------ bags

@@ -29,7 +29,7 @@ from skidsync_ros.core.io.delays import DelaysData
 from skidsync_ros.core.io.scenario import Scenario
 from skidsync_ros.core.online import baselines
 from skidsync_ros.core.online.baselines import PairApproach, SafetyOf, Schedule
-from skidsync_ros.core.sim.closed_loop import simulate_fleet
+from skidsync_ros.core.sim.closed_loop import FleetTrace, simulate_fleet
 
 __all__ = ('NoCoordinationRun', 'RunComparison', 'stop_margin_of', 'simulate_no_coordination',
            'compare_run', 'comparison_json', 'closer_runs', 'SCHEDULE_METHODS')
@@ -80,11 +80,19 @@ class NoCoordinationRun:
 
 @dataclass(frozen=True)
 class RunComparison:
-    """One run's baselines: without coordination, and the schedules of every method."""
+    """
+    One run's baselines: without coordination, and the schedules of every method.
+
+    ``replay`` holds every pair's closest approach in the pure closed loop with the
+    coordinator's starts (the same seed, plans held from the period after each request):
+    equal to the recorded run's, it shows that the baseline's closed loop is the run's.
+    Empty when not computed.
+    """
 
     run: int
     no_coordination: NoCoordinationRun
     schedules: dict[str, Schedule]
+    replay: tuple[PairApproach, ...] = ()
 
 
 def stop_margin_of(scenario: Scenario) -> float:
@@ -109,25 +117,38 @@ def simulate_no_coordination(delays: DelaysData, scenario: Scenario,
     """
     safety_of = safety_of or baselines.uniform_safety(delays)
     starts = {robot: float(t) for robot, t in requests.items()}
-    plan_times = {robot: t + delays.sampling_time for robot, t in starts.items()}
-    fleet = simulate_fleet(delays, scenario, starts, seed, slip_mode, delay_mode, duration,
-                           plan_times=plan_times)
-    positions = {robot: fleet.traces[robot].true_poses for robot in fleet.robots}
-    closed = baselines.closed_loop_approaches(fleet.times, positions, safety_of, fleet.robots)
+    fleet, closed = _closed_loop(delays, scenario, requests, starts, seed, slip_mode,
+                                 delay_mode, safety_of, duration)
     nominal = baselines.nominal_approaches(delays.trajectories, starts, safety_of, fleet.robots)
     return NoCoordinationRun(starts, fleet.times, fleet.labels, fleet.distances, tuple(closed),
                              tuple(nominal))
+
+
+def _closed_loop(delays: DelaysData, scenario: Scenario, requests: Mapping[str, float],
+                 starts: Mapping[str, float], seed: int, slip_mode: str, delay_mode: str,
+                 safety_of: SafetyOf, duration: Optional[float] = None
+                 ) -> tuple[FleetTrace, list[PairApproach]]:
+    """Run the pure closed loop of ``starts``, each plan held from the period after its request."""
+    plan_times = {robot: float(t) + delays.sampling_time for robot, t in requests.items()}
+    fleet = simulate_fleet(delays, scenario, dict(starts), seed, slip_mode, delay_mode,
+                           duration, plan_times=plan_times)
+    positions = {robot: fleet.traces[robot].true_poses for robot in fleet.robots}
+    return fleet, baselines.closed_loop_approaches(fleet.times, positions, safety_of,
+                                                   fleet.robots)
 
 
 def compare_run(run: int, delays: DelaysData, scenario: Scenario,
                 requests: Mapping[str, float], granted: Mapping[str, float], seed: int,
                 slip_mode: str = 'random', delay_mode: str = 'random',
                 safety_of: Optional[SafetyOf] = None,
-                stop_margin: Optional[float] = None) -> RunComparison:
+                stop_margin: Optional[float] = None, replay: bool = True,
+                duration: Optional[float] = None) -> RunComparison:
     """
     Return one run's baselines for its requests (the coordinator's clock) and grants.
 
-    ``stop_margin`` defaults to the scenario's (:func:`stop_margin_of`).
+    ``stop_margin`` defaults to the scenario's (:func:`stop_margin_of`); ``replay`` runs
+    the pure closed loop of the grants too (:attr:`RunComparison.replay`), ``duration``
+    (default: the last arrival plus the closed loop's tail) is the sim time of both runs.
     """
     safety_of = safety_of or baselines.uniform_safety(delays)
     margin = stop_margin_of(scenario) if stop_margin is None else stop_margin
@@ -138,9 +159,13 @@ def compare_run(run: int, delays: DelaysData, scenario: Scenario,
         'zones': baselines.zone_reservation(delays, requests, safety_of, margin),
         'none': baselines.no_coordination_schedule(delays, requests),
     }
-    return RunComparison(run, simulate_no_coordination(delays, scenario, requests, seed,
-                                                       slip_mode, delay_mode, safety_of),
-                         schedules)
+    free = simulate_no_coordination(delays, scenario, requests, seed, slip_mode, delay_mode,
+                                    safety_of, duration)
+    replayed: tuple[PairApproach, ...] = ()
+    if replay:
+        replayed = tuple(_closed_loop(delays, scenario, requests, granted, seed, slip_mode,
+                                      delay_mode, safety_of, duration)[1])
+    return RunComparison(run, free, schedules, replayed)
 
 
 def _schedule_json(schedule: Schedule) -> dict[str, Any]:
@@ -162,6 +187,7 @@ def comparison_json(comparison: RunComparison) -> dict[str, Any]:
                         for p in free.nominal],
             'closer_pairs': [p.label for p in free.closer_pairs]},
         'schedules': {name: _schedule_json(s) for name, s in comparison.schedules.items()},
+        'replay_of_the_grants': [dict(asdict(p), pair=p.label) for p in comparison.replay],
     })
 
 

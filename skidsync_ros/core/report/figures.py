@@ -299,6 +299,7 @@ def plot_no_coordination(comparisons: Sequence['RunComparison'],
             left.plot([x, x], [mine, pair.distance], ':', color=_colour(column), lw=0.8)
     for safety in sorted(safeties):
         left.axhline(safety, color=BOUND_COLOUR, lw=1.5, label=f'safety {safety:.3f} m')
+    left.set_xticks(sorted({c.run for c in comparisons}))
     left.set_xlabel('run')
     left.set_ylabel('closest approach of the pair [m]')
     left.set_title('Closest approach per pair: coordinated (o) vs no coordination (x)',

@@ -228,21 +228,26 @@ def baseline_markdown(comparisons: Sequence['RunComparison'],
              'For the same requests, every robot departing at its request: the pure closed '
              'loop (the nodes\' code in lockstep) with the run\'s simulation seed and slip and '
              'delay modes, and the exact closest approach of the nominal references alone. '
+             'Replay: the same pure closed loop with the coordinator\'s starts (equal to the '
+             'recorded minimum when the closed loop is the run\'s). '
              f'{len(runs_closer)} of {len(comparisons)} runs would have had a pair closer '
              'than its safety distance'
              + (': ' + '; '.join(f'run {run} {p.label} {p.distance:.4f} m at t = '
                                  f'{p.time:.1f} s' for run, p in closer) if closer else '')
              + '.', '',
-             '| run | pair | coordinated min [m] | no coordination min [m] | at t [s] '
-             '| nominal references min [m] | safety distance [m] | without coordination |',
-             '|---:|---|---:|---:|---:|---:|---:|---|']
+             '| run | pair | coordinated min [m] | replay min [m] | no coordination min [m] '
+             '| at t [s] | nominal references min [m] | safety distance [m] '
+             '| without coordination |',
+             '|---:|---|---:|---:|---:|---:|---:|---:|---|']
     for comparison in comparisons:
         free = comparison.no_coordination
         recorded = coordinated.get(comparison.run, {})
+        replayed = {p.label: p.distance for p in comparison.replay}
         for pair, nominal in zip(free.closed_loop, free.nominal):
             mine = recorded.get(pair.label, (math.nan, math.nan))[0]
             verdict = 'CLOSER than safety' if pair.closer_than_safety else 'apart'
             lines.append(f'| {comparison.run} | {pair.label} | {format_number(mine, 4)} | '
+                         f'{format_number(replayed.get(pair.label, math.nan), 4)} | '
                          f'{format_number(pair.distance, 4)} | {format_number(pair.time, 1)} '
                          f'| {format_number(nominal.distance, 4)} | '
                          f'{pair.safety_distance:.4f} | {verdict} |')
