@@ -4,7 +4,7 @@ Benchmark of route mode's pure core: latency of certify_route against counting g
 Usage::
 
     .venv/bin/python benchmarks/bench_route_certification.py [--grants 10 20 50]
-        [--repeats R] [--seed S] [--baseline] [--offline]
+        [--repeats R] [--seed S] [--cvxpy] [--baseline] [--offline]
 
 The robot type and its tube are the shipped ones (``config/paper_scenario.yaml`` and the
 tube section of ``config/paper_delays.yaml``, through
@@ -28,6 +28,13 @@ The grants are prepared for the window solvers when they are made
 (:attr:`~skidsync_ros.core.online.routes.RouteGrant.prepared_pieces`), as a grant from
 :meth:`~skidsync_ros.core.online.routes.CertifiedRoute.grant` or
 :func:`~skidsync_ros.core.online.routes.route_grant` is.
+
+With ``--cvxpy`` every request is also certified with the SOCPs solved through cvxpy's
+``problem.solve`` (:func:`skidsync_ros.core.offline.windows.exact.windows_solver`
+``('cvxpy')``, the reference implementation) instead of the default direct path
+(:class:`~skidsync_ros.core.offline.windows.exact.ConicForm`: cvxpy's compiled data handed
+to Clarabel directly), in the same run, alternating which goes first; the answers must be
+identical to the bit, and the ratio printed is cvxpy over direct.
 
 With ``--baseline`` every request is also certified by the slow path, in the same run,
 alternating which of the two goes first: ``certify_route(..., prepared=False)``, which
@@ -67,6 +74,7 @@ from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.io.delays import load_delays
 from skidsync_ros.core.io.scenario import load_scenario
 from skidsync_ros.core.offline.windows import fleet_windows
+from skidsync_ros.core.offline.windows.exact import windows_solver
 from skidsync_ros.core.offline.windows.pieces import RobotPieces
 from skidsync_ros.core.offline.windows.pruning import swept_boxes_apart
 from skidsync_ros.core.online.routes import (certify_route, CertifiedRoute, RobotTube,
@@ -156,11 +164,13 @@ Answer = Optional[tuple[float, dict[str, list[tuple[float, float]]],
 
 
 def certify_or_refuse(route: np.ndarray, robot_tube: RobotTube, grants: list[RouteGrant],
-                      tolerance: float, prepared: bool = True) -> Optional[CertifiedRoute]:
+                      tolerance: float, prepared: bool = True,
+                      solver: str = 'direct') -> Optional[CertifiedRoute]:
     """Certify a new robot's route (fast or slow path); None if no start can serve it."""
     try:
-        return certify_route('new', route, robot_tube, REQUEST_TIME, grants, tolerance,
-                             prepared=prepared)
+        with windows_solver(solver):
+            return certify_route('new', route, robot_tube, REQUEST_TIME, grants, tolerance,
+                                 prepared=prepared)
     except NoFeasibleStartError:
         return None
 
@@ -172,7 +182,8 @@ def answer_of(result: Optional[CertifiedRoute]) -> Answer:
     return result.start_time, result.windows, result.exact_windows
 
 
-def run(counts: list[int], repeats: int, seed: int, baseline: bool, offline: bool) -> int:
+def run(counts: list[int], repeats: int, seed: int, baseline: bool, offline: bool,
+        reference: bool = False) -> int:
     """Time the certifications (and the baseline, the offline windows); 1 if any differs."""
     types = robot_types()
     rng = np.random.default_rng(seed)
@@ -182,7 +193,8 @@ def run(counts: list[int], repeats: int, seed: int, baseline: bool, offline: boo
     print(f'route certification, seed {seed}, {repeats} requests per grant count, routes '
           f'of 10-20 segments in {AREA:g} x {AREA:g} m, gammas {types[0].gamma:.4f} and '
           f'{types[1].gamma:.4f} m, departure tolerance {tolerance:g} s')
-    print('  grants | certify_route wall, cpu | baseline (prepared=False) wall, cpu | '
+    print('  grants | certify_route wall, cpu | cvxpy path wall, cpu | ratio cvxpy/direct cpu '
+          'p50, p99 | baseline (prepared=False) wall, cpu | '
           'ratio baseline/fast cpu p50, p99 | of fast (cpu p50): route_reference, route '
           'prepared | granted requests only, fast cpu | grants skipped (median) | refused | '
           'pieces')
@@ -191,27 +203,33 @@ def run(counts: list[int], repeats: int, seed: int, baseline: bool, offline: boo
         grants = make_grants(rng, count, types)
         samples: dict[str, list[float]] = {name: [] for name in
                                            ('wall', 'cpu', 'base_wall', 'base_cpu',
-                                            'reference', 'prepare')}
+                                            'cvxpy_wall', 'cvxpy_cpu', 'reference',
+                                            'prepare')}
         refused, pieces, skipped, granted_cpu = 0, [], [], []
         for request in range(repeats):
             robot_tube = types[request % 2]
             route = random_route(rng, robot_tube)
-            runs = [True, False] if baseline else [True]
+            # (prepared, solver, sample name): the fast path, the cvxpy path, the baseline
+            runs = [(True, 'direct', ''), (True, 'cvxpy', 'cvxpy_'), (False, 'direct', 'base_')]
+            runs = [run for run in runs
+                    if run[2] == '' or (run[2] == 'cvxpy_' and reference)
+                    or (run[2] == 'base_' and baseline)]
             if request % 2:
                 runs.reverse()
             answers = {}
-            for prepared in runs:
+            for prepared, solver, name in runs:
                 result, wall, cpu = timed(lambda: certify_or_refuse(
-                    route, robot_tube, grants, tolerance, prepared))
-                answers[prepared] = answer_of(result)
-                samples['wall' if prepared else 'base_wall'].append(wall)
-                samples['cpu' if prepared else 'base_cpu'].append(cpu)
-            if baseline and answers[True] != answers[False]:
-                print(f'  MISMATCH: request {request} at {count} grants: the fast path '
-                      'answers differently from the baseline')
-                status = 1
-            refused += answers[True] is None
-            if answers[True] is not None:
+                    route, robot_tube, grants, tolerance, prepared, solver))
+                answers[name] = answer_of(result)
+                samples[name + 'wall'].append(wall)
+                samples[name + 'cpu'].append(cpu)
+            for name, what in (('base_', 'the baseline'), ('cvxpy_', 'the cvxpy path')):
+                if name in answers and answers[name] != answers['']:
+                    print(f'  MISMATCH: request {request} at {count} grants: the fast path '
+                          f'answers differently from {what}')
+                    status = 1
+            refused += answers[''] is None
+            if answers[''] is not None:
                 granted_cpu.append(samples['cpu'][-1])
             reference, _, cpu = timed(lambda: route_reference('new', route, robot_tube))
             samples['reference'].append(cpu)
@@ -222,24 +240,28 @@ def run(counts: list[int], repeats: int, seed: int, baseline: bool, offline: boo
             skipped.append(sum(swept_boxes_apart(grant.prepared_pieces, prepared_route,
                                                  grant.gamma + robot_tube.gamma)
                                for grant in grants))
-            if offline and answers[True] is not None:
+            if offline and answers[''] is not None:
                 found = {grant.robot: fleet_windows({grant.robot: list(grant.pieces),
                                                      'new': new_pieces},
                                                     grant.gamma + robot_tube.gamma)
                          [(grant.robot, 'new')] for grant in grants}
-                if found != answers[True][2]:
+                if found != answers[''][2]:
                     print(f'  MISMATCH: request {request} at {count} grants: the certified '
                           'windows differ from fleet_windows')
                     status = 1
-        if baseline:
-            p50 = np.median(samples['base_cpu']) / np.median(samples['cpu'])
-            p99 = np.percentile(samples['base_cpu'], 99) / np.percentile(samples['cpu'], 99)
-            ratios = f'{p50:5.2f}, {p99:5.2f}'
-            base = f'{percentiles(samples["base_wall"])}, {percentiles(samples["base_cpu"])}'
-        else:
-            ratios, base = '-', '-'
+        columns = []
+        for name, wanted in (('cvxpy_', reference), ('base_', baseline)):
+            if wanted:
+                p50 = np.median(samples[name + 'cpu']) / np.median(samples['cpu'])
+                p99 = (np.percentile(samples[name + 'cpu'], 99)
+                       / np.percentile(samples['cpu'], 99))
+                columns.append(f'{percentiles(samples[name + "wall"])}, '
+                               f'{percentiles(samples[name + "cpu"])} | '
+                               f'{p50:5.2f}, {p99:5.2f}')
+            else:
+                columns.append('- | -')
         print(f'  {count:6d} | {percentiles(samples["wall"])}, {percentiles(samples["cpu"])} '
-              f'| {base} | {ratios} '
+              f'| {columns[0]} | {columns[1]} '
               f'| {1e3 * np.median(samples["reference"]):4.0f} ms, '
               f'{1e3 * np.median(samples["prepare"]):4.1f} ms | '
               f'{percentiles(granted_cpu) if granted_cpu else "-"} | '
@@ -255,6 +277,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--repeats', type=int, default=20,
                         help='requests per grant count (default 20)')
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--cvxpy', action='store_true',
+                        help='also certify every request with the SOCPs solved through '
+                             'cvxpy (the reference path) and print the ratio')
     parser.add_argument('--baseline', action='store_true',
                         help='also certify every request by the slow path '
                              '(prepared=False) and print the ratio')
@@ -263,7 +288,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.repeats < 1 or any(count < 0 for count in args.grants):
         parser.error('expected --repeats >= 1 and grant counts >= 0')
-    return run(args.grants, args.repeats, args.seed, args.baseline, args.offline)
+    return run(args.grants, args.repeats, args.seed, args.baseline, args.offline,
+               args.cvxpy)
 
 
 if __name__ == '__main__':

@@ -118,23 +118,29 @@ class ConicForm:
         self._a_indices, self._a_indptr = indices[:self._split].copy(), indptr[:-1].copy()
         self._b_rows = indices[self._split:].copy()
         self._a_shape = (self._rows, variables)
+        # One CSC array whose values are overwritten for every solve (Clarabel copies them).
+        self._matrix = sp.csc_array((np.zeros(self._split), self._a_indices, self._a_indptr),
+                                    shape=self._a_shape)
         self._quadratic = sp.triu(sp.csc_array((variables, variables))).tocsc()
         self._cones = dims_to_solver_cones(program.cone_dims)
         self._offsets = dict(program.var_id_to_col)
 
     def data(self, values: np.ndarray) -> tuple[np.ndarray, float, sp.csc_array, np.ndarray]:
-        """Return ``(q, d, A, b)`` for the parameter ``values``, as cvxpy passes them."""
+        """
+        Return ``(q, d, A, b)`` for the parameter ``values``, as cvxpy passes them.
+
+        ``A`` is this form's own array, overwritten by the next call.
+        """
         vector = np.zeros(self._size)
         vector[self._column:self._column + self._length] = values
         vector[self._constant] = 1
         flat = self._tensor @ vector
         # cvxpy negates A after slicing it from the CSC array (ConicSolver.apply).
-        matrix = sp.csc_array((-flat[:self._split], self._a_indices, self._a_indptr),
-                              shape=self._a_shape)
+        np.negative(flat[:self._split], out=self._matrix.data)
         offset = np.zeros(self._rows)
         offset[self._b_rows] = flat[self._split:]
         cost = self._cost @ vector
-        return cost[:-1], float(cost[-1]), matrix, offset
+        return cost[:-1], float(cost[-1]), self._matrix, offset
 
     def solve(self, values: np.ndarray) -> tuple[str, Optional[np.ndarray], float]:
         """Return Clarabel's status, its primal solution and cvxpy's objective value."""
