@@ -202,7 +202,8 @@ def test_the_schedule_comes_from_the_poses_not_the_wall_clock_stamps(
     _, tube = robot_type
     _, trajectory, levels, _ = route_reference(ROBOT, ROUTE, tube)
     plan = plan_reference(trajectory, STARTS[-1])
-    assert np.abs(plan.times - trajectory.times).max() > 1e-8         # rounded stamps
+    rounding = np.abs(plan.times - trajectory.times).max()      # float seconds near 1.7e9
+    assert 1e-8 < rounding < 1e-6                                 # s: spaced 2.4e-7 s
     from_stamps = level_profile(tube.tube, plan, tube.scenario.initial_error,
                                 tube.scenario.tube.level_excess_ratio)
     assert from_stamps[:, 1].max() > 200.0 and levels[:, 1].max() < 3.0

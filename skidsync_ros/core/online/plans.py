@@ -26,11 +26,12 @@ filleted ones.
 Departure from reading the plan's stamps: the schedule is computed from the poses timed
 at vD, not from the stamps (the tracker has checked that the stamps time every segment at
 vD, to a relative 1e-3). A stamp is ``start + t_k`` rounded to a float and then to a
-nanosecond: on a wall clock (start near 1.7e9 s) that rounding is up to 0.2 us, which
-opens gaps of that size between the heading blends of the filleted arc's waypoints, and
-the level rule (which adds an injection wherever the feed-forward yaw rate changes) then
-counts every gap twice: the schedule of the route used in the tests reached 230 instead
-of 3 from such stamps.
+nanosecond: on a wall clock (start near 1.7e9 s, floats spaced 2^-22 s = 2.4e-7 s) the
+pose times are off by a few 1e-7 s, which opens gaps of that size between the heading
+blends of the filleted arc's waypoints, and the level rule (which adds an injection
+wherever the feed-forward yaw rate changes) then counts every gap twice: the schedule of
+the route used in the tests exceeds 200 instead of staying below 3 from such stamps
+(``test_the_schedule_comes_from_the_poses_not_the_wall_clock_stamps``).
 """
 
 from __future__ import annotations
