@@ -29,7 +29,8 @@ from skidsync_ros.core.io.bagio import (plain_json, PlanSample, read_bag, Record
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.online import baselines
 from skidsync_ros.core.report.comparison import (compare_run, comparison_json,
-                                                 NoCoordinationRun, RunComparison)
+                                                 NoCoordinationRun, RunComparison,
+                                                 stop_margin_of)
 
 from support.fixtures import make_delays
 
@@ -512,6 +513,9 @@ def test_outputs_run_the_baselines_for_each_run_with_grants() -> None:
     found = outputs.baseline_comparisons(experiment, outcomes)
     assert [c.run for c in found] == [10]
     assert found[0].schedules['granted'].starts == starts
+    # the zones computed once for the experiment are those of the default computation
+    assert found[0].schedules['zones'] == baselines.zone_reservation(
+        delays, requests, stop_margin=stop_margin_of(experiment.scenario))
     assert found[0].no_coordination.times[-1] == pytest.approx(140.0)
     assert [p.label for p in found[0].no_coordination.closer_pairs] == ['robot2-robot3']
     assert said == ['baselines: without coordination 1 of 1 runs would have had a pair closer '

@@ -631,13 +631,19 @@ def _durations(delays: DelaysData, requests: Mapping[str, float]) -> dict[str, f
 
 
 def zone_reservation(delays: DelaysData, requests: Mapping[str, float],
-                     safety_of: Optional[SafetyOf] = None, stop_margin: float = 0.0
-                     ) -> Schedule:
-    """Return the conflict-zone reservation baseline's schedule (see the module docstring)."""
-    safety_of = safety_of or uniform_safety(delays)
-    locks = zone_locks(delays, safety_of, tube_radii(delays, stop_margin))
+                     safety_of: Optional[SafetyOf] = None, stop_margin: float = 0.0,
+                     windows_of: Optional[WindowsOf] = None) -> Schedule:
+    """
+    Return the conflict-zone reservation baseline's schedule (see the module docstring).
+
+    ``windows_of``: the fleet's :func:`zone_windows`, when computed once for many request
+    sets (the zones do not depend on the requests); default: computed here.
+    """
+    if windows_of is None:
+        safety_of = safety_of or uniform_safety(delays)
+        windows_of = zone_windows(zone_locks(delays, safety_of, tube_radii(delays, stop_margin)))
     return schedule_in_request_order('zones', requests, _durations(delays, requests),
-                                     zone_windows(locks))
+                                     windows_of)
 
 
 def hull_schedule(delays: DelaysData, requests: Mapping[str, float]) -> Schedule:

@@ -29,9 +29,11 @@ from skidsync_ros.core.io.delays import DelaysData
 from skidsync_ros.core.io.scenario import Scenario
 from skidsync_ros.core.online import baselines
 from skidsync_ros.core.online.baselines import PairApproach, SafetyOf, Schedule
+from skidsync_ros.core.online.scheduler import WindowsOf
 from skidsync_ros.core.sim.closed_loop import FleetTrace, simulate_fleet
 
-__all__ = ('NoCoordinationRun', 'RunComparison', 'stop_margin_of', 'simulate_no_coordination',
+__all__ = ('NoCoordinationRun', 'RunComparison', 'stop_margin_of', 'fleet_zone_windows',
+           'simulate_no_coordination',
            'compare_run', 'comparison_json', 'closer_runs', 'SCHEDULE_METHODS')
 
 #: Schedule methods of a comparison, in the report's order (``granted``: the coordinator's).
@@ -101,6 +103,14 @@ def stop_margin_of(scenario: Scenario) -> float:
     return float(stop_margin(scenario))
 
 
+def fleet_zone_windows(delays: DelaysData, scenario: Scenario,
+                       safety_of: Optional[SafetyOf] = None) -> WindowsOf:
+    """Return the zone windows of a fleet (they do not depend on the requests)."""
+    safety_of = safety_of or baselines.uniform_safety(delays)
+    radii = baselines.tube_radii(delays, stop_margin_of(scenario))
+    return baselines.zone_windows(baselines.zone_locks(delays, safety_of, radii))
+
+
 def simulate_no_coordination(delays: DelaysData, scenario: Scenario,
                              requests: Mapping[str, float], seed: int,
                              slip_mode: str = 'random', delay_mode: str = 'random',
@@ -142,21 +152,26 @@ def compare_run(run: int, delays: DelaysData, scenario: Scenario,
                 slip_mode: str = 'random', delay_mode: str = 'random',
                 safety_of: Optional[SafetyOf] = None,
                 stop_margin: Optional[float] = None, replay: bool = True,
-                duration: Optional[float] = None) -> RunComparison:
+                duration: Optional[float] = None,
+                zone_windows: Optional[WindowsOf] = None) -> RunComparison:
     """
     Return one run's baselines for its requests (the coordinator's clock) and grants.
 
     ``stop_margin`` defaults to the scenario's (:func:`stop_margin_of`); ``replay`` runs
     the pure closed loop of the grants too (:attr:`RunComparison.replay`), ``duration``
-    (default: the last arrival plus the closed loop's tail) is the sim time of both runs.
+    (default: the last arrival plus the closed loop's tail) is the sim time of both runs;
+    ``zone_windows`` are the fleet's zone windows if computed once for every run
+    (:func:`fleet_zone_windows`).
     """
     safety_of = safety_of or baselines.uniform_safety(delays)
-    margin = stop_margin_of(scenario) if stop_margin is None else stop_margin
+    margin = 0.0 if zone_windows is not None else (
+        stop_margin_of(scenario) if stop_margin is None else stop_margin)
     durations = {robot: delays.trajectories[robot].duration for robot in requests}
     schedules = {
         'granted': baselines.schedule_of('granted', requests, granted, durations),
         'hull': baselines.hull_schedule(delays, requests),
-        'zones': baselines.zone_reservation(delays, requests, safety_of, margin),
+        'zones': baselines.zone_reservation(delays, requests, safety_of, margin,
+                                            zone_windows),
         'none': baselines.no_coordination_schedule(delays, requests),
     }
     free = simulate_no_coordination(delays, scenario, requests, seed, slip_mode, delay_mode,

@@ -84,7 +84,7 @@ def baseline_comparisons(experiment: 'Experiment', outcomes: Sequence['RunOutcom
     grants has no baseline.
     """
     data, args = experiment.data, experiment.args
-    margin = comparison.stop_margin_of(experiment.scenario)
+    zones = comparison.fleet_zone_windows(data, experiment.scenario)
     result = []
     for outcome in outcomes:
         if not outcome.grants:
@@ -93,8 +93,8 @@ def baseline_comparisons(experiment: 'Experiment', outcomes: Sequence['RunOutcom
         granted = {grant.robot: grant.start_time for grant in outcome.grants}
         result.append(comparison.compare_run(
             outcome.plan.run, data, experiment.scenario, requests, granted,
-            outcome.plan.sim_seed, args.slip_mode, args.delay_mode, stop_margin=margin,
-            duration=outcome.plan.end_ns * 1e-9))
+            outcome.plan.sim_seed, args.slip_mode, args.delay_mode,
+            duration=outcome.plan.end_ns * 1e-9, zone_windows=zones))
     closer = comparison.closer_runs(result)
     experiment.say(f'baselines: without coordination {len({run for run, _ in closer})} of '
                    f'{len(result)} runs would have had a pair closer than its safety distance')
