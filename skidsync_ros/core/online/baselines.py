@@ -16,21 +16,23 @@ run, per pair, with its time and both positions.
 **Conflict-zone reservation** (how fleet managers commonly serialise crossings, as
 Open-RMF's mutex groups do). Each pair of robots (i, j) has one lock. Robot i *is in the
 zone* of the lock at time tau after its departure when its reference point lies closer
-than ``D_i(tau) = S_ij + r_i(tau) + R_j`` to robot j's route (the polyline, its start and
-goal included), where ``S_ij`` is the pair's safety distance, ``r_i(tau)`` the radius of
-the disc around the reference that holds robot i's tube (:class:`TubeRadius`: the xy
-ellipse of the tube at the level ``c(tau)`` of the delays file, plus the margin the
-windows use, plus the stopping margin after arrival) and ``R_j`` the largest such radius
-of robot j. The zone is thus the part of i's swept, tube-padded footprint that overlaps
-j's padded route. We implement the *timed* rule: a robot departs only when it can hold
-every lock of its route at the times it will be in the zone, first come first served in
-request order (:func:`zone_reservation`). Waiting at the start for each lock in turn would
+than ``S_ij + r_i(tau) + R_jk`` to some piece k of robot j's route
+(:class:`RouteCapsules`: its segments, its start and its goal), where ``S_ij`` is the
+pair's safety distance, ``r_i(tau)`` the radius of the disc around the reference that
+holds robot i's tube (:class:`TubeRadius`: the xy ellipse of the tube at the level
+``c(tau)`` of the delays file, plus the margin the windows use, plus the stopping margin
+after arrival) and ``R_jk`` the largest such radius of robot j on piece k. The zone is
+thus the part of i's swept, tube-padded footprint that overlaps j's padded route. We
+implement the *timed* rule: a robot departs only when it can hold every lock of its route
+at the times it will be in the zone, first come first served in request order
+(:func:`zone_reservation`). Waiting at the start for each lock in turn would
 need a change of the trackers (a stop inside the route); departing only when every hold
 fits needs none, and it is what a reservation system with known travel times does.
 
 Why it is safe: if the true centres of i and j come closer than ``S_ij`` at time t, then
-their reference points are closer than ``S_ij + r_i + r_j <= D_i`` (the tube holds), and
-j's reference point lies on j's route, so i is in the zone; likewise j. Holds of one lock
+their reference points are closer than ``S_ij + r_i + r_j`` (the tube holds), and j's
+reference point lies on a piece k of j's route with ``r_j <= R_jk``, so i is in the zone;
+likewise j. Holds of one lock
 never overlap in time, so that cannot happen. The holds are open intervals of time; an
 instant missing at a piece boundary does not matter, because a true distance below ``S``
 lasts an open interval of time, on which both robots are in the zone at every instant
@@ -39,7 +41,9 @@ and times its reference from there, so each hold is widened by the tolerance at 
 
 How conservative it is: the zone is a disc padding (the circle around the tube's ellipse,
 a factor ``sqrt(lambda_max / lambda_min)`` of the ellipse's minor semi-axis), the other
-robot is padded by its largest radius everywhere, and a pair's crossings share one lock.
+robot is padded by its largest radius on each piece, and a pair's crossings share one
+lock. A goal inside another robot's zone holds the lock forever (no start for the other
+robot after that: the schedule is empty and says why).
 The exact windows instead forbid only the offsets at which the two tubes really meet.
 
 **Hull.** The exact scheduler's starts with the paper's hull ``[lower, upper]`` of eq. 36
