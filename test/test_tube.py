@@ -10,9 +10,11 @@ and the contracting level profile.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from pathlib import Path
+import threading
 
 import cvxpy as cp
 import numpy as np
@@ -431,3 +433,165 @@ def test_solve_lambdas_reports_every_lambda_in_grid_order(scenario: Scenario) ->
         f'serial: lambda = 0.960: trace(Q_xy) = {serial[1].objective:.4f} m^2',
         'pool: lambda = 0.200: infeasible',
         f'pool: lambda = 0.960: trace(Q_xy) = {pooled[1].objective:.4f} m^2']
+
+
+# --------------------------------------------------------------------------- speed (issue 10)
+
+SCREEN_MARGIN = tube_module.SCREEN_MARGIN
+
+
+def _arguments(scenario: Scenario) -> tuple:
+    model = tube_module.scenario_model(scenario)
+    return (model, list(scenario.limits.error_box), tube_module._input_box(scenario),
+            initial_corner_states(model, scenario.initial_error),
+            scenario.tube.corner_level_max, departure_states(model, scenario.initial_error),
+            tube_module.scenario_lmi_models(scenario))
+
+
+def test_screened_synthesis_gives_the_same_tube_as_every_lambda_in_full(
+        tube: Tube, scenario: Scenario) -> None:
+    """``screen=True`` (the default, the fixture) and the old full grid: the same digits."""
+    full = synthesize_tube(scenario, screen=False)
+    assert full.contraction == tube.contraction
+    np.testing.assert_array_equal(full.gain, tube.gain)
+    np.testing.assert_array_equal(full.shape_matrix, tube.shape_matrix)
+
+
+def test_the_slip_corners_are_mirror_images(scenario: Scenario) -> None:
+    """Corners (d_r, d_l) and (d_l, d_r) pair up; (+, +) and (-, -) are their own image."""
+    arguments = _arguments(scenario)
+    models, states = arguments[6], list(arguments[3]) + list(arguments[5])
+    images = tube_module.mirror_reduction(models, states)
+    assert images is not None
+    pairs = [(image.source, image.target) for image in images]
+    assert pairs == [(0, 0), (1, 2), (2, 1), (3, 3)]
+    # A model whose mirror image is missing, or an asymmetric start: no reduction.
+    skewed = dataclasses.replace(models[1], phi_xi=models[1].phi_xi + 1e-3 * np.eye(
+        models[1].state_dim, k=1))
+    assert tube_module.mirror_reduction((models[0], skewed, models[2], models[3]),
+                                        states) is None
+    lopsided = states + [np.r_[0.01, 0.02, np.zeros(len(states[0]) - 2)]]
+    assert tube_module.mirror_reduction(models, lopsided) is None
+
+
+def test_mirrored_problem_has_the_same_optimum_and_a_full_certificate(
+        scenario: Scenario) -> None:
+    """The reduced problem: the full problem's optimum; its LMI holds at all four corners."""
+    arguments = _arguments(scenario)
+    lam = 0.96
+    full = TubeSynthesizer(*arguments[:6], lmi_models=arguments[6]).solve(lam)
+    reduced = tube_module.MirroredSynthesizer(*arguments[:6], lmi_models=arguments[6])
+    assert reduced.representatives == (0, 1, 3)
+    screen = tube_module._screen(reduced, lam)
+    assert full is not None and screen.status == 'optimal'
+    assert screen.objective == pytest.approx(full.objective, rel=0.1 * SCREEN_MARGIN)
+    mirrored = reduced.solve(lam)
+    assert mirrored is not None and len(mirrored.certificate.lmi_models) == 4
+    assert tube_module._certificate_holds(mirrored)
+    # The dropped corner's multipliers matter: without the mirror signs it fails.
+    t, tu = tube_module.mirror_signs(mirrored.model)
+    assert np.allclose(t[:, None] * mirrored.shape_matrix * t, mirrored.shape_matrix)
+    assert np.allclose(tu[:, None] * mirrored.gain * t, mirrored.gain)
+
+
+def test_interval_relaxation_is_infeasible_only_when_every_lambda_is(
+        scenario: Scenario) -> None:
+    """[0.2, 0.3] (too fast a contraction) is refused at once; [0.2, 0.96] is not."""
+    arguments = _arguments(scenario)
+    reduced = tube_module.MirroredSynthesizer(*arguments[:6], lmi_models=arguments[6])
+    assert reduced.interval_infeasible(0.2, 0.3)
+    assert reduced.solve(0.2) is None and reduced.solve(0.3) is None
+    assert not reduced.interval_infeasible(0.2, 0.96)
+
+
+def test_screened_lambdas_solve_in_full_only_what_can_be_chosen(
+        scenario: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Screens for every lambda; full solves for the winner only (the others are None)."""
+    arguments = _arguments(scenario)
+    grid = [0.2, 0.9, 0.96]
+    full_solved: list[float] = []
+    solve = TubeSynthesizer.solve
+
+    def counting(self: TubeSynthesizer, lam: float) -> object:
+        if type(self) is TubeSynthesizer:
+            full_solved.append(lam)
+        return solve(self, lam)
+
+    monkeypatch.setattr(TubeSynthesizer, 'solve', counting)
+    lines: list[str] = []
+    screened = tube_module.screened_lambdas(arguments, grid, None, 'r', lines.append, 'r')
+    everything = tube_module.solve_lambdas(arguments, grid, None, 'f', lines.append, 'f')
+    best = min((t for t in everything if t is not None), key=lambda t: t.objective)
+    chosen = [t for t in screened if t is not None]
+    assert len(chosen) == 1 and chosen[0].contraction == best.contraction
+    np.testing.assert_array_equal(chosen[0].gain, best.gain)
+    assert full_solved == [best.contraction] + grid
+    assert any('(screen): lambda = 0.200: screened' in line for line in lines)
+
+
+class _SteppedEvent:
+    """A stand-in for the heartbeat's event: each wait advances a fake clock by its period."""
+
+    def __init__(self, beats: int) -> None:
+        self.now = 100.0
+        self.beats = beats
+        self.periods: list[float] = []
+        self.finished = threading.Event()
+        self.released = threading.Event()
+
+    def clock(self) -> float:
+        return self.now
+
+    def wait(self, timeout: float) -> bool:
+        if self.released.is_set():
+            return True
+        if len(self.periods) == self.beats:
+            self.finished.set()
+            return self.released.wait()
+        self.periods.append(timeout)
+        self.now += timeout
+        return False
+
+    def set(self) -> None:
+        self.released.set()
+
+
+def test_heartbeat_says_what_is_solved_at_least_every_five_seconds() -> None:
+    """Driven by a fake clock: a line naming the task every period, period <= 5 s."""
+    assert tube_module.HEARTBEAT_PERIOD <= 5.0
+    event = _SteppedEvent(beats=6)
+    lines: list[str] = []
+    with tube_module.heartbeat(lines.append, 'round 1: lambda = 0.960: solving the LMIs',
+                               clock=event.clock, done=event):   # type: ignore[arg-type]
+        assert event.finished.wait(60.0)
+    assert event.periods == [tube_module.HEARTBEAT_PERIOD] * 6
+    step = tube_module.HEARTBEAT_PERIOD
+    assert lines == [f'round 1: lambda = 0.960: solving the LMIs, {step * k:.0f} s'
+                     for k in range(1, 7)]
+
+
+def test_every_solve_of_a_synthesis_runs_under_a_heartbeat(
+        scenario: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
+    """No solver call (screen, full, diagnosis) happens outside a heartbeat block."""
+    active: list[str] = []
+    original = tube_module.heartbeat
+
+    @contextlib.contextmanager
+    def recording(say, what, *args, **kwargs):   # type: ignore[no-untyped-def]
+        active.append(what)
+        with original(say, what, *args, **kwargs):
+            yield
+        active.pop()
+
+    outside: list[float] = []
+    solve = TubeSynthesizer.solve
+
+    def checked(self: TubeSynthesizer, lam: float) -> object:
+        if not active:
+            outside.append(lam)
+        return solve(self, lam)
+
+    monkeypatch.setattr(tube_module, 'heartbeat', recording)
+    monkeypatch.setattr(TubeSynthesizer, 'solve', checked)
+    synthesize_tube(scenario)
+    assert outside == []

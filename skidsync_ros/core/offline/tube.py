@@ -55,7 +55,7 @@ import numpy as np
 from skidsync_ros.core.common.errors import SynthesisError
 from skidsync_ros.core.offline.pools import pool_context
 from skidsync_ros.core.offline.lmi import (Certificate, CERTIFICATE_TOLERANCE, inverse_root,
-                                           lmi_certificate)
+                                           lmi_certificate, lmi_matrix)
 from skidsync_ros.core.common.model import (AugmentedErrorModel, build_error_model, SignalBounds,
                                             slip_vertex_models, with_nonlinear_terms)
 from skidsync_ros.core.io.scenario import Scenario
@@ -150,14 +150,12 @@ class TubeSynthesizer:
         n = model.state_dim
         if any(m.state_dim != n for m in self.lmi_models):
             raise ValueError('every LMI model must have the state dimension of the model')
-        self.lam = cp.Parameter(nonneg=True, value=0.9)
-        q = cp.Variable((n, n), symmetric=True)
-        y = cp.Variable((2, n))
+        q, y = self._variables(n)
         self.q, self.y = q, y
         self.mus: list[list[cp.Variable]] = []
         self.scalings: list[list[cp.Variable]] = []
-        constraints = [q >> 1e-9 * np.eye(n)]
-        for lmi_model in self.lmi_models:
+        constraints = self._positivity(n)
+        for lmi_model in self._constrained_models():
             constraints += self._invariance(lmi_model)
         for axis, bound in enumerate(error_box):
             constraints.append(self.level_max * q[axis, axis] <= bound ** 2)
@@ -179,6 +177,25 @@ class TubeSynthesizer:
                                              [column, q]])) >> 0)
         self.objective = cp.trace(q[:2, :2])
         self.problem = cp.Problem(cp.Minimize(self.objective), constraints)
+        #: Extra Clarabel settings of :meth:`solve` (none: the solver's defaults).
+        self.solver_options: dict[str, Any] = {}
+
+    def _variables(self, n: int) -> tuple[cp.Expression, cp.Expression]:
+        """Create lambda (one Parameter) and the unknowns Q, Y (in this order)."""
+        self.lam = cp.Parameter(nonneg=True, value=0.9)
+        self.lam_sum = self.lam
+        return cp.Variable((n, n), symmetric=True), cp.Variable((2, n))
+
+    def _set_lambda(self, lam: float) -> None:
+        self.lam.value = lam
+
+    def _positivity(self, n: int) -> list[cp.Constraint]:
+        """Return ``Q > 0`` (to 1e-9)."""
+        return [self.q >> 1e-9 * np.eye(n)]
+
+    def _constrained_models(self) -> tuple[AugmentedErrorModel, ...]:
+        """Return the models that get an invariance LMI here (all of ``lmi_models``)."""
+        return self.lmi_models
 
     def _invariance(self, model: AugmentedErrorModel) -> list[cp.Constraint]:
         """Return the invariance LMI of the module docstring for one model (own multipliers)."""
@@ -222,7 +239,7 @@ class TubeSynthesizer:
             put(b_index, b_index, scaling)
             bp_term = bp_term + blk.b_p @ scaling @ blk.b_p.T
         put(nxt, nxt, q - bp_term)
-        return [_sym(cp.bmat(grid)) >> 0, self.lam + sum(mus) <= 1.0]
+        return [_sym(cp.bmat(grid)) >> 0, self.lam_sum + sum(mus) <= 1.0]
 
     def solve(self, lam: float) -> Optional[Tube]:
         """
@@ -232,12 +249,12 @@ class TubeSynthesizer:
         if its LMI checks numerically (:func:`_certificate_holds`), so the warning would
         only alarm the user of the command-line tools.
         """
-        self.lam.value = float(lam)
+        self._set_lambda(float(lam))
         try:
             with warnings.catch_warnings():
                 warnings.filterwarnings('ignore', message='Solution may be inaccurate',
                                         category=UserWarning)
-                self.problem.solve(solver=cp.CLARABEL)
+                self.problem.solve(solver=cp.CLARABEL, **self.solver_options)
         except cp.error.SolverError:
             return None
         if self.problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or self.q.value is None:
@@ -247,19 +264,289 @@ class TubeSynthesizer:
             return None
         gain = self.y.value @ np.linalg.inv(q)
         p = np.linalg.inv(q)
-        certificate = Certificate(
-            lmi_models=self.lmi_models,
-            disturbance_multipliers=tuple(tuple(float(mu.value) for mu in mus)
-                                          for mus in self.mus),
-            block_scalings=tuple(tuple(np.array(0.5 * (s.value + s.value.T)) for s in scalings)
-                                 for scalings in self.scalings),
-            status=str(self.problem.status))
+        multipliers, scalings = self._multipliers()
+        certificate = Certificate(lmi_models=self.lmi_models,
+                                  disturbance_multipliers=multipliers,
+                                  block_scalings=scalings, status=str(self.problem.status))
         tube = Tube(model=self.model, gain=gain, shape_matrix=0.5 * (p + p.T),
                     contraction=float(lam), level_max=self.level_max,
                     objective=float(np.trace(q[:2, :2])), certificate=certificate)
         if self.problem.status == cp.OPTIMAL_INACCURATE and not _certificate_holds(tube):
             return None
         return tube
+
+    def _multipliers(self) -> tuple[tuple[tuple[float, ...], ...],
+                                    tuple[tuple[np.ndarray, ...], ...]]:
+        """Return the solved mu_g and D-scalings, per model of ``lmi_models``."""
+        return (tuple(tuple(float(mu.value) for mu in mus) for mus in self.mus),
+                tuple(tuple(np.array(0.5 * (s.value + s.value.T)) for s in scalings)
+                      for scalings in self.scalings))
+
+
+def mirror_signs(model: AugmentedErrorModel) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Signs of the left-right mirror on xi and on the command: ``(T, T_u)``.
+
+    Mirroring the plant (left and right tracks swapped) flips ey, e_theta and every
+    stored dw and keeps ex and every stored dv: ``T = diag(1, -1, -1, 1, -1, ...)``,
+    ``T_u = diag(1, -1)``.
+    """
+    state = np.array([1.0, -1.0, -1.0] + [1.0, -1.0] * model.delay_steps)
+    return state, np.array([1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class MirrorImage:
+    """
+    LMI model ``target`` is the mirror image of LMI model ``source`` (same lmi_models).
+
+    With ``J = diag(T, G, T, R)`` (``G``: a sign per disturbance column, ``R``: a sign per
+    block row), the LMI matrix of ``target`` at an invariant ``Q = T Q T``,
+    ``Y = T_u Y T`` with the multipliers ``mu`` and ``R S R`` is ``J M J`` where ``M`` is
+    that of ``source`` with ``mu`` and ``S``: one holds if and only if the other does.
+    """
+
+    source: int
+    target: int
+    block_signs: tuple[np.ndarray, ...]
+    group_signs: tuple[np.ndarray, ...]
+
+
+def _close(first: np.ndarray, second: np.ndarray) -> bool:
+    scale = max(1.0, float(np.abs(first).max(initial=0.0)), float(np.abs(second).max(initial=0.0)))
+    return first.shape == second.shape and bool(np.all(np.abs(first - second) <= 1e-12 * scale))
+
+
+def _mirror_image(source: AugmentedErrorModel, target: AugmentedErrorModel
+                  ) -> Optional[tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]]:
+    """Return the signs ``(R, G)`` that map ``source`` to ``target`` (MirrorImage), or None."""
+    t, tu = mirror_signs(source)
+    if (source.state_dim != target.state_dim or len(source.blocks) != len(target.blocks)
+            or len(source.disturbances) != len(target.disturbances)
+            or not _close(t[:, None] * source.phi_xi * t, target.phi_xi)
+            or not _close(t[:, None] * source.b_xi * tu, target.b_xi)):
+        return None
+    block_signs = []
+    for first, second in zip(source.blocks, target.blocks):
+        if first.c_xi.shape != second.c_xi.shape or first.c_u.shape != second.c_u.shape:
+            return None
+        rows = np.hstack([first.c_xi * t, first.c_u * tu])
+        image = np.hstack([second.c_xi, second.c_u])
+        signs = np.array([1.0 if _close(row, other) else -1.0
+                          for row, other in zip(rows, image)])
+        if not _close(signs[:, None] * rows, image):
+            return None
+        spread = t[:, None] * first.b_p * signs
+        if not (_close(spread, second.b_p) or _close(-spread, second.b_p)):
+            return None
+        block_signs.append(signs)
+    group_signs = []
+    for first, second in zip(source.disturbances, target.disturbances):
+        if first.input_channel != second.input_channel or first.h.shape != second.h.shape:
+            return None
+        columns = t[:, None] * first.h
+        signs = np.array([1.0 if _close(column, other) else -1.0
+                          for column, other in zip(columns.T, second.h.T)])
+        if (not _close(columns * signs, second.h)
+                or not _close(signs[:, None] * first.m * signs, second.m)):
+            return None
+        group_signs.append(signs)
+    return tuple(block_signs), tuple(group_signs)
+
+
+def _images_check(models: Sequence[AugmentedErrorModel], image: MirrorImage,
+                  seed: int = 0) -> bool:
+    """Check the identity of :class:`MirrorImage` numerically at random invariant points."""
+    source, target = models[image.source], models[image.target]
+    t, tu = mirror_signs(source)
+    rng = np.random.default_rng(seed)
+    n = source.state_dim
+    for _ in range(2):
+        root = rng.normal(size=(n, n))
+        q = root @ root.T + n * np.eye(n)
+        q = 0.5 * (q + t[:, None] * q * t)
+        y = rng.normal(size=(2, n))
+        y = 0.5 * (y + tu[:, None] * y * t)
+        mus = tuple(float(v) for v in rng.uniform(0.01, 0.1, len(source.disturbances)))
+        scalings = []
+        for blk in source.blocks:
+            factor = rng.normal(size=(blk.c_xi.shape[0],) * 2)
+            scalings.append(factor @ factor.T)
+        mirrored = [sign[:, None] * scaling * sign
+                    for sign, scaling in zip(image.block_signs, scalings)]
+        certificate = Certificate(lmi_models=(source, target),
+                                  disturbance_multipliers=(mus, mus),
+                                  block_scalings=(tuple(scalings), tuple(mirrored)),
+                                  status='check')
+        p = np.linalg.inv(q)
+        gain = y @ p
+        first = lmi_matrix(certificate, p, gain, 0.9, 0)
+        second = lmi_matrix(certificate, p, gain, 0.9, 1)
+        sign = np.concatenate([t] + list(image.group_signs) + [t] + list(image.block_signs))
+        if not _close(sign[:, None] * first * sign, second):
+            return False
+    return True
+
+
+def mirror_reduction(models: Sequence[AugmentedErrorModel],
+                     states: Sequence[np.ndarray]) -> Optional[tuple[MirrorImage, ...]]:
+    """
+    Pair every LMI model with its mirror image among ``models``, or None.
+
+    None when some model's mirror image is not in the list, or when some state of
+    ``states`` (the initial and departure vertices) has neither ``T xi`` nor ``-T xi``
+    among them: then the problem is not mirror-symmetric and cannot be reduced. The
+    pairs are checked numerically (:func:`_images_check`).
+    """
+    if not models:
+        return None
+    t, _ = mirror_signs(models[0])
+    vertices = [np.asarray(xi, dtype=float) for xi in states]
+    for xi in vertices:
+        if not any(_close(t * xi, other) or _close(-t * xi, other) for other in vertices):
+            return None
+    images: list[MirrorImage] = []
+    for index, model in enumerate(models):
+        found = None
+        for other in range(len(models)):
+            signs = _mirror_image(model, models[other])
+            if signs is not None:
+                found = MirrorImage(index, other, signs[0], signs[1])
+                break
+        if found is None or not _images_check(models, found):
+            return None
+        images.append(found)
+    return tuple(images)
+
+
+#: Phase-one margin above which the tube LMIs count as infeasible (their matrices are of
+#: order 1: a relaxation by 1e-6 is far above the solver's 1e-8 tolerances).
+PHASE_ONE_MARGIN = 1e-6
+
+
+class MirroredSynthesizer(TubeSynthesizer):
+    """
+    The same LMI problem, reduced by the left-right mirror symmetry of the plant.
+
+    The problem of :class:`TubeSynthesizer` is invariant under the mirror
+    (:func:`mirror_reduction`): if (Q, Y, multipliers) is feasible, so is its mirror image
+    ``(T Q T, T_u Y T)`` with the multipliers of the mirrored slip corners, and so is the
+    average of the two, with the same objective (the trace of the xy block is invariant).
+    Hence the optimum is attained at a mirror-invariant Q, Y (``Q`` block-diagonal in
+    (ex, dv...) and (ey, e_theta, dw...), ``Y`` likewise), and at such a point the LMI of a
+    corner holds exactly when that of its mirror corner does: one LMI per pair of mirror
+    corners is enough (3 of the 4 slip corners), and the unknowns shrink (36 + 11 instead
+    of 66 + 22). Same optimal value and feasibility as the full problem; the iterates
+    differ, so the last digits of a solution differ from :class:`TubeSynthesizer`'s.
+
+    :meth:`interval_infeasible` decides the relaxation that holds for every lambda of an
+    interval ``[low, high]``: ``high Q`` in the first block and ``low`` in the multiplier
+    sum (since ``Q > 0`` the matrix only grows with the first block, so a solution at any
+    lambda of the interval solves it), by its phase-one problem
+    (:meth:`infeasibility_margin`). Infeasible relaxation: no lambda of the interval is
+    feasible.
+
+    Raises ValueError when the problem is not mirror-symmetric.
+    """
+
+    def __init__(self, model: AugmentedErrorModel, error_box: Sequence[float],
+                 input_box: Sequence[float], initial_states: Sequence[np.ndarray],
+                 level_max: float,
+                 departure_states: Sequence[np.ndarray] = (),
+                 lmi_models: Optional[Sequence[AugmentedErrorModel]] = None) -> None:
+        """Build the reduced cvxpy problem (lambda and its upper end are Parameters)."""
+        models = tuple(lmi_models) if lmi_models is not None else (model,)
+        images = mirror_reduction(models, list(initial_states) + list(departure_states))
+        if images is None:
+            raise ValueError('the tube LMI problem is not mirror-symmetric')
+        self.images = images
+        self.phase_one: Optional[cp.Problem] = None
+        self.representatives = tuple(sorted({min(image.source, image.target)
+                                             for image in images}))
+        super().__init__(model, error_box, input_box, initial_states, level_max,
+                         departure_states, lmi_models=models)
+
+    def _variables(self, n: int) -> tuple[cp.Expression, cp.Expression]:
+        t, tu = mirror_signs(self.model)
+        self.lam = cp.Parameter(nonneg=True, value=0.9)
+        self.lam_sum = cp.Parameter(nonneg=True, value=0.9)
+        self.parts = [np.eye(n)[:, t == sign] for sign in (1.0, -1.0)]
+        self.blocks_q = [cp.Variable((part.shape[1],) * 2, symmetric=True)
+                         for part in self.parts]
+        q = sum(part @ block @ part.T for part, block in zip(self.parts, self.blocks_q))
+        rows = [cp.Variable((1, self.parts[0 if sign > 0 else 1].shape[1])) for sign in tu]
+        y = cp.vstack([row @ self.parts[0 if sign > 0 else 1].T for row, sign in zip(rows, tu)])
+        return q, y
+
+    def _positivity(self, n: int) -> list[cp.Constraint]:
+        return [block >> 1e-9 * np.eye(block.shape[0]) for block in self.blocks_q]
+
+    def _constrained_models(self) -> tuple[AugmentedErrorModel, ...]:
+        return tuple(self.lmi_models[index] for index in self.representatives)
+
+    def _set_lambda(self, lam: float) -> None:
+        self.lam.value = lam
+        self.lam_sum.value = lam
+
+    def infeasibility_margin(self, low: float, high: float) -> Optional[float]:
+        """
+        Least ``s`` for which every constraint, relaxed by ``s``, holds over ``[low, high]``.
+
+        The phase-one problem: ``s I`` added to every LMI, ``s`` to every scalar inequality,
+        minimise ``s >= -1``. Always strictly feasible, so the solver answers where the
+        problem itself makes it stall (Clarabel stops with a numerical error on most
+        infeasible tube LMIs instead of certifying them). A margin above
+        :data:`PHASE_ONE_MARGIN` proves every lambda of the interval infeasible (the
+        relaxation of the class docstring); None when the solver does not reach ``optimal``.
+        """
+        if self.phase_one is None:
+            slack = cp.Variable()
+            relaxed: list[cp.Constraint] = [slack >= -1.0]
+            for constraint in self.problem.constraints:
+                if isinstance(constraint, cp.constraints.PSD):
+                    matrix = constraint.args[0]
+                    relaxed.append(matrix + slack * np.eye(matrix.shape[0]) >> 0)
+                elif isinstance(constraint, cp.constraints.Inequality):
+                    relaxed.append(constraint.args[0] <= constraint.args[1] + slack)
+                else:
+                    relaxed.append(constraint)
+            self.slack = slack
+            self.phase_one = cp.Problem(cp.Minimize(slack), relaxed)
+        self.lam.value = float(high)
+        self.lam_sum.value = float(low)
+        try:
+            with warnings.catch_warnings():
+                warnings.filterwarnings('ignore', message='Solution may be inaccurate',
+                                        category=UserWarning)
+                self.phase_one.solve(solver=cp.CLARABEL)
+        except cp.error.SolverError:
+            return None
+        if self.phase_one.status != cp.OPTIMAL or self.slack.value is None:
+            return None
+        return float(self.slack.value)
+
+    def interval_infeasible(self, low: float, high: float) -> bool:
+        """Return True when every lambda of ``[low, high]`` is proven infeasible."""
+        margin = self.infeasibility_margin(low, high)
+        return margin is not None and margin > PHASE_ONE_MARGIN
+
+    def _multipliers(self) -> tuple[tuple[tuple[float, ...], ...],
+                                    tuple[tuple[np.ndarray, ...], ...]]:
+        solved_mus, solved_scalings = super()._multipliers()
+        by_model = dict(zip(self.representatives, zip(solved_mus, solved_scalings)))
+        multipliers, scalings = [], []
+        for index in range(len(self.lmi_models)):
+            if index in by_model:
+                mus, blocks = by_model[index]
+            else:
+                image = next(image for image in self.images if image.target == index
+                             and image.source in by_model)
+                mus, source = by_model[image.source]
+                blocks = tuple(sign[:, None] * scaling * sign
+                               for sign, scaling in zip(image.block_signs, source))
+            multipliers.append(mus)
+            scalings.append(blocks)
+        return tuple(multipliers), tuple(scalings)
 
 
 def _certificate_holds(tube: Tube) -> bool:
@@ -277,58 +564,249 @@ def _certificate_holds(tube: Tube) -> bool:
                            tube.contraction).holds(CERTIFICATE_TOLERANCE)
 
 
-#: The synthesizer of the current round in a worker process (built on its first task).
-_WORKER_SYNTHESIZER: dict[str, TubeSynthesizer] = {}
+#: The synthesizers of the current round in this process, by (round, kind).
+_WORKER_SYNTHESIZER: dict[tuple[str, str], TubeSynthesizer] = {}
 
 
-def _solve_in_worker(round_key: str, arguments: tuple[Any, ...], lam: float
-                     ) -> Optional[Tube]:
-    """Solve one lambda in a pool worker (module level, so every start method can call it)."""
-    synthesizer = _WORKER_SYNTHESIZER.get(round_key)
+def _synthesizer(round_key: str, arguments: tuple[Any, ...], kind: str,
+                 cache: dict[tuple[str, str], TubeSynthesizer]) -> TubeSynthesizer:
+    """
+    Return the round's synthesizer of a kind, built once per round (kept in ``cache``).
+
+    Kinds: ``full`` (:class:`TubeSynthesizer`), ``screen`` (:class:`MirroredSynthesizer`).
+    """
+    synthesizer = cache.get((round_key, kind))
     if synthesizer is None:
-        _WORKER_SYNTHESIZER.clear()
+        for key in [key for key in cache if key[0] != round_key]:
+            del cache[key]
         model, box, inputs, initial, level_max, departure, lmi_models = arguments
-        synthesizer = TubeSynthesizer(model, box, inputs, initial, level_max, departure,
-                                      lmi_models=lmi_models)
-        _WORKER_SYNTHESIZER[round_key] = synthesizer
-    return synthesizer.solve(lam)
+        if kind == 'full':
+            synthesizer = TubeSynthesizer(model, box, inputs, initial, level_max, departure,
+                                          lmi_models=lmi_models)
+        else:
+            synthesizer = MirroredSynthesizer(model, box, inputs, initial, level_max,
+                                              departure, lmi_models=lmi_models)
+        cache[(round_key, kind)] = synthesizer
+    return synthesizer
+
+
+@dataclass(frozen=True)
+class Screen:
+    """
+    One lambda solved on the mirror-reduced problem (:class:`MirroredSynthesizer`).
+
+    ``status``: ``optimal`` (``objective`` is the optimal trace), ``infeasible`` (the
+    solver's certificate of infeasibility), or ``unknown`` (anything else).
+    """
+
+    status: str
+    objective: Optional[float] = None
+
+
+#: Clarabel options of the second try of a screen that stopped ``optimal_inaccurate``.
+SCREEN_RETRY_OPTIONS: dict[str, Any] = {'equilibrate_enable': False}
+
+
+def _screen(synthesizer: TubeSynthesizer, lam: float) -> Screen:
+    """
+    Screen one lambda: only an ``optimal`` status gives an objective to rank by.
+
+    A solve that stops ``optimal_inaccurate`` (its objective can be off by 1e-3) is tried
+    once more without Clarabel's equilibration (:data:`SCREEN_RETRY_OPTIONS`), which
+    reaches ``optimal`` on such cases; otherwise the screen is ``unknown``.
+    """
+    for options in ({}, SCREEN_RETRY_OPTIONS):
+        synthesizer.solver_options = options
+        try:
+            tube = synthesizer.solve(lam)
+        finally:
+            synthesizer.solver_options = {}
+        status = synthesizer.problem.status
+        if tube is not None and status == cp.OPTIMAL:
+            return Screen('optimal', tube.objective)
+        if status == cp.INFEASIBLE:
+            return Screen('infeasible')
+        if status != cp.OPTIMAL_INACCURATE:
+            break
+    return Screen('unknown')
+
+
+def _solve_one(round_key: str, arguments: tuple[Any, ...], lam: Any, kind: str,
+               cache: dict[tuple[str, str], TubeSynthesizer]) -> Any:
+    """
+    Solve (``full``: a Tube or None) or screen (``screen``: a Screen) one lambda.
+
+    ``proof``: ``lam`` is an interval ``(low, high)``; True when every lambda of it is
+    proven infeasible (:meth:`MirroredSynthesizer.interval_infeasible`).
+    """
+    if kind == 'proof':
+        synthesizer = _synthesizer(round_key, arguments, 'screen', cache)
+        assert isinstance(synthesizer, MirroredSynthesizer)
+        return synthesizer.interval_infeasible(float(lam[0]), float(lam[1]))
+    synthesizer = _synthesizer(round_key, arguments, kind, cache)
+    return _screen(synthesizer, lam) if kind == 'screen' else synthesizer.solve(lam)
+
+
+def _solve_in_worker(round_key: str, arguments: tuple[Any, ...], lam: Any,
+                     kind: str = 'full') -> Any:
+    """:func:`_solve_one` in a pool worker (module level, so every start method can call it)."""
+    return _solve_one(round_key, arguments, lam, kind, _WORKER_SYNTHESIZER)
 
 
 def solve_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
                   pool: Optional[ProcessPoolExecutor], round_key: str,
-                  say: Callable[[str], None], label: str, workers: int = 1
-                  ) -> list[Optional[Tube]]:
+                  say: Callable[[str], None], label: str, workers: int = 1,
+                  kind: str = 'full',
+                  cache: Optional[dict[tuple[str, str], TubeSynthesizer]] = None
+                  ) -> list[Any]:
     """
     Solve the LMIs for each lambda, in ``pool`` when given, in this process otherwise.
 
     ``arguments`` are :class:`TubeSynthesizer`'s. The answers do not depend on the pool
     (each solve starts from scratch); the progress lines say what is being solved at least
-    every :data:`HEARTBEAT_PERIOD` seconds and report each lambda in grid order.
+    every :data:`HEARTBEAT_PERIOD` seconds and report each lambda in grid order. ``kind``
+    (:func:`_synthesizer`): ``full`` gives a Tube or None per lambda, ``screen`` a
+    :class:`Screen`.
+    ``cache`` keeps the in-process synthesizers between calls of one round.
     """
-    results: list[Optional[Tube]] = []
+    results: list[Any] = []
+    what = {'full': 'solving the LMIs', 'screen': 'screening the mirror-reduced LMIs',
+            'proof': 'phase-one infeasibility proof (mirror-reduced)'}[kind]
     if pool is None:
-        model, box, inputs, initial, level_max, departure, lmi_models = arguments
-        synthesizer = TubeSynthesizer(model, box, inputs, initial, level_max, departure,
-                                      lmi_models=lmi_models)
+        local = {} if cache is None else cache
+        corners = len(_synthesizer(round_key, arguments, 'full' if kind == 'full' else
+                                   'screen', local)._constrained_models())
         for lam in lambdas:
-            with heartbeat(say, f'{label}: lambda = {lam:.3f}: solving the LMIs '
-                           f'({len(synthesizer.lmi_models)} slip corners)'):
-                results.append(synthesizer.solve(lam))
-            say(f'{label}: lambda = {lam:.3f}: {_status(results[-1])}')
+            with heartbeat(say, f'{label}: lambda = {_lambda_text(lam)}: {what} ({corners} '
+                           'slip corners)'):
+                results.append(_solve_one(round_key, arguments, lam, kind, local))
+            say(f'{label}: lambda = {_lambda_text(lam)}: {_status(results[-1])}')
         return results
-    futures = [pool.submit(_solve_in_worker, round_key, arguments, float(lam))
+    futures = [pool.submit(_solve_in_worker, round_key, arguments, lam, kind)
                for lam in lambdas]
-    grid = ', '.join(f'{lam:.3f}' for lam in lambdas)
+    grid = ', '.join(_lambda_text(lam) for lam in lambdas)
     for lam, future in zip(lambdas, futures):
-        with heartbeat(say, f'{label}: lambda = {grid}: solving the LMIs in '
-                       f'{workers} processes'):
+        with heartbeat(say, f'{label}: lambda = {grid}: {what} in {workers} processes'):
             results.append(future.result())
-        say(f'{label}: lambda = {lam:.3f}: {_status(results[-1])}')
+        say(f'{label}: lambda = {_lambda_text(lam)}: {_status(results[-1])}')
     return results
 
 
-def _status(tube: Optional[Tube]) -> str:
-    return 'infeasible' if tube is None else f'trace(Q_xy) = {tube.objective:.4f} m^2'
+def _lambda_text(lam: Any) -> str:
+    if isinstance(lam, tuple):
+        return f'{lam[0]:.3f}..{lam[1]:.3f}'
+    return f'{lam:.3f}'
+
+
+#: Relative gap below which two screened objectives count as a tie (both solved in full).
+SCREEN_MARGIN = 1e-3
+
+
+def screened_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
+                     pool: Optional[ProcessPoolExecutor], round_key: str,
+                     say: Callable[[str], None], label: str, workers: int = 1,
+                     accept: Optional[Callable[[Tube], bool]] = None
+                     ) -> list[Optional[Tube]]:
+    """
+    Return the tubes :func:`solve_lambdas` would, for every lambda that can be chosen.
+
+    The rule of :func:`synthesize_tube` keeps the feasible tube of least objective that
+    ``accept`` approves. Each lambda is first screened on the mirror-reduced problem
+    (:class:`MirroredSynthesizer`: the same optimal value and feasibility, about six times
+    cheaper); then the full problem of :class:`TubeSynthesizer` (the tube returned, to the
+    last digit the same as without screening) is solved only for the lambdas that can
+    still be chosen: in the order of their screened objectives, until the best accepted
+    tube solved is below every unsolved screened objective by :data:`SCREEN_MARGIN`
+    (relative). A lambda screened ``infeasible`` (the solver's certificate) is not solved;
+    one whose screen is ``unknown`` is solved, with the first candidates, unless its
+    phase-one problem proves it infeasible (:meth:`MirroredSynthesizer.interval_infeasible`;
+    when no screen found a solution, first over the whole grid at once). The entries of
+    the lambdas not solved are None. If a solved objective differs from its screen by
+    more than half the margin, the screen is not trusted and every lambda is solved, as
+    without screening.
+    When the problem is not mirror-symmetric (:func:`mirror_reduction`), every lambda is
+    solved.
+    """
+    model, box, inputs, initial, level_max, departure, lmi_models = arguments
+    cache: dict[tuple[str, str], TubeSynthesizer] = {}
+
+    def full(indices: Sequence[int]) -> None:
+        todo = [index for index in indices if index not in solved]
+        tubes = solve_lambdas(arguments, [lambdas[i] for i in todo], pool, round_key, say,
+                              label, workers, cache=cache)
+        solved.update(zip(todo, tubes))
+
+    solved: dict[int, Optional[Tube]] = {}
+    if mirror_reduction(lmi_models, list(initial) + list(departure)) is None:
+        full(range(len(lambdas)))
+        return [solved[i] for i in range(len(lambdas))]
+    # The first ``workers`` lambdas first: when none of them has a solution, one phase-one
+    # proof over the whole grid may settle the round at once.
+    screens: list[Screen] = solve_lambdas(arguments, list(lambdas[:workers]), pool, round_key,
+                                          say, f'{label} (screen)', workers, kind='screen',
+                                          cache=cache)
+    if all(screen.status != 'optimal' for screen in screens) and _grid_proven_infeasible(
+            arguments, lambdas, pool, round_key, say, label, workers, cache):
+        return [None] * len(lambdas)
+    if len(lambdas) > workers:
+        screens += solve_lambdas(arguments, list(lambdas[workers:]), pool, round_key, say,
+                                 f'{label} (screen)', workers, kind='screen', cache=cache)
+    ranked = sorted((i for i, screen in enumerate(screens) if screen.status == 'optimal'),
+                    key=lambda i: screens[i].objective)   # type: ignore[arg-type,return-value]
+    unknown = [i for i, screen in enumerate(screens) if screen.status == 'unknown']
+    if unknown:
+        proofs = solve_lambdas(arguments, [(lambdas[i], lambdas[i]) for i in unknown], pool,
+                               round_key, say, f'{label} (proof)', workers, kind='proof',
+                               cache=cache)
+        unknown = [i for i, proven in zip(unknown, proofs) if not proven]
+    while True:
+        pending = [i for i in ranked if i not in solved]
+        best = _best(solved, accept)
+        bound = (best.objective if best is not None else
+                 screens[pending[0]].objective if pending else None)
+        batch = [i for i in pending if bound is not None
+                 and screens[i].objective <= bound * (1.0 + SCREEN_MARGIN)]  # type: ignore
+        if best is None and pending and not batch:
+            batch = pending[:1]
+        # A lambda whose screen gave no answer is solved with the first candidates.
+        batch, unknown = unknown + batch, []
+        if not batch:
+            break
+        full(batch)
+        if any(solved[i] is not None and screens[i].objective is not None
+               and abs(solved[i].objective - screens[i].objective)  # type: ignore[union-attr]
+               > 0.5 * SCREEN_MARGIN * screens[i].objective for i in batch):
+            say(f'{label}: a full solve disagrees with its screen; solving every lambda')
+            full(range(len(lambdas)))
+            break
+    return [solved.get(i) for i in range(len(lambdas))]
+
+
+def _grid_proven_infeasible(arguments: tuple[Any, ...], lambdas: Sequence[float],
+                            pool: Optional[ProcessPoolExecutor], round_key: str,
+                            say: Callable[[str], None], label: str, workers: int,
+                            cache: dict[tuple[str, str], TubeSynthesizer]) -> bool:
+    """One phase-one proof that no lambda of the grid is feasible (interval relaxation)."""
+    proof = solve_lambdas(arguments, [(min(lambdas), max(lambdas))], pool, round_key, say,
+                          f'{label} (proof)', workers, kind='proof', cache=cache)
+    return bool(proof[0])
+
+
+def _best(tubes: dict[int, Optional[Tube]],
+          accept: Optional[Callable[[Tube], bool]]) -> Optional[Tube]:
+    """Return the tube that :func:`synthesize_tube` would choose among ``tubes``."""
+    feasible = sorted((index, tube) for index, tube in tubes.items() if tube is not None)
+    feasible.sort(key=lambda pair: pair[1].objective)
+    return next((tube for _, tube in feasible if accept is None or accept(tube)), None)
+
+
+def _status(result: Optional[Tube] | Screen | bool) -> str:
+    if result is True or result is False:
+        return 'proven infeasible' if result else 'not proven infeasible'
+    if isinstance(result, Screen):
+        return (f'screened trace(Q_xy) = {result.objective:.4f} m^2'
+                if result.objective is not None else f'screened {result.status}')
+    return 'infeasible' if result is None else f'trace(Q_xy) = {result.objective:.4f} m^2'
 
 
 def initial_corner_states(model: AugmentedErrorModel,
@@ -437,14 +915,21 @@ HEARTBEAT_PERIOD = 4.0
 
 @contextlib.contextmanager
 def heartbeat(say: Callable[[str], None], what: str,
-              period: float = HEARTBEAT_PERIOD) -> Iterator[None]:
-    """Call ``say`` every ``period`` seconds with what is being done, until the block ends."""
-    done = threading.Event()
-    started = time.monotonic()
+              period: float = HEARTBEAT_PERIOD,
+              clock: Callable[[], float] = time.monotonic,
+              done: Optional[threading.Event] = None) -> Iterator[None]:
+    """
+    Call ``say`` every ``period`` seconds with what is being done, until the block ends.
+
+    ``clock`` and ``done`` (the event the beat waits on, set when the block ends) are for
+    the tests, which drive the beat with a fake clock.
+    """
+    done = threading.Event() if done is None else done
+    started = clock()
 
     def beat() -> None:
         while not done.wait(period):
-            say(f'{what}, {time.monotonic() - started:.0f} s')
+            say(f'{what}, {clock() - started:.0f} s')
 
     thread = threading.Thread(target=beat, daemon=True)
     thread.start()
@@ -480,7 +965,7 @@ def synthesize_tube(scenario: Scenario,
                     max_noise_rounds: int = 6,
                     nonlinear: bool = False,
                     diagnosis_budget: Optional[float] = None,
-                    jobs: int = 1) -> Tube:
+                    jobs: int = 1, screen: bool = True) -> Tube:
     """
     Co-design K and P for a scenario (eqs. 9-15), scanning lambda.
 
@@ -491,6 +976,10 @@ def synthesize_tube(scenario: Scenario,
     repeated with the larger bound (every round scans the whole grid: the noise bound can
     change which lambda is best). With ``jobs`` > 1 the lambdas of a round are solved in
     that many processes (:func:`solve_lambdas`); the result is the same as with one.
+    With ``screen`` (the default) the lambdas are screened on the mirror-reduced problem
+    first and only those that can be chosen are solved in full
+    (:func:`screened_lambdas`): the same tube, to the last digit, as ``screen=False``,
+    which solves every lambda in full.
 
     The input box bounds ``K xi`` of the true state, not the command ``K (xi + N n)``: the
     tracker saturates the command to Table I, and since ``K xi`` lies inside the box,
@@ -521,7 +1010,7 @@ def synthesize_tube(scenario: Scenario,
     signals: Optional[SignalBounds] = None
     if nonlinear:
         first = synthesize_tube(scenario, accept, progress, max_noise_rounds,
-                                diagnosis_budget=diagnosis_budget, jobs=jobs)
+                                diagnosis_budget=diagnosis_budget, jobs=jobs, screen=screen)
         assumed = first.model.input_noise
         signals = _enlarged(signal_bounds(first), signal_bounds(first))
         say(f'tube synthesis with the nonlinear terms: assumed |dv| <= '
@@ -541,7 +1030,11 @@ def synthesize_tube(scenario: Scenario,
                          scenario.tube.corner_level_max,
                          departure_states(model, scenario.initial_error), lmi_models)
             label = f'tube synthesis round {round_index + 1}'
-            tubes = solve_lambdas(arguments, grid, pool, label, say, label, workers)
+            if screen:
+                tubes = screened_lambdas(arguments, grid, pool, label, say, label, workers,
+                                         accept)
+            else:
+                tubes = solve_lambdas(arguments, grid, pool, label, say, label, workers)
             feasible = [tube for tube in tubes if tube is not None]
             if not feasible and signals is not None:
                 raise SynthesisError(
@@ -609,7 +1102,9 @@ def _diagnose_infeasible(scenario: Scenario, say: Callable[[str], None] = lambda
     ``budget`` (seconds; None: none) the search gives up when it is spent, between two
     solves, and says so: the answer then depends on the machine's speed, which is why the
     default has no budget and only the command line sets one. The search runs in this
-    process, solve after solve, so that the budget can stop it between two solves.
+    process, solve after solve, so that the budget can stop it between two solves; each
+    candidate is tried on the mirror-reduced problem, first over the whole lambda grid at
+    once (:func:`_some_lambda_feasible`).
 
     Returns
     -------
@@ -639,6 +1134,7 @@ def _diagnose_infeasible(scenario: Scenario, say: Callable[[str], None] = lambda
         ]),
     ]
     deadline = None if budget is None else time.monotonic() + budget
+    grid = [float(lam) for lam in scenario.tube.lambda_grid]
 
     def out_of_time() -> bool:
         return deadline is not None and time.monotonic() > deadline
@@ -655,15 +1151,14 @@ def _diagnose_infeasible(scenario: Scenario, say: Callable[[str], None] = lambda
                          if name in change}
             model = scenario_model(scenario, (0.0, 0.0), **overrides)
             initial = change.get('initial', scenario.initial_error)
-            synthesizer = TubeSynthesizer(
-                model, change.get('box', box), change.get('inputs', inputs),  # type: ignore
+            arguments = (
+                model, change.get('box', box), change.get('inputs', inputs),
                 initial_corner_states(model, initial),  # type: ignore
                 float(change.get('level', scenario.tube.corner_level_max)),  # type: ignore
                 departure_states(model, initial),  # type: ignore
-                lmi_models=scenario_lmi_models(scenario, (0.0, 0.0), **overrides))
+                scenario_lmi_models(scenario, (0.0, 0.0), **overrides))
             with heartbeat(say, f'tube synthesis infeasible: trying {key} relaxed{how}'):
-                found = any(not out_of_time() and synthesizer.solve(lam) is not None
-                            for lam in scenario.tube.lambda_grid)
+                found = _some_lambda_feasible(arguments, grid, out_of_time)
             if found:
                 message = (f'the tube LMIs are infeasible for the given bounds; relaxing '
                            f'{key} alone{how} makes them feasible, so that bound is most '
@@ -672,6 +1167,30 @@ def _diagnose_infeasible(scenario: Scenario, say: Callable[[str], None] = lambda
     return None, ('the tube LMIs are infeasible for the given bounds, and relaxing any '
                   'single bound does not help: check the delay, slip band, limits and noise '
                   'together')
+
+
+def _some_lambda_feasible(arguments: tuple[Any, ...], grid: Sequence[float],
+                          out_of_time: Callable[[], bool]) -> bool:
+    """
+    Return True when the LMIs of ``arguments`` are feasible for some lambda of ``grid``.
+
+    On the mirror-reduced problem (:class:`MirroredSynthesizer`, the same feasibility)
+    when the problem is symmetric: first the relaxation over the whole grid
+    (:meth:`MirroredSynthesizer.interval_infeasible`; infeasible: no lambda is), then
+    lambda after lambda until one is feasible. Otherwise the full problem, lambda after
+    lambda. Stops (False) when ``out_of_time``.
+    """
+    model, box, inputs, initial, level_max, departure, lmi_models = arguments
+    try:
+        synthesizer: TubeSynthesizer = MirroredSynthesizer(
+            model, box, inputs, initial, level_max, departure, lmi_models=lmi_models)
+    except ValueError:
+        synthesizer = TubeSynthesizer(model, box, inputs, initial, level_max, departure,
+                                      lmi_models=lmi_models)
+    if (isinstance(synthesizer, MirroredSynthesizer) and len(grid) > 1
+            and synthesizer.interval_infeasible(min(grid), max(grid))):
+        return False
+    return any(not out_of_time() and synthesizer.solve(lam) is not None for lam in grid)
 
 
 def curvature_injection(tube: Tube, rate_change: float) -> float:
