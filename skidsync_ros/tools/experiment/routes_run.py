@@ -75,7 +75,9 @@ from skidsync_ros.core.io.fileio import atomic_write_text
 from skidsync_ros.core.io.scenario import load_scenario, Scenario
 from skidsync_ros.core.offline.pipeline import default_cache_dir, run_offline, TubeCache
 from skidsync_ros.core.online.grants import parse_message
-from skidsync_ros.core.online.routes import route_digest
+from skidsync_ros.core.common.trajectory import TimedTrajectory
+from skidsync_ros.core.online.routes import (RobotTube, route_digest, route_reference,
+                                             tube_from_delays)
 from skidsync_ros.core.online.tasks import draw_goal, Station, Warehouse
 from skidsync_ros.nodes.rosconv import (LATCHED, nanoseconds_from_stamp, quaternion_from_yaw,
                                         stamp_from_nanoseconds)
@@ -1019,13 +1021,73 @@ def summarise(run: RoutesRun, driver: RouteDriver, command: str) -> dict[str, An
         'tasks': [asdict(t) for t in driver.tasks],
         'request_log': [asdict(r) for r in driver.requests], 'notes': list(driver.notes),
         'baselines': baseline_note(),
+        'no_coordination': (no_coordination(
+            [asdict(t) for t in driver.tasks if t.arrival_time is not None], run.scenario,
+            run.data, list(run.data.robots), run.args.dwell, driver.pair_safety)
+            if done else None),
     })
 
 
 def baseline_note() -> str:
-    """Say whether the baselines were compared (core/online/baselines.py)."""
-    return ('not compared: the baselines of core/online/baselines.py take the routes of a '
-            'delays file, not tasks given at run time (see the report)')
+    """Say which baselines were compared."""
+    return ('no coordination (below, nominal references) only; the conflict-zone '
+            'reservation and hull baselines are not compared: they take the fixed routes '
+            'of a delays file, not tasks given at run time')
+
+
+def no_coordination(tasks: Sequence[dict[str, Any]], scenario: Scenario, data: DelaysData,
+                    robots: Sequence[str], dwell: float,
+                    safety_of: Callable[[str, str], float]) -> dict[str, Any]:
+    """
+    Return the same tasks without coordination: every task departs at its request.
+
+    Each robot's first task departs at its first request, every later one ``dwell`` after
+    the nominal arrival of the one before (as the driver asks), on the task's filleted,
+    timed reference (:func:`route_reference`, the plan the coordinator would send). The
+    references (not a closed loop) are sampled every control period: the pairs whose
+    reference points come closer than the pair's safety distance, the closest approach,
+    the makespan and the throughput.
+    """
+    robot_tube = RobotTube(scenario, tube_from_delays(data, scenario))
+    period = float(data.sampling_time)
+    sequences: dict[str, list[tuple[float, TimedTrajectory]]] = {r: [] for r in robots}
+    end = 0.0
+    for robot in robots:
+        clock = None
+        for task in sorted((t for t in tasks if t['robot'] == robot), key=lambda t: t['task']):
+            _, trajectory, _, _ = route_reference(robot, np.array(task['route']), robot_tube)
+            depart = task['first_request'] if clock is None else clock + dwell
+            sequences[robot].append((depart, trajectory))
+            clock = depart + trajectory.duration
+            end = max(end, clock)
+    times = np.arange(0.0, end + period, period)
+    positions = {}
+    for robot, sequence in sequences.items():
+        xy = np.empty((len(times), 2))
+        for index, t in enumerate(times):
+            active = [item for item in sequence if item[0] <= t]
+            depart, trajectory = active[-1] if active else sequence[0]
+            xy[index] = trajectory.position_at(min(max(t - depart, 0.0), trajectory.duration))
+        positions[robot] = xy
+    below: dict[str, dict[str, float]] = {}
+    closest = (math.inf, '', math.nan)
+    for i, first in enumerate(robots):
+        for second in robots[i + 1:]:
+            distance = np.hypot(*(positions[first] - positions[second]).T)
+            k = int(np.argmin(distance))
+            label = f'{first}-{second}'
+            if distance[k] < closest[0]:
+                closest = (float(distance[k]), label, float(times[k]))
+            if distance[k] < safety_of(first, second):
+                below[label] = {'min_distance': float(distance[k]), 'time': float(times[k]),
+                                'safety_distance': safety_of(first, second)}
+    first_request = min((t['first_request'] for t in tasks), default=0.0)
+    makespan = end - first_request
+    return {'makespan': makespan, 'tasks': len(tasks),
+            'throughput_per_hour': len(tasks) / (makespan / 3600.0) if makespan > 0 else None,
+            'min_distance': closest[0], 'min_distance_pair': closest[1],
+            'min_distance_time': closest[2], 'pairs_below_safety': below,
+            'sample_period': period}
 
 
 def _finite(value: Any) -> Any:
@@ -1077,10 +1139,35 @@ def report_text(summary: dict[str, Any]) -> str:
              f'({s["max_tube_robot"]}, t = {_fmt(s["max_tube_time"], 1)} s) |',
              f'| largest heading error at a departure | '
              f'{_fmt(s["max_departure_heading_error_deg"], 1)} deg |', '',
-             f'Baselines: {s["baselines"]}.', '',
-             '## Requests', '',
-             '| robot | task | goal | route digest | poses | request [s] | outcome | '
-             'start [s] | wait [s] | binding |', '|---|---:|---|---|---:|---:|---|---:|---:|---|']
+             f'Baselines: {s["baselines"]}.', '']
+    base = s.get('no_coordination')
+    if base:
+        lines += ['### The same tasks without coordination', '',
+                  'Every task departs at its request (the first task at its first request, '
+                  'each later one the dwell after the nominal arrival of the one before), '
+                  'on the plan the coordinator would send; the references (not a closed '
+                  f'loop) sampled every {base["sample_period"]:g} s.', '',
+                  '| measure | coordinated (this run) | without coordination |',
+                  '|---|---:|---:|',
+                  f'| makespan | {_fmt(s["makespan"], 1)} s | {_fmt(base["makespan"], 1)} s |',
+                  f'| throughput [tasks/h] | {_fmt(s["throughput_per_hour"], 1)} | '
+                  f'{_fmt(base["throughput_per_hour"], 1)} |',
+                  f'| minimum pair distance | {_fmt(s["min_distance"])} m | '
+                  f'{_fmt(base["min_distance"])} m ({base["min_distance_pair"]}, t = '
+                  f'{_fmt(base["min_distance_time"], 1)} s) |',
+                  f'| pairs closer than their safety distance | '
+                  f'{len(s["pairs_below_safety"])} | {len(base["pairs_below_safety"])} |', '']
+        if base['pairs_below_safety']:
+            lines += ['| pair (without coordination) | closest [m] | at [s] | safety [m] |',
+                      '|---|---:|---:|---:|']
+            lines += [f'| {label} | {_fmt(v["min_distance"])} | {_fmt(v["time"], 1)} | '
+                      f'{_fmt(v["safety_distance"], 4)} |'
+                      for label, v in sorted(base['pairs_below_safety'].items())]
+            lines.append('')
+    lines += ['## Requests', '',
+              '| robot | task | goal | route digest | poses | request [s] | outcome | '
+              'start [s] | wait [s] | binding |',
+              '|---|---:|---|---|---:|---:|---|---:|---:|---|']
     for r in s['request_log']:
         lines.append(f'| {r["robot"]} | {r["task"]} | {r["goal"]} | '
                      f'`{r["route_digest"][:16]}` | {r["route_poses"]} | '
@@ -1124,7 +1211,16 @@ def run_routes(args: argparse.Namespace, out_dir: Path, command: str,
     scenario = load_scenario(scenario_path)
     warehouse_of(scenario)
     parked_stations(scenario, warehouse_of(scenario), [p.name for p in scenario.robots])
-    delays_path, data = prepare_route_delays(scenario, out_dir, say)
+    reused = Path(args.delays) if args.delays else None
+    if reused is not None and load_delays(reused).scenario_digest == scenario.digest:
+        delays_path = out_dir / 'delays.yaml'
+        atomic_write_text(delays_path, reused.read_text(encoding='utf-8'))
+        data = load_delays(delays_path)
+        say(f'reusing {reused} (scenario digest {scenario.digest[:12]} matches)')
+    else:
+        if reused is not None:
+            say(f'{reused} is not of this fleet\'s scenario: running the offline phase')
+        delays_path, data = prepare_route_delays(scenario, out_dir, say)
     run = RoutesRun(args, scenario, scenario_path, data, delays_path.resolve(), out_dir, say)
     try:
         driver = run.execute()
