@@ -25,6 +25,22 @@ feasible (with the objective and the departure level) or infeasible. Usage::
 
 A configuration that is infeasible for the whole grid is evidence (a solver verdict on a
 grid of lambdas, not a proof for every lambda) that no tube of this form exists for it.
+Caution: ``TubeSynthesizer.solve`` returns None on a solver failure as well, and with the
+nonlinear terms Clarabel fails (``NumericalError``) rather than certifying infeasibility.
+
+``--form capped`` and ``--form scheduled`` (session 5) solve the forms of
+:mod:`skidsync_ros.core.offline.scheduled_tube` as margin problems, which return a
+verdict: ``t*`` per lambda (``t* < 0`` feasible, ``t* > 0`` infeasible). A fifth field
+of a configuration is the yaw cap (rad/s; default the feedback's share of the yaw
+limit). ``capped`` prints the linear and the nonlinear verdicts (``--variant``);
+``scheduled`` the idealised speed-scheduled gain (vertices ``vD -+ speed cap``, zero
+slip; ``--spread`` overrides the vertices, ``--no-remainders`` drops the remainders).
+``--adversarial`` runs :func:`skidsync_ros.core.offline.nonlinear_check.adversarial_check`
+(16 seeded starts plus the linear worst case, 200 L-BFGS-B iterations) on every tube
+found, at level 1 and the level cap::
+
+    .venv/bin/python scripts/probe_nonlinear_lmi.py --form capped --lambdas 0.97,0.98 \
+        --adversarial 0,20,0.1,3,0.3
 """
 
 from __future__ import annotations
@@ -36,32 +52,16 @@ import sys
 import time
 from typing import Optional, Sequence
 
-import numpy as np
-
-from skidsync_ros.core.common.model import AugmentedErrorModel, SignalBounds, with_nonlinear_terms
+from skidsync_ros.core.common.model import SignalBounds, with_nonlinear_terms
 from skidsync_ros.core.io.scenario import load_scenario, Scenario
+from skidsync_ros.core.offline import scheduled_tube
+from skidsync_ros.core.offline.scheduled_tube import delay_consistent_departure
 from skidsync_ros.core.offline import tube as tube_module
+from skidsync_ros.core.offline.lmi import lmi_certificate
+from skidsync_ros.core.offline.nonlinear_check import adversarial_check
 
 #: Odometry-noise command bound assumed (what the shipped tube's K needs, rounded up).
 NOISE_COMMAND = (0.002, 0.01)
-
-
-def delay_consistent_departure(model: AugmentedErrorModel, initial_error: Sequence[float],
-                               slip_band: float) -> list[np.ndarray]:
-    """Vertices of the error box at the first closed-loop step, zero history (docstring)."""
-    speed, gauge = model.speed, model.track_gauge
-    span = model.delay_steps * model.sampling_time
-    ex = initial_error[0] + speed * span / 2.0 + slip_band * speed * span
-    theta = initial_error[2] + 2.0 * slip_band * speed / gauge * span
-    ey = initial_error[1] + speed * (1.0 + slip_band) * math.sin(theta) * span
-    vertices = []
-    for sx in (1.0, -1.0):
-        for sy in (1.0, -1.0):
-            for st in (1.0, -1.0):
-                xi = np.zeros(model.state_dim)
-                xi[:3] = [sx * ex, sy * ey, st * theta]
-                vertices.append(xi)
-    return vertices
 
 
 def probe(scenario: Scenario, slip_band: float, heading_cap: float, speed_cap: float,
@@ -88,17 +88,63 @@ def probe(scenario: Scenario, slip_band: float, heading_cap: float, speed_cap: f
     return best, time.monotonic() - started
 
 
-def parse_config(text: str) -> tuple[float, float, float, float]:
-    """``slip_band,heading_cap_deg,speed_cap,level_cap`` -> numbers (heading in rad)."""
+def parse_config(text: str) -> tuple[float, ...]:
+    """``slip_band,heading_cap_deg,speed_cap,level_cap[,yaw_cap]`` -> numbers (heading in rad)."""
     parts = text.split(',')
-    if len(parts) != 4:
+    if len(parts) not in (4, 5):
         raise argparse.ArgumentTypeError(
-            f'expected slip_band,heading_cap_deg,speed_cap,level_cap, got {text!r}')
+            f'expected slip_band,heading_cap_deg,speed_cap,level_cap[,yaw_cap], got {text!r}')
     try:
-        band, heading, speed, level = (float(part) for part in parts)
+        numbers = [float(part) for part in parts]
     except ValueError as error:
-        raise argparse.ArgumentTypeError(f'expected four numbers, got {text!r}') from error
-    return band, math.radians(heading), speed, level
+        raise argparse.ArgumentTypeError(f'expected four or five numbers, got {text!r}') \
+            from error
+    numbers[1] = math.radians(numbers[1])
+    return tuple(numbers)
+
+
+def probe_margin(scenario: Scenario, config: tuple[float, ...], form: str, nonlinear: bool,
+                 lambdas: Sequence[float], adversarial: bool, spread: Optional[float],
+                 remainders: bool) -> None:
+    """Print the margin verdict of one form per lambda (and the adversarial search)."""
+    band, heading, speed, level = config[:4]
+    changed = scheduled_tube.with_slip_band(scenario, band)
+    yaw = (config[4] if len(config) == 5
+           else changed.limits.yaw_rate_max - changed.tube.max_turn_rate)
+    caps = scheduled_tube.SignalCaps(heading=heading, speed=speed, yaw=yaw)
+    if form == 'capped':
+        synthesizer = scheduled_tube.capped_synthesizer(changed, caps, level, NOISE_COMMAND,
+                                                        nonlinear)
+        name = 'capped ' + ('nonlinear' if nonlinear else 'linear')
+    else:
+        synthesizer = scheduled_tube.scheduled_relaxation(
+            changed, caps, level, NOISE_COMMAND, speed_spread=spread, remainders=remainders)
+        name = (f'scheduled (spread {speed if spread is None else spread:g} m/s, '
+                f'{"with" if remainders else "without"} remainders)')
+    label = (f'slip {band:.3f}, |e_theta| <= {math.degrees(heading):.0f} deg, '
+             f'|dv| <= {speed:.3f} m/s, |dw| <= {yaw:.3f} rad/s, level cap {level:g}, '
+             f'{name}')
+    for lam in lambdas:
+        started = time.monotonic()
+        status, margin, tube = synthesizer.solve(lam)
+        seconds = time.monotonic() - started
+        verdict = ('solver failed' if margin is None
+                   else ('feasible' if margin <= 0.0 else 'infeasible'))
+        margin_text = 'n/a' if margin is None else f'{margin:.3e}'
+        print(f'{label}, lambda {lam:g}: {verdict} (t* = {margin_text}, {status}, '
+              f'{seconds:.1f} s)', flush=True)
+        if tube is None or not adversarial:
+            continue
+        report = lmi_certificate(tube.certificate, tube.shape_matrix, tube.gain, lam)
+        print(f'  LMI checked in numpy: smallest eigenvalue {report.min_eigenvalue:.3e}, '
+              f'multiplier sum {report.multiplier_sum:.9f}', flush=True)
+        started = time.monotonic()
+        results = adversarial_check(tube, [1.0, level], starts=16, seed=0,
+                                    max_delay=changed.control.max_delay, iterations=200)
+        for result in results:
+            print(('  holds   ' if result.holds else '  BROKEN  ') + result.summary(),
+                  flush=True)
+        print(f'  adversarial search {time.monotonic() - started:.0f} s', flush=True)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -106,15 +152,28 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog='scripts/probe_nonlinear_lmi.py')
     parser.add_argument('--scenario', default='config/paper_scenario.yaml')
     parser.add_argument('--variant', choices=('linear', 'nonlinear', 'both'), default='both')
+    parser.add_argument('--form', choices=('tube', 'capped', 'scheduled'), default='tube')
+    parser.add_argument('--lambdas', default=None, help='comma-separated (default: grid)')
+    parser.add_argument('--adversarial', action='store_true')
+    parser.add_argument('--spread', type=float, default=None)
+    parser.add_argument('--no-remainders', action='store_true')
     parser.add_argument('configs', nargs='+', type=parse_config,
-                        metavar='slip_band,heading_cap_deg,speed_cap,level_cap')
+                        metavar='slip_band,heading_cap_deg,speed_cap,level_cap[,yaw_cap]')
     args = parser.parse_args(argv)
     scenario = load_scenario(args.scenario)
     variants = ((False, True) if args.variant == 'both'
                 else ((args.variant == 'nonlinear'),))
+    if args.form != 'tube':
+        lambdas = ([float(part) for part in args.lambdas.split(',')] if args.lambdas
+                   else list(scenario.tube.lambda_grid))
+        for config in args.configs:
+            for nonlinear in (variants if args.form == 'capped' else (True,)):
+                probe_margin(scenario, config, args.form, nonlinear, lambdas,
+                             args.adversarial, args.spread, not args.no_remainders)
+        return 0
     grid = ', '.join(f'{lam:g}' for lam in scenario.tube.lambda_grid)
     print(f'scenario {scenario.name}, lambda grid [{grid}], delay-consistent departure')
-    for band, heading, speed, level in args.configs:
+    for band, heading, speed, level in (config[:4] for config in args.configs):
         for nonlinear in variants:
             best, seconds = probe(scenario, band, heading, speed, level, nonlinear)
             label = (f'slip {band:.2f}, |e_theta| <= {math.degrees(heading):.0f} deg, '
