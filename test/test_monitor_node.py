@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from pathlib import Path as FilePath
@@ -18,7 +19,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
-from skidsync_ros.core.io.delays import DelaysData, write_delays
+from skidsync_ros.core.io.delays import DelaysData, PER_TYPE_FIELDS, write_delays
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.online.monitoring import (PathDecimator, SameInstantRounds,
                                                  ViolationTracker, circle_points, ellipse_points,
@@ -143,9 +144,12 @@ def test_same_instant_rounds_pair_poses_of_one_instant() -> None:
 class Harness(RosHarness):
     """A monitor on sim time and a tester publishing poses, plans and /clock."""
 
-    def __init__(self, tmp_path: FilePath, overrides: Optional[dict] = None) -> None:
-        self.data: DelaysData = make_delays(WAYPOINTS, windows=WINDOWS)
-        self.data.tube_levels['robot1'] = np.array([[0.0, 1.0], [2.0, 4.0]])
+    def __init__(self, tmp_path: FilePath, overrides: Optional[dict] = None,
+                 data: Optional[DelaysData] = None) -> None:
+        if data is None:
+            data = make_delays(WAYPOINTS, windows=WINDOWS)
+            data.tube_levels['robot1'] = np.array([[0.0, 1.0], [2.0, 4.0]])
+        self.data: DelaysData = data
         params = tmp_path / 'delays.yaml'
         write_delays(params, self.data)
         super().__init__(domain_id(__file__))
@@ -276,6 +280,57 @@ def test_one_warning_per_violation(harness_factory) -> None:
     assert '0.8000 m' in warnings[0] and '0.3000 m' in warnings[1]
     restored = [m.msg for m in h.logs if m.level == Log.INFO and 'restored' in m.msg]
     assert len(restored) == 1 and '1.0000 m' in restored[0]
+
+
+def mixed_fleet_data() -> DelaysData:
+    """WAYPOINTS as a mixed fleet: robot1 of the fixture's type, robot2 and robot3 'large'."""
+    base = make_delays(WAYPOINTS, windows=WINDOWS)
+    small = base.type_data('')
+    large = dataclasses.replace(small, gamma=0.57)
+    fleet = {item.name: getattr(base, item.name) for item in dataclasses.fields(DelaysData)
+             if item.name not in (*PER_TYPE_FIELDS, 'robot_types', 'robot_type')}
+    return DelaysData.mixed_fleet({'small': small, 'large': large},
+                                  {'robot1': 'small', 'robot2': 'large', 'robot3': 'large'},
+                                  **fleet)
+
+
+@pytest.mark.pure
+def test_violation_tracker_keeps_each_pair_to_its_own_distance() -> None:
+    """A mixed fleet: gamma_i + gamma_j per pair; an unknown pair is refused."""
+    tracker = ViolationTracker({'a-b': 1.0, 'a-c': 1.14})
+    assert tracker.safety_distance == 1.0
+    events = tracker.update(['a-b', 'a-c'], [1.05, 1.10], 0.0)
+    assert [(e.pair, e.began) for e in events] == [('a-c', True)]
+    assert tracker.tightest(['a-b', 'a-c'], [1.05, 1.10]) == (1.10, 1.14)
+    assert tracker.tightest(['a-b', 'a-c'], [1.01, 2.0]) == (1.01, 1.0)
+    with pytest.raises(InputError, match="no safety distance for pair 'b-c'"):
+        tracker.update(['b-c'], [3.0])
+    with pytest.raises(InputError, match='for pair a-c'):
+        ViolationTracker({'a-b': 1.0, 'a-c': -1.0})
+
+
+@pytest.mark.ros
+def test_a_mixed_fleet_is_monitored_pair_by_pair(harness_factory) -> None:
+    """Each pair against gamma_i + gamma_j, each footprint at its own gamma, in the health."""
+    data = mixed_fleet_data()
+    h = harness_factory(data=data)
+    # robot1-robot2 at 1.02 m clears its distance (0.43 + 0.57 = 1.00); robot2-robot3 at
+    # 1.10 m is closer than 2 x 0.57 = 1.14 m, although both exceed the small type's 0.86.
+    h.round(1.0, {'robot1': (0.0, 0.0), 'robot2': (1.02, 0.0), 'robot3': (1.02, 1.10)})
+    h.spin_until(lambda: h.warnings())
+    h.drain()
+    warnings = h.warnings()
+    assert len(warnings) == 1 and 'robot2-robot3 at 1.1000 m < 1.1400 m' in warnings[0]
+    health = dict(h.monitor._health()[0][2].values)
+    assert health['safety_distance'] == '1.14' and float(health['margin']) == pytest.approx(-0.04)
+    assert h.minima[-1] == pytest.approx(1.02)          # /min_distance: the plain minimum
+    assert any('robot2-robot3' in w for w in warnings)
+    h.set_clock(3.0)                                   # the marker timer runs on sim time
+    h.spin_until(lambda: any(m.ns == 'footprint' for a in h.markers for m in a.markers))
+    array = next(a for a in h.markers if any(m.ns == 'footprint' for m in a.markers))
+    sizes = {m.id: m.scale.x for m in array.markers if m.ns == 'footprint'}
+    assert sizes == {0: pytest.approx(2 * data.gamma_of('robot1')), 1: pytest.approx(1.14),
+                     2: pytest.approx(1.14)}
 
 
 @pytest.mark.ros

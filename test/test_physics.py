@@ -450,3 +450,60 @@ def test_result_does_not_depend_on_how_time_is_split(tmp_path: Path) -> None:
     coarse = run(FleetSimulator(scenario, traj, 10), 300)
     fine = run(FleetSimulator(scenario, traj, 10), 300, substeps=4)
     np.testing.assert_allclose(coarse[:, :2], fine[:, :2], atol=1e-9)
+
+
+def mixed_scenario(tmp_path: Path) -> Scenario:
+    """Return BASE as a mixed fleet: robot2 of a 'wide' type (other gauge, delay, noise)."""
+    document = copy.deepcopy(BASE)
+    shared = {key: document.pop(key)
+              for key in ('robot', 'nominal_speed_mps', 'limits', 'initial_error')}
+    control = document.pop('control')
+    per_type = {key: value for key, value in control.items() if key != 'sampling_time_s'}
+    small = {**copy.deepcopy(shared), 'control': dict(per_type)}
+    wide = copy.deepcopy(small)
+    wide['robot']['track_gauge_m'] = 0.6
+    wide['robot']['footprint_width_m'] = 0.7
+    wide['control'].update(max_delay_s=0.2, odometry_noise_xy_m=0.03,
+                           odometry_noise_theta_rad=0.04)
+    wide['initial_error'] = {'x_m': 0.2, 'y_m': 0.25, 'theta_deg': 12.0}
+    document['control'] = {'sampling_time_s': control['sampling_time_s']}
+    document['robot_types'] = {'small': small, 'wide': wide}
+    document['robots'][0]['type'] = 'small'
+    document['robots'][1]['type'] = 'wide'
+    path = tmp_path / 'mixed.yaml'
+    path.write_text(yaml.safe_dump(document), encoding='utf-8')
+    return load_scenario(path)
+
+
+def test_a_mixed_fleet_simulates_each_robot_with_its_own_type(tmp_path: Path) -> None:
+    """Gauge (eq. 5), delay, odometry noise and initial-error box are each robot's type's."""
+    scenario = mixed_scenario(tmp_path)
+    trajectories = {robot.name: TimedTrajectory.from_waypoints(robot.waypoints, 0.2)
+                    for robot in scenario.robots}
+    sim = FleetSimulator(scenario, trajectories, 5, delay_mode='max', initial_error=False)
+    # The command arrives after each type's own tau_max.
+    assert sim.command('robot1', 0.2, 0.0, 0.0) == pytest.approx(0.4)
+    assert sim.command('robot2', 0.2, 0.0, 0.0) == pytest.approx(0.2)
+    sim.step_to(0.5)
+    for name, gauge in (('robot1', G), ('robot2', 0.6)):
+        state = sim._robots[name]
+        mu_r, mu_l = state.mu
+        assert sim.applied_velocity(name) == pytest.approx(
+            applied_velocity(0.2, 0.0, mu_r, mu_l, gauge))
+    # Odometry noise stays inside each type's bound, and reaches near it.
+    deviations = {'robot1': [], 'robot2': []}
+    for k in range(400):
+        sim.step_to(0.5 + 0.1 * (k + 1))
+        for name in deviations:
+            deviations[name].append(np.abs(sim.measured_pose(name) - sim.true_pose(name)))
+    for name, bound in (('robot1', (0.01, 0.01, 0.02)), ('robot2', (0.03, 0.03, 0.04))):
+        largest = np.max(np.array(deviations[name]), axis=0)
+        assert np.all(largest <= np.array(bound) + 1e-12), (name, largest)
+        assert np.all(largest >= 0.9 * np.array(bound)), (name, largest)
+    # The initial-error box is each type's: robot2's draws may exceed robot1's box.
+    offsets = []
+    for seed in range(40):
+        start = FleetSimulator(scenario, trajectories, seed).initial_error('robot2')
+        offsets.append(np.abs(start))
+    assert np.max(np.array(offsets), axis=0)[0] > 0.1
+    assert np.all(np.max(np.array(offsets), axis=0) <= [0.2, 0.25, math.radians(12.0)])

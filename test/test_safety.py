@@ -182,6 +182,16 @@ def test_distance_faults_are_strict() -> None:
         distance_faults(pairs, [1.0], 0.8602)
 
 
+def test_distance_faults_of_a_mixed_fleet_use_each_pair_distance() -> None:
+    """gamma_i + gamma_j per pair: 0.95 m is a fault for a large pair, not for a small one."""
+    gammas = {'robot1': 0.43, 'robot2': 0.57, 'robot3': 0.43}
+    pairs = [('robot1', 'robot2'), ('robot1', 'robot3'), ('robot2', 'robot3')]
+    faults = distance_faults(pairs, [0.95, 0.95, 1.0],
+                             lambda a, b: gammas[a] + gammas[b])
+    assert [(f.subject, f.value, f.limit) for f in faults] == [
+        ('robot1-robot2', 0.95, 1.0)]
+
+
 # ---------------------------------------------------------------- decisions
 
 def test_decide_distance_stops_the_pair_and_holds_their_neighbours() -> None:

@@ -209,10 +209,16 @@ class MonitorNode(Node):
         refuse_unknown_parameters(self, KNOWN_PARAMETERS)
         settings = {name: check_parameter(name, values[name]) for name in DEFAULTS}
         self._data = delays_from_node(self, kwargs.get('cli_args'))
-        self._radius = footprint_radius(self._data.gamma)
-        self._violations = ViolationTracker(self._data.safety_distance)
         robots = self._data.robots
+        # A mixed fleet: each robot's own footprint, each pair's gamma_i + gamma_j.
+        self._radius = {robot: footprint_radius(self._data.gamma_of(robot))
+                        for robot in robots}
         self._pairs = [(a, b) for i, a in enumerate(robots) for b in robots[i + 1:]]
+        self._pair_limits = {f'{a}-{b}': self._data.pair_safety_distance(a, b)
+                             for a, b in self._pairs}
+        # One robot has no pair: its own 2 gamma stands for the (unused) bound.
+        self._violations = ViolationTracker(self._pair_limits if self._pairs
+                                            else 2.0 * self._data.gamma_of(robots[0]))
         self._supervisor = SafetySupervisor(self._data, settings['stop_scope'],
                                             settings['input_timeout'],
                                             settings['tube_level_limit'])
@@ -227,6 +233,9 @@ class MonitorNode(Node):
                                             settings['path_max_points']) for robot in robots}
         self.rounds = 0
         self.min_distance = math.nan
+        #: (distance, safety distance) of the last round's pair with the least margin: the
+        #: health's figures (the closest pair and 2 gamma in a single-type fleet).
+        self._tightest = (math.nan, self._violations.safety_distance)
         self._pose_checks = {robot: StampCheck() for robot in robots}
         self._pose_warned: set[tuple[str, str]] = set()
         self._binding = TrackerBinding(settings['input_timeout'])
@@ -260,8 +269,15 @@ class MonitorNode(Node):
         self._publish_stop_flags()
         mode = 'zero commands' if self._stop_enabled else 'advisory only (safety_stop false)'
         self.get_logger().info(f'monitoring {len(robots)} robots, safety distance '
-                               f'{self._data.safety_distance:.4f} m; safety stop: {mode}, '
+                               f'{self._safety_text()}; safety stop: {mode}, '
                                f'scope {settings["stop_scope"]}')
+
+    def _safety_text(self) -> str:
+        """Say the safety distance: one number, or the range of a mixed fleet's pairs."""
+        limits = sorted(set(self._pair_limits.values())) or [self._violations.safety_distance]
+        if len(limits) == 1:
+            return f'{limits[0]:.4f} m'
+        return f'{limits[0]:.4f}-{limits[-1]:.4f} m (gamma_i + gamma_j per pair)'
 
     # ------------------------------------------------------------------ parameters
 
@@ -384,6 +400,8 @@ class MonitorNode(Node):
                                                   stride=len(labels))]
         self._distances_pub.publish(message)
         self.min_distance = minimum_distance(distances)
+        if len(labels):
+            self._tightest = self._violations.tightest(labels, distances)
         self._min_pub.publish(Float64(data=self.min_distance))
         self.rounds += 1
         self._supervisor.update_distances(self._pairs, distances)
@@ -392,7 +410,7 @@ class MonitorNode(Node):
             if event.began:
                 self.get_logger().warning(
                     f'safety distance violated: {event.pair} at {event.distance:.4f} m < '
-                    f'{self._data.safety_distance:.4f} m (t = {t:.3f} s)')
+                    f'{self._violations.limit(event.pair):.4f} m (t = {t:.3f} s)')
             else:
                 self.get_logger().info(
                     f'safety distance restored: {event.pair} at {event.distance:.4f} m '
@@ -477,7 +495,7 @@ class MonitorNode(Node):
         """Return the monitor's /diagnostics status: minimum distance and alarms."""
         decision = self.decision
         condition = MonitorCondition(
-            min_distance=self.min_distance, safety_distance=self._data.safety_distance,
+            min_distance=self._tightest[0], safety_distance=self._tightest[1],
             rounds=self.rounds, alarm=bool(decision.alarm),
             alarm_message=alarm_message(decision), reasons=tuple(decision.reasons),
             stopped=tuple(self._stopping()), held=tuple(decision.hold),
@@ -522,7 +540,7 @@ class MonitorNode(Node):
             if pose is not None:
                 foot = self._marker(Marker.CYLINDER, 'footprint', index, colour, 0.3, stamp)
                 foot.pose.position.x, foot.pose.position.y = pose[0], pose[1]
-                foot.scale.x = foot.scale.y = 2.0 * self._radius
+                foot.scale.x = foot.scale.y = 2.0 * self._radius[robot]
                 foot.scale.z = 0.02
                 markers.append(foot)
             plan = self._plans[robot]
@@ -533,7 +551,7 @@ class MonitorNode(Node):
                 tube = self._marker(Marker.LINE_STRIP, 'tube', index, colour, 0.9, stamp)
                 tube.scale.x = 0.02
                 tube.points = [Point(x=float(px), y=float(py)) for px, py in tube_ellipse(
-                    self._data.tube.xy_shape, level, heading, centre)]
+                    self._data.tube_of(robot).xy_shape, level, heading, centre)]
                 markers.append(tube)
                 planned = self._marker(Marker.LINE_STRIP, 'planned', index, colour, 0.5,
                                        stamp)

@@ -275,9 +275,9 @@ class Simulation(Node):
                 f'the delays file was computed for scenario digest '
                 f'{config.delays.scenario_digest[:12]}, not for {config.scenario.source} '
                 f'({config.scenario.digest[:12]}); the guarantees may not hold')
-        if abs(config.scenario.control.sampling_time - config.delays.sampling_time) > 1e-12:
+        if abs(config.scenario.sampling_time - config.delays.sampling_time) > 1e-12:
             self.get_logger().warning(
-                f'the scenario sampling time {config.scenario.control.sampling_time:g} s '
+                f'the scenario sampling time {config.scenario.sampling_time:g} s '
                 f'differs from the delays file\'s {config.delays.sampling_time:g} s; '
                 'publishing at the delays file\'s')
         self.simulator = FleetSimulator(
@@ -312,10 +312,6 @@ class Simulation(Node):
         self.safety_stopped: set[str] = set()
         self._odom_msg: dict[str, Odometry] = {}
         self._pose_msg: dict[str, PoseStamped] = {}
-        noise = config.scenario.control
-        covariance = [0.0] * 36
-        covariance[0] = covariance[7] = noise.noise_xy ** 2 / 3.0    # uniform noise variance
-        covariance[35] = noise.noise_theta ** 2 / 3.0
         cmd_type = TwistStamped if config.cmd_vel_stamped else Twist
         for robot in config.robots:
             self._odom_pub[robot] = self.create_publisher(
@@ -325,7 +321,10 @@ class Simulation(Node):
             odom = Odometry()
             odom.header.frame_id = f'{robot}/odom'
             odom.child_frame_id = f'{robot}/base_link'
-            odom.pose.covariance = covariance
+            kind = (config.scenario.robot_type_of(robot) if config.scenario.mixed
+                    else config.scenario)             # a mixed fleet: the robot's own type
+            odom.pose.covariance = odometry_covariance(kind.control.noise_xy,
+                                                       kind.control.noise_theta)
             self._odom_msg[robot] = odom
             pose = PoseStamped()
             pose.header.frame_id = 'map'
@@ -550,6 +549,19 @@ class Simulation(Node):
             return
         if self.config.pacing == 'lockstep' and self._ready():
             self._free_run.reset()   # nobody to wait for: step again after other callbacks
+
+
+def odometry_covariance(noise_xy: float, noise_theta: float) -> list[float]:
+    """
+    Return the row-major 6x6 pose covariance of odometry with uniform bounded noise.
+
+    The simulator adds noise uniform in ``[-b, b]`` per axis, whose variance is ``b^2 / 3``
+    (x, y: ``noise_xy``; yaw: ``noise_theta``); the other entries are zero.
+    """
+    covariance = [0.0] * 36
+    covariance[0] = covariance[7] = noise_xy ** 2 / 3.0
+    covariance[35] = noise_theta ** 2 / 3.0
+    return covariance
 
 
 def _fill_pose(pose: Any, q: Any) -> None:

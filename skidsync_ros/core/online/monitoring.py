@@ -147,14 +147,18 @@ class ViolationTracker:
     """
     Report each violation of the safety distance once.
 
-    A violation of a pair begins when its distance drops below ``safety_distance`` and
-    ends when the distance is back at or above it. Within a violation the tracker keeps
+    A violation of a pair begins when its distance drops below the pair's safety distance
+    and ends when the distance is back at or above it. Within a violation the tracker keeps
     the smallest distance seen.
     """
 
-    def __init__(self, safety_distance: float) -> None:
+    def __init__(self, safety_distance: float | Mapping[str, float]) -> None:
         """
-        Watch for distances below ``safety_distance`` (2 gamma, metres).
+        Watch for distances below ``safety_distance``, metres.
+
+        One number for every pair (2 gamma, a single-type fleet), or one per pair label
+        (``gamma_i + gamma_j`` in a mixed fleet; a label not in the mapping is refused by
+        :meth:`update`).
 
         Raises
         ------
@@ -162,17 +166,45 @@ class ViolationTracker:
             a safety distance that is not a finite positive number.
 
         """
-        if not (math.isfinite(safety_distance) and safety_distance > 0):
-            raise InputError(f'expected safety_distance > 0, got {safety_distance}',
-                             key='safety_distance')
-        self.safety_distance = float(safety_distance)
+        limits = (dict(safety_distance) if isinstance(safety_distance, Mapping)
+                  else {'': safety_distance})
+        for label, limit in limits.items():
+            if not (math.isfinite(limit) and limit > 0):
+                raise InputError(f'expected safety_distance > 0, got {limit}'
+                                 + (f' for pair {label}' if label else ''),
+                                 key='safety_distance')
+        self._limits = {label: float(limit) for label, limit in limits.items()}
+        #: The smallest safety distance of any pair (the only one of a single-type fleet).
+        self.safety_distance = min(self._limits.values())
         self._active: dict[str, float] = {}
         self.count = 0
+
+    def limit(self, label: str) -> float:
+        """Return the safety distance of pair ``label``, metres."""
+        if '' in self._limits:
+            return self._limits['']
+        if label not in self._limits:
+            raise InputError(f'no safety distance for pair {label!r}; known: '
+                             f'{", ".join(self._limits)}', key='safety_distance')
+        return self._limits[label]
 
     @property
     def active(self) -> dict[str, float]:
         """Pairs currently in violation, with their smallest distance so far."""
         return dict(self._active)
+
+    def tightest(self, labels: Sequence[str], distances: Sequence[float]
+                 ) -> tuple[float, float]:
+        """
+        Return (distance, safety distance) of the pair with the least margin.
+
+        The margin is ``distance - limit``; in a single-type fleet that pair is the closest
+        one, in a mixed fleet it may be another.
+        """
+        margins = [float(distance) - self.limit(label)
+                   for label, distance in zip(labels, distances)]
+        worst = int(np.argmin(margins))
+        return float(distances[worst]), self.limit(labels[worst])
 
     def update(self, labels: Sequence[str], distances: Sequence[float],
                time: float = math.nan) -> list[ViolationEvent]:
@@ -183,7 +215,7 @@ class ViolationTracker:
         events = []
         for label, distance in zip(labels, distances):
             distance = float(distance)
-            if distance < self.safety_distance:
+            if distance < self.limit(label):
                 if label not in self._active:
                     self._active[label] = distance
                     self.count += 1

@@ -131,8 +131,9 @@ def along_track_extent(data: DelaysData, robot: str, tau: float) -> float:
     track), ``c(tau)`` the guaranteed level of ``xi' P xi`` and the margin the
     inter-sample and noise margin of the delays file.
     """
-    return (math.sqrt(data.level_at(robot, tau) * float(data.tube.xy_shape[0, 0]))
-            + float(data.tube.margin))
+    tube = data.tube_of(robot)                  # its own type's tube in a mixed fleet
+    return (math.sqrt(data.level_at(robot, tau) * float(tube.xy_shape[0, 0]))
+            + float(tube.margin))
 
 
 @dataclass(frozen=True)
@@ -201,7 +202,8 @@ class Fault:
         the measured quantity: distance (m), tube level, progress lag (m), or the
             silence (s); NaN when there is none (``stale_odom``, ``tracker_fault``).
     limit
-        the bound it broke (2 gamma, 1, the along-track extent, the timeout).
+        the bound it broke (the pair's safety distance, 1, the along-track extent, the
+            timeout).
 
     """
 
@@ -227,9 +229,13 @@ class Fault:
 
 
 def distance_faults(pairs: Sequence[tuple[str, str]], distances: Sequence[float],
-                    safety_distance: float) -> list[Fault]:
+                    safety_distance: float | Callable[[str, str], float]) -> list[Fault]:
     """
-    One ``distance`` fault per pair strictly closer than ``safety_distance``.
+    One ``distance`` fault per pair strictly closer than its safety distance.
+
+    ``safety_distance`` is one number for every pair (2 gamma) or a function of the pair
+    (``DelaysData.pair_safety_distance``: ``gamma_i + gamma_j`` in a mixed fleet); the
+    fault's bound is the pair's.
 
     ``pairs`` are (robotA, robotB) in the order of
     :func:`skidsync_ros.core.online.monitoring.pair_labels`; a fault's subject is the label
@@ -244,10 +250,19 @@ def distance_faults(pairs: Sequence[tuple[str, str]], distances: Sequence[float]
     if len(pairs) != len(distances):
         raise InputError(f'expected one distance per pair, got {len(distances)} for '
                          f'{len(pairs)} pairs')
-    return [Fault(DISTANCE, f'{first}-{second}', (first, second), float(distance),
-                  float(safety_distance))
-            for (first, second), distance in zip(pairs, distances)
-            if float(distance) < safety_distance]
+
+    def limit(first: str, second: str) -> float:
+        if callable(safety_distance):
+            return float(safety_distance(first, second))
+        return float(safety_distance)
+
+    faults = []
+    for (first, second), distance in zip(pairs, distances):
+        bound = limit(first, second)
+        if float(distance) < bound:
+            faults.append(Fault(DISTANCE, f'{first}-{second}', (first, second),
+                                float(distance), bound))
+    return faults
 
 
 def tracker_faults(data: DelaysData, robot: str, report: TrackerReport,
@@ -548,7 +563,7 @@ class SafetySupervisor:
             self._check_robot(first)
             self._check_robot(second)
         self._distance_faults = distance_faults(pairs, distances,
-                                                self._data.safety_distance)
+                                                self._data.pair_safety_distance)
 
     def update_tube_level(self, robot: str, value: float) -> None:
         """Take the latest ``/<robot>/tube_level`` (non-finite values are ignored)."""

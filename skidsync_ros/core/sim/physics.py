@@ -256,6 +256,9 @@ class _Robot:
     initial_error: tuple[float, float, float]
     delay_rng: np.random.Generator
     noise_rng: np.random.Generator
+    track_gauge: float                   # its type's G (eq. 5)
+    max_delay: float                     # its type's tau_max, s
+    noise: np.ndarray                    # its type's odometry noise bounds (x, y, theta)
     pending: list[tuple[float, int, float, float]] = field(default_factory=list)
     command: tuple[int, float, float] = (-1, 0.0, 0.0)   # seq, v_hat, w_hat (applied)
     sequence: int = 0
@@ -272,7 +275,8 @@ class FleetSimulator:
     Parameters
     ----------
     scenario
-        geometry (track gauge G), control (max_delay, noise) and environment.
+        geometry (track gauge G), control (max_delay, noise) and environment; in a
+            mixed fleet each robot's own type's (``Scenario.robot_type_of``).
     trajectories
         robot -> its timed reference; only the first waypoint and segment
             heading are used (initial pose). May have more waypoints than the scenario.
@@ -327,15 +331,12 @@ class FleetSimulator:
         self.slip_mode = slip_mode
         self.delay_mode = delay_mode
         self.physics_step = float(physics_step)
-        self.track_gauge = scenario.geometry.track_gauge
-        self.max_delay = scenario.control.max_delay
-        self.noise = np.array([scenario.control.noise_xy, scenario.control.noise_xy,
-                               scenario.control.noise_theta])
         self.field = SlipField(scenario, self.seed, slip_mode)
         self.time = 0.0
         self._robots: dict[str, _Robot] = {}
-        box = np.asarray(scenario.initial_error, dtype=float)
         for name in names:
+            kind = scenario.robot_type_of(name) if scenario.mixed else scenario
+            box = np.asarray(kind.initial_error, dtype=float)
             traj = trajectories[name]
             error = (stream(self.seed, 'initial', name).uniform(-1.0, 1.0, 3) * box
                      if initial_error else np.zeros(3))
@@ -346,7 +347,10 @@ class FleetSimulator:
                                  wrap_angle(heading + float(error[2]))],
                 initial_error=(float(error[0]), float(error[1]), float(error[2])),
                 delay_rng=stream(self.seed, 'delay', name),
-                noise_rng=stream(self.seed, 'noise', name))
+                noise_rng=stream(self.seed, 'noise', name),
+                track_gauge=kind.geometry.track_gauge, max_delay=kind.control.max_delay,
+                noise=np.array([kind.control.noise_xy, kind.control.noise_xy,
+                                kind.control.noise_theta]))
         for robot in self._robots.values():
             self._refresh(robot)
 
@@ -377,7 +381,7 @@ class FleetSimulator:
         """
         state = self._robot(robot)
         if state.measured is None or abs(state.measured[0] - self.time) > TIME_EPS:
-            noise = state.noise_rng.uniform(-1.0, 1.0, 3) * self.noise
+            noise = state.noise_rng.uniform(-1.0, 1.0, 3) * state.noise
             pose = np.array(state.pose) + noise
             pose[2] = wrap_angle(float(pose[2]))
             state.measured = (self.time, pose)
@@ -387,7 +391,7 @@ class FleetSimulator:
         """Return the actual [v, w] of the robot now: the applied command through eq. 5."""
         state = self._robot(robot)
         _, v_hat, w_hat = state.command
-        return applied_velocity(v_hat, w_hat, state.mu[0], state.mu[1], self.track_gauge)
+        return applied_velocity(v_hat, w_hat, state.mu[0], state.mu[1], state.track_gauge)
 
     def commanded_velocity(self, robot: str) -> tuple[float, float]:
         """Return the desired [v_hat, w_hat] that the actuator applies now (delayed)."""
@@ -425,9 +429,9 @@ class FleetSimulator:
             raise InputError(f'command time {received!r} s is earlier than the simulation '
                              f'time {self.time:.9g} s', robot=robot)
         if self.delay_mode == 'max':
-            tau = self.max_delay
+            tau = state.max_delay
         else:
-            tau = float(state.delay_rng.uniform(0.0, self.max_delay))
+            tau = float(state.delay_rng.uniform(0.0, state.max_delay))
         arrival = max(received, self.time) + tau
         bisect.insort(state.pending, (arrival, state.sequence, float(v), float(w)))
         state.sequence += 1
@@ -482,7 +486,7 @@ class FleetSimulator:
         h = self.physics_step
         now = start
         x, y, theta = state.pose
-        gauge = self.track_gauge
+        gauge = state.track_gauge
         while now < target - TIME_EPS:
             self._arrivals(state, now)
             cell = self._cell(now)
