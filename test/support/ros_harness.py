@@ -62,7 +62,7 @@ from skidsync_ros.nodes.rosconv import nanoseconds_from_seconds, stamp_from_seco
 #: process started), so a new test widens its file's range here.
 DOMAIN_RANGES: dict[str, tuple[int, ...]] = {
     'test_tracker_node': tuple(range(60, 70)),
-    'test_monitor_node': (*range(100, 105), 121),
+    'test_monitor_node': (*range(100, 105), 121, 97),
     'test_faults': tuple(range(105, 114)),
     'test_ros_harness': (180,),
     'test_coordinator': (*range(20, 30), 93, 94, 95),
