@@ -35,9 +35,12 @@ of a configuration is the yaw cap (rad/s; default the feedback's share of the ya
 limit). ``capped`` prints the linear and the nonlinear verdicts (``--variant``);
 ``scheduled`` the idealised speed-scheduled gain (vertices ``vD -+ speed cap``, zero
 slip; ``--spread`` overrides the vertices, ``--no-remainders`` drops the remainders).
-``--adversarial`` runs :func:`skidsync_ros.core.offline.nonlinear_check.adversarial_check`
-(16 seeded starts plus the linear worst case, 200 L-BFGS-B iterations) on every tube
-found, at level 1 and the level cap::
+``--lyapunov switched|neighbours|frozen`` with ``--vertices N`` gives each of N grid
+speeds its own Q (form (b), necessary conditions: every pair, pairs one grid step apart,
+or each speed on its own). ``--adversarial`` runs
+:func:`skidsync_ros.core.offline.nonlinear_check.adversarial_check` (16 seeded starts
+plus the linear worst case, 200 L-BFGS-B iterations) on every tube found, at level 1 and
+the level cap::
 
     .venv/bin/python scripts/probe_nonlinear_lmi.py --form capped --lambdas 0.97,0.98 \
         --adversarial 0,20,0.1,3,0.3
@@ -105,7 +108,7 @@ def parse_config(text: str) -> tuple[float, ...]:
 
 def probe_margin(scenario: Scenario, config: tuple[float, ...], form: str, nonlinear: bool,
                  lambdas: Sequence[float], adversarial: bool, spread: Optional[float],
-                 remainders: bool) -> None:
+                 remainders: bool, vertices: int = 2, lyapunov: str = 'common') -> None:
     """Print the margin verdict of one form per lambda (and the adversarial search)."""
     band, heading, speed, level = config[:4]
     changed = scheduled_tube.with_slip_band(scenario, band)
@@ -118,9 +121,11 @@ def probe_margin(scenario: Scenario, config: tuple[float, ...], form: str, nonli
         name = 'capped ' + ('nonlinear' if nonlinear else 'linear')
     else:
         synthesizer = scheduled_tube.scheduled_relaxation(
-            changed, caps, level, NOISE_COMMAND, speed_spread=spread, remainders=remainders)
+            changed, caps, level, NOISE_COMMAND, speed_spread=spread, remainders=remainders,
+            vertices=vertices, lyapunov=lyapunov)
         name = (f'scheduled (spread {speed if spread is None else spread:g} m/s, '
-                f'{"with" if remainders else "without"} remainders)')
+                f'{"with" if remainders else "without"} remainders, {lyapunov} Q'
+                + ('' if lyapunov == 'common' else f', {vertices} grid speeds') + ')')
     label = (f'slip {band:.3f}, |e_theta| <= {math.degrees(heading):.0f} deg, '
              f'|dv| <= {speed:.3f} m/s, |dw| <= {yaw:.3f} rad/s, level cap {level:g}, '
              f'{name}')
@@ -157,6 +162,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--adversarial', action='store_true')
     parser.add_argument('--spread', type=float, default=None)
     parser.add_argument('--no-remainders', action='store_true')
+    parser.add_argument('--lyapunov', choices=('common', 'switched', 'neighbours', 'frozen'),
+                        default='common', help='scheduled form: one Q or one per grid speed')
+    parser.add_argument('--vertices', type=int, default=2, help='grid speeds (scheduled)')
     parser.add_argument('configs', nargs='+', type=parse_config,
                         metavar='slip_band,heading_cap_deg,speed_cap,level_cap[,yaw_cap]')
     args = parser.parse_args(argv)
@@ -169,7 +177,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         for config in args.configs:
             for nonlinear in (variants if args.form == 'capped' else (True,)):
                 probe_margin(scenario, config, args.form, nonlinear, lambdas,
-                             args.adversarial, args.spread, not args.no_remainders)
+                             args.adversarial, args.spread, not args.no_remainders,
+                             args.vertices, args.lyapunov)
         return 0
     grid = ', '.join(f'{lam:g}' for lam in scenario.tube.lambda_grid)
     print(f'scenario {scenario.name}, lambda grid [{grid}], delay-consistent departure')

@@ -172,3 +172,29 @@ def test_an_exactly_known_speed_does_not_rescue_a_spread_of_a_tenth(still: objec
     status, margin, _ = synthesizer.solve(LAMBDA)
     assert status == 'optimal'
     assert margin is not None and margin > 0.0
+
+
+def test_a_shape_per_grid_speed_without_spread_is_the_linear_problem(
+        still: object, linear_capped: tuple) -> None:
+    """Cross-check of the shape indices: two frozen copies of one speed give the same t*."""
+    synthesizer = st.scheduled_relaxation(still, CAPS, LEVEL_CAP, speed_spread=0.0,
+                                          remainders=False, lyapunov='frozen')
+    assert len(synthesizer.qs) == 2
+    status, margin, _ = synthesizer.solve(LAMBDA)
+    assert status == 'optimal'
+    assert margin == pytest.approx(linear_capped[1], rel=1e-3)
+
+
+def test_each_speed_on_its_own_already_fails_for_a_spread_of_a_tenth(still: object) -> None:
+    """Form (b), necessary condition: own Q and K per speed, no variation: t* > 0 at 0.97."""
+    synthesizer = st.scheduled_relaxation(still, CAPS, LEVEL_CAP, speed_spread=0.1,
+                                          remainders=False, lyapunov='frozen')
+    status, margin, _ = synthesizer.solve(LAMBDA)
+    assert status == 'optimal'
+    assert margin is not None and margin > 0.0
+
+
+def test_an_unknown_lyapunov_form_is_refused(still: object) -> None:
+    """A typo in the form is an error, not the common Q."""
+    with pytest.raises(ValueError, match='lyapunov'):
+        st.scheduled_relaxation(still, CAPS, LEVEL_CAP, lyapunov='shared')

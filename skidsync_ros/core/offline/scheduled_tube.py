@@ -310,35 +310,70 @@ class MarginSynthesizer:
                  level_max: float, departure_states: Sequence[np.ndarray],
                  lmi_models: Sequence[AugmentedErrorModel], objective: str = 'margin',
                  fixed_gain: Optional[np.ndarray] = None,
-                 gain_of_model: Optional[Sequence[int]] = None) -> None:
+                 gain_of_model: Optional[Sequence[int]] = None,
+                 shape_of_model: Optional[Sequence[tuple[int, int]]] = None) -> None:
         """
         Build the problem (lambda is a Parameter).
 
         ``fixed_gain``: K given, ``Y = K Q``. ``gain_of_model``: for a gain scheduled on a
         parameter (form (a) of issue 10), the index of the vertex gain ``Y_i = K_i Q`` each
         LMI model uses (default: one gain for all); the input box holds for every ``K_i``.
+        ``shape_of_model``: for a parameter-dependent Lyapunov function (form (b)), the
+        indices ``(i, j)`` of the shapes ``Q_i`` (now) and ``Q_j`` (next period) of each
+        LMI model: ``V = xi' Q_i^-1 xi`` at the parameter's vertex i must contract into
+        ``xi' Q_j^-1 xi`` (default: one Q). Then ``Y_g = K_g Q_i`` with g the model's
+        gain, so a gain index must always be used with the same shape; the boxes, the
+        initial and the departure states hold for every ``Q_i``.
         """
         self.model = model
         self.lmi_models = tuple(lmi_models)
         self.level_max = float(level_max)
         n = model.state_dim
         self.lam = cp.Parameter(nonneg=True, value=0.95)
-        self.q = cp.Variable((n, n), symmetric=True)
         groups = tuple(gain_of_model) if gain_of_model is not None else (0,) * len(lmi_models)
+        shapes = (tuple(shape_of_model) if shape_of_model is not None
+                  else ((0, 0),) * len(lmi_models))
+        self.qs = [cp.Variable((n, n), symmetric=True)
+                   for _ in range(1 + max(max(pair) for pair in shapes))]
+        self.q = self.qs[0]
+        shape_of_gain = {group: now for group, (now, _) in zip(groups, shapes)}
+        if len(shape_of_gain) != len(set(groups)) or any(
+                shape_of_gain[group] != now for group, (now, _) in zip(groups, shapes)):
+            raise ValueError('every gain must be used with one shape')
         self.ys = [cp.Variable((2, n)) if fixed_gain is None
-                   else np.asarray(fixed_gain, dtype=float) @ self.q
-                   for _ in range(max(groups) + 1)]
+                   else np.asarray(fixed_gain, dtype=float) @ self.qs[shape_of_gain[group]]
+                   for group in range(max(groups) + 1)]
         self.y = self.ys[0]
         self.margin = cp.Variable()
         self.mus: list[list[cp.Variable]] = []
         self.scalings: list[list[cp.Variable]] = []
-        q = self.q
-        constraints = [q >> 1e-9 * np.eye(n)]
-        for lmi_model, group in zip(self.lmi_models, groups):
-            constraints += self._invariance(lmi_model, self.ys[group])
+        constraints = [q >> 1e-9 * np.eye(n) for q in self.qs]
+        for lmi_model, group, (now, later) in zip(self.lmi_models, groups, shapes):
+            constraints += self._invariance(lmi_model, self.ys[group], self.qs[now],
+                                            self.qs[later])
+        for q in self.qs:
+            constraints += self._set_constraints(q, shape_of_gain, error_box, input_box,
+                                                 initial_states, departure_states)
+        if objective == 'margin':
+            # Bounded below so that the problem has a finite optimum.
+            constraints.append(self.margin >= -1.0)
+            goal = cp.Minimize(self.margin)
+        else:
+            constraints.append(self.margin <= 0.0)
+            goal = cp.Minimize(sum(cp.trace(q[:2, :2]) for q in self.qs))
+        self.problem = cp.Problem(goal, constraints)
+
+    def _set_constraints(self, q: cp.Variable, shape_of_gain: dict[int, int],
+                         error_box: Sequence[float], input_box: Sequence[float],
+                         initial_states: Sequence[np.ndarray],
+                         departure_states: Sequence[np.ndarray]) -> list[cp.Constraint]:
+        """Return the boxes, initial and departure states on one shape (module docstring)."""
+        index = next(i for i, candidate in enumerate(self.qs) if candidate is q)
+        ys = [y for group, y in enumerate(self.ys) if shape_of_gain.get(group) == index]
+        constraints: list[cp.Constraint] = []
         for axis, bound in enumerate(error_box):
             constraints.append(self.level_max * q[axis, axis] <= bound ** 2)
-        for y in self.ys:
+        for y in ys:
             for row, bound in enumerate(input_box):
                 constraints.append(_sym(cp.bmat([[np.array([[bound ** 2 / self.level_max]]),
                                                   y[row:row + 1, :]],
@@ -352,18 +387,11 @@ class MarginSynthesizer:
             cap = self.level_max * (1.0 - tube_module.DEPARTURE_MARGIN)
             constraints.append(_sym(cp.bmat([[cap * np.ones((1, 1)), column.T],
                                              [column, q]])) >> 0)
-        if objective == 'margin':
-            # Bounded below so that the problem has a finite optimum.
-            constraints.append(self.margin >= -1.0)
-            goal = cp.Minimize(self.margin)
-        else:
-            constraints.append(self.margin <= 0.0)
-            goal = cp.Minimize(cp.trace(q[:2, :2]))
-        self.problem = cp.Problem(goal, constraints)
+        return constraints
 
-    def _invariance(self, model: AugmentedErrorModel, y: cp.Expression
-                    ) -> list[cp.Constraint]:
-        q, n = self.q, model.state_dim
+    def _invariance(self, model: AugmentedErrorModel, y: cp.Expression, q: cp.Variable,
+                    q_next: cp.Variable) -> list[cp.Constraint]:
+        n = model.state_dim
         mus = [cp.Variable(nonneg=True) for _ in model.disturbances]
         scalings = [cp.Variable((blk.c_xi.shape[0], blk.c_xi.shape[0]), PSD=True)
                     for blk in model.blocks]
@@ -393,7 +421,7 @@ class MarginSynthesizer:
                     put(index, g_index, blk.c_u[:, [group.input_channel]] @ root)
             put(index, index, scaling)
             spread = spread + blk.b_p @ scaling @ blk.b_p.T
-        put(nxt, nxt, q - spread)
+        put(nxt, nxt, q_next - spread)
         size = sum(sizes)
         return [_sym(cp.bmat(grid)) + self.margin * np.eye(size) >> 0,
                 self.lam + sum(mus) <= 1.0]
@@ -434,7 +462,8 @@ class MarginSynthesizer:
 def scheduled_relaxation(scenario: Scenario, caps: SignalCaps, level_cap: float,
                          noise: Sequence[float] = (0.002, 0.01),
                          speed_spread: Optional[float] = None,
-                         remainders: bool = True) -> MarginSynthesizer:
+                         remainders: bool = True, vertices: int = 2,
+                         lyapunov: str = 'common') -> MarginSynthesizer:
     """
     Build the LMIs of an *idealised* speed-scheduled gain (form (a) of issue 10), zero slip.
 
@@ -451,6 +480,15 @@ def scheduled_relaxation(scenario: Scenario, caps: SignalCaps, level_cap: float,
     ``speed_spread`` (default ``caps.speed``) sets the vertices ``vD -+ spread`` and
     ``remainders=False`` drops the remainders (both for cross-checks: with no spread and
     no remainders this is the linear capped problem).
+
+    ``lyapunov`` (form (b)): ``'common'`` one Q; ``'switched'`` one ``Q_i`` per vertex of
+    a grid of ``vertices`` speeds and the LMI for every pair (the speed may jump between
+    any two grid speeds from one period to the next); ``'neighbours'`` the pairs at most
+    one grid step apart (a rate bound of one step per period); ``'frozen'`` only the pairs
+    ``(i, i)`` (each speed constant for ever: every grid speed on its own). The grid versions are
+    necessary conditions for a parameter-dependent V over the interval (the grid speeds are
+    admissible), not sufficient ones: a verdict of infeasibility rules the form out for
+    that rate bound, feasibility does not certify between grid points.
     """
     if scenario.control.slip_band != 0.0:
         raise ValueError('the scheduled relaxation is written for zero slip')
@@ -460,17 +498,36 @@ def scheduled_relaxation(scenario: Scenario, caps: SignalCaps, level_cap: float,
     base = tube_module.scenario_model(scenario, noise)
     models, groups = [], []
     spread = caps.speed if speed_spread is None else float(speed_spread)
-    for index, speed in enumerate((scenario.nominal_speed - spread,
-                                   scenario.nominal_speed + spread)):
-        vertex = slip_vertex_models(control.sampling_time, speed,
+    speeds = scenario.nominal_speed + spread * np.linspace(-1.0, 1.0, max(2, int(vertices)))
+    vertex_models = []
+    for speed in speeds:
+        vertex = slip_vertex_models(control.sampling_time, float(speed),
                                     scenario.geometry.track_gauge, control.max_delay, 0.0,
                                     noise, turn_rate=tube_cfg.max_turn_rate,
                                     input_bound_v=inputs[0], input_bound_w=inputs[1])
         residual = SignalBounds(speed_deviation=0.0, yaw_deviation=caps.yaw + noise[1],
                                 heading=caps.heading)
-        for model in (with_nonlinear_terms(vertex, residual) if remainders else vertex):
-            models.append(fold_excursions(model))
-            groups.append(index)
+        vertex_models.append([fold_excursions(model) for model in
+                              (with_nonlinear_terms(vertex, residual) if remainders
+                               else vertex)])
+    count = len(speeds)
+    if lyapunov == 'common':
+        pairs = [(i, 0) for i in range(count)]
+    elif lyapunov == 'switched':
+        pairs = [(i, j) for i in range(count) for j in range(count)]
+    elif lyapunov == 'neighbours':
+        pairs = [(i, j) for i in range(count) for j in range(count) if abs(i - j) <= 1]
+    elif lyapunov == 'frozen':
+        pairs = [(i, i) for i in range(count)]
+    else:
+        raise ValueError('expected lyapunov common, switched, neighbours or frozen, got '
+                         f'{lyapunov!r}')
+    models, groups, shapes = [], [], []
+    for i, j in pairs:
+        for model in vertex_models[i]:
+            models.append(model)
+            groups.append(i)
+            shapes.append((0, 0) if lyapunov == 'common' else (i, j))
     limits = scenario.limits.error_box
     box = [limits[0], limits[1], min(limits[2], caps.heading)]
     for _ in range(base.delay_steps):
@@ -479,4 +536,4 @@ def scheduled_relaxation(scenario: Scenario, caps: SignalCaps, level_cap: float,
         base, box, [min(inputs[0], caps.speed), min(inputs[1], caps.yaw)],
         tube_module.initial_corner_states(base, scenario.initial_error), level_cap,
         delay_consistent_departure(base, scenario.initial_error, 0.0), models, 'margin',
-        gain_of_model=groups)
+        gain_of_model=groups, shape_of_model=shapes)
