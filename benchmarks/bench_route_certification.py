@@ -183,7 +183,7 @@ def answer_of(result: Optional[CertifiedRoute]) -> Answer:
 
 
 def run(counts: list[int], repeats: int, seed: int, baseline: bool, offline: bool,
-        reference: bool = False) -> int:
+        with_cvxpy: bool = False) -> int:
     """Time the certifications (and the baseline, the offline windows); 1 if any differs."""
     types = robot_types()
     rng = np.random.default_rng(seed)
@@ -212,7 +212,7 @@ def run(counts: list[int], repeats: int, seed: int, baseline: bool, offline: boo
             # (prepared, solver, sample name): the fast path, the cvxpy path, the baseline
             runs = [(True, 'direct', ''), (True, 'cvxpy', 'cvxpy_'), (False, 'direct', 'base_')]
             runs = [run for run in runs
-                    if run[2] == '' or (run[2] == 'cvxpy_' and reference)
+                    if run[2] == '' or (run[2] == 'cvxpy_' and with_cvxpy)
                     or (run[2] == 'base_' and baseline)]
             if request % 2:
                 runs.reverse()
@@ -250,7 +250,7 @@ def run(counts: list[int], repeats: int, seed: int, baseline: bool, offline: boo
                           'windows differ from fleet_windows')
                     status = 1
         columns = []
-        for name, wanted in (('cvxpy_', reference), ('base_', baseline)):
+        for name, wanted in (('cvxpy_', with_cvxpy), ('base_', baseline)):
             if wanted:
                 p50 = np.median(samples[name + 'cpu']) / np.median(samples['cpu'])
                 p99 = (np.percentile(samples[name + 'cpu'], 99)

@@ -44,13 +44,18 @@ def _disc_extremes(offset: Sequence[float], dir_i: Sequence[float], dir_j: Seque
     overhead would dominate.
     """
     ox, oy = float(offset[0]), float(offset[1])
-    columns = ((float(dir_i[0]), float(dir_i[1])), (-float(dir_j[0]), -float(dir_j[1])))
+    m00, m10 = float(dir_i[0]), float(dir_i[1])
+    m01, m11 = -float(dir_j[0]), -float(dir_j[1])
+    cost_alpha, cost_beta = cost
     limit = radius * (1.0 + OUTER_PAD) + OUTER_PAD
     limit2 = limit * limit
-    candidates = [(0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)]
+    accept = limit2 * (1.0 + 1e-9)
+    # Box vertices and box-edge points lie in [0, 1]^2; only the ellipse points need the
+    # box test (within OUTER_PAD).
+    inside = [(0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)]
     for axis in (0, 1):             # edges z[axis] = 0 or 1, the other coordinate free
-        fixed_x, fixed_y = columns[axis]
-        slope_x, slope_y = columns[1 - axis]
+        fixed_x, fixed_y = (m00, m10) if axis == 0 else (m01, m11)
+        slope_x, slope_y = (m01, m11) if axis == 0 else (m00, m10)
         a = slope_x * slope_x + slope_y * slope_y
         if a <= 0.0:
             continue
@@ -62,32 +67,35 @@ def _disc_extremes(offset: Sequence[float], dir_i: Sequence[float], dir_j: Seque
             if disc < 0.0:
                 continue
             for root in ((-b - math.sqrt(disc)) / (2.0 * a), (-b + math.sqrt(disc)) / (2.0 * a)):
-                free = min(max(root, 0.0), 1.0)
-                candidates.append((fixed, free) if axis == 0 else (free, fixed))
-    (m00, m10), (m01, m11) = columns
+                free = 0.0 if root < 0.0 else (1.0 if root > 1.0 else root)
+                inside.append((fixed, free) if axis == 0 else (free, fixed))
     determinant = m00 * m11 - m01 * m10
     scale = max(abs(m00), abs(m01), abs(m10), abs(m11))
     if abs(determinant) > 1e-12 * scale * scale and scale > 0.0:
         # z = M^-1 (y - offset) with ||y|| = limit; cost @ z is largest where y || M^-T cost.
         inv00, inv01 = m11 / determinant, -m01 / determinant
         inv10, inv11 = -m10 / determinant, m00 / determinant
-        normal_x = inv00 * cost[0] + inv10 * cost[1]
-        normal_y = inv01 * cost[0] + inv11 * cost[1]
+        normal_x = inv00 * cost_alpha + inv10 * cost_beta
+        normal_y = inv01 * cost_alpha + inv11 * cost_beta
         length = math.hypot(normal_x, normal_y)
         if length > 0.0:
             for sign in (-1.0, 1.0):
                 y_x = sign * limit * normal_x / length - ox
                 y_y = sign * limit * normal_y / length - oy
-                candidates.append((inv00 * y_x + inv01 * y_y, inv10 * y_x + inv11 * y_y))
+                alpha, beta = inv00 * y_x + inv01 * y_y, inv10 * y_x + inv11 * y_y
+                if (-OUTER_PAD <= alpha <= 1.0 + OUTER_PAD
+                        and -OUTER_PAD <= beta <= 1.0 + OUTER_PAD):
+                    inside.append((alpha, beta))
     low, high = math.inf, -math.inf
-    for alpha, beta in candidates:
-        if not (-OUTER_PAD <= alpha <= 1.0 + OUTER_PAD and -OUTER_PAD <= beta <= 1.0 + OUTER_PAD):
-            continue
+    for alpha, beta in inside:
         gap_x = ox + m00 * alpha + m01 * beta
         gap_y = oy + m10 * alpha + m11 * beta
-        if gap_x * gap_x + gap_y * gap_y <= limit2 * (1.0 + 1e-9):
-            value = cost[0] * alpha + cost[1] * beta
-            low, high = min(low, value), max(high, value)
+        if gap_x * gap_x + gap_y * gap_y <= accept:
+            value = cost_alpha * alpha + cost_beta * beta
+            if value < low:
+                low = value
+            if value > high:
+                high = value
     if low > high:
         return None
     return low, high

@@ -1,0 +1,224 @@
+"""
+Benchmark of route mode through the real coordinator: request latency with certification.
+
+Run from the repository root::
+
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python benchmarks/bench_route_service.py
+        [--grants 10 20 50] [--repeats R] [--seed S] 2> /dev/null
+
+(the coordinator logs every grant on stderr; the table goes to stdout).
+
+The coordinator node (``skidsync_ros.nodes.coordinator.Coordinator``, ``mode:=route``,
+the shipped robot type: ``config/paper_delays.yaml`` as its tube file and
+``config/paper_scenario.yaml``, a state file in a temporary directory, sim time) runs in
+this process, spun by an executor in a background thread (DDS domain 117, claimed with the
+experiment tool's lock), with a client node in the same context. For each number N of
+counting grants a new coordinator is started, N robots publish seeded random routes
+(``bench_route_certification.py``'s walks of 10-20 segments in 40 x 40 m) on
+``<robot>/route`` and ask ``<robot>/request_start`` at sim time 600 s (a route that no
+start can serve is drawn again); none departs, so every grant counts. Then a probe robot
+publishes ``--repeats`` new routes, one at a time, the k-th asked at sim time
+``600 + 10^4 k`` s: each request is timed from the call to the answer (wall clock, and the
+CPU time of this whole process: coordinator, executor and client); a granted probe is
+released (``<robot>/release``, untimed) 9000 s later, when it has certainly arrived (a
+grant counts until released, so the N grants count at every request), and the next
+request meets the same N grants. A refused probe (no safe start) is timed and counted.
+The computation per request is the same at every request time (windows against every
+counting grant); only the scheduler's answer depends on it.
+
+Side by side, in the same run, each probe's certification is repeated as a pure call
+(:func:`skidsync_ros.core.online.routes.certify_route` on the grants rebuilt from the
+answers with :func:`~skidsync_ros.core.online.routes.route_grant`), so the service's own
+overhead (messages, the grant book and its state file, plans, /schedule) is the
+difference; the pure call's answer must equal the service's (exit status 1 otherwise).
+"""
+
+from __future__ import annotations
+
+import argparse
+from importlib.util import module_from_spec, spec_from_file_location
+import os
+from pathlib import Path
+import sys
+import tempfile
+import threading
+import time
+from typing import Any
+
+os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+# The test helpers and the route benchmark by their paths (neither directory is a package).
+_SUPPORT = spec_from_file_location('support', ROOT / 'test' / 'support' / '__init__.py')
+sys.modules['support'] = module_from_spec(_SUPPORT)
+_SUPPORT.loader.exec_module(sys.modules['support'])
+_ROUTES = spec_from_file_location('bench_route_certification',
+                                  ROOT / 'benchmarks' / 'bench_route_certification.py')
+routes_bench = module_from_spec(_ROUTES)
+_ROUTES.loader.exec_module(routes_bench)
+
+from skidsync_ros.core.online.grants import parse_message  # noqa: E402
+from skidsync_ros.core.online.routes import (certify_route, route_grant,  # noqa: E402
+                                             RouteGrant)
+from skidsync_ros.core.online.scheduler import NoFeasibleStartError  # noqa: E402
+from support.ros_harness import ThreadedRosHarness  # noqa: E402
+
+#: DDS domain of the run: outside the test files' ranges (DOMAIN_RANGES in
+#: test/support/ros_harness.py), the other benchmarks' and the experiment tool's.
+DOMAIN = 117
+REQUEST_TIME = routes_bench.REQUEST_TIME
+PROBE = 'probe'
+
+
+def route_message(poses: np.ndarray) -> Any:
+    """Build a nav_msgs/Path in the map frame from (x, y) poses."""
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path as PathMsg
+    message = PathMsg()
+    message.header.frame_id = 'map'
+    for x, y in poses:
+        pose = PoseStamped()
+        pose.header.frame_id = 'map'
+        pose.pose.position.x, pose.pose.position.y = float(x), float(y)
+        pose.pose.orientation.w = 1.0
+        message.poses.append(pose)
+    return message
+
+
+class Service(ThreadedRosHarness):
+    """A route-mode coordinator for ``robots`` and a client node, spun in a thread."""
+
+    def __init__(self, robots: list[str], directory: Path) -> None:
+        """Start the coordinator (state file in ``directory``) and the client."""
+        from nav_msgs.msg import Path as PathMsg
+        from rclpy.parameter import Parameter
+        from std_srvs.srv import Trigger
+        from skidsync_ros.nodes.coordinator import Coordinator, LATCHED
+        super().__init__(DOMAIN, exclusive=True)
+        overrides = [Parameter('use_sim_time', value=True), Parameter('mode', value='route'),
+                     Parameter('robots', value=robots),
+                     Parameter('tube_file', value=str(routes_bench.DELAYS)),
+                     Parameter('scenario_file', value=str(routes_bench.SCENARIO)),
+                     Parameter('state_file', value=str(directory / 'state.json'))]
+        self.coordinator = self.add(Coordinator(context=self.context,
+                                                parameter_overrides=overrides), sim_time=True)
+        tester = self.add_tester('bench_route_client')
+        self.route_pubs = {r: tester.create_publisher(PathMsg, f'/{r}/route', LATCHED)
+                           for r in robots}
+        self.requests = {r: tester.create_client(Trigger, f'/{r}/request_start')
+                         for r in robots}
+        self.releases = {r: tester.create_client(Trigger, f'/{r}/release') for r in robots}
+
+    def publish_route(self, robot: str, poses: np.ndarray) -> None:
+        """Publish a route and wait until the coordinator holds it."""
+        message = route_message(poses)
+        self.route_pubs[robot].publish(message)
+        self.spin_until(lambda: self.coordinator.routes.get(robot) == message,
+                        what=f'the route of {robot}')
+
+    def call(self, client: Any) -> tuple[Any, float, float]:
+        """Call a Trigger service; return the answer, wall-clock and process CPU seconds."""
+        from std_srvs.srv import Trigger
+        self.spin_until(client.service_is_ready, what=client.srv_name)
+        done = threading.Event()
+        wall, cpu = time.perf_counter(), time.process_time()
+        future = client.call_async(Trigger.Request())
+        future.add_done_callback(lambda _future: done.set())
+        if not done.wait(120.0):
+            raise RuntimeError(f'no answer from {client.srv_name}')
+        return future.result(), time.perf_counter() - wall, time.process_time() - cpu
+
+
+def percentiles(samples: list[float]) -> str:
+    """Return the p50 and p99 of samples given in seconds, in milliseconds."""
+    values = 1e3 * np.asarray(samples)
+    return f'p50 {np.percentile(values, 50):6.0f} p99 {np.percentile(values, 99):6.0f} ms'
+
+
+def run(count: int, repeats: int, rng: np.random.Generator) -> int:
+    """Measure the probe requests against ``count`` counting grants; 1 on a mismatch."""
+    robot_tube = routes_bench.robot_types()[0]
+    tolerance = 1.0     # the shipped delays file's departure tolerance
+    names = [f'grant{index}' for index in range(count)]
+    status = 0
+    with tempfile.TemporaryDirectory() as directory:
+        service = Service(names + [PROBE], Path(directory))
+        try:
+            service.set_clock(REQUEST_TIME)
+            grants: list[RouteGrant] = []
+            for name in names:
+                for _ in range(100):
+                    poses = routes_bench.random_route(rng, robot_tube)
+                    service.publish_route(name, poses)
+                    answer, _, _ = service.call(service.requests[name])
+                    if answer.success:
+                        start = float(parse_message(answer.message)['start_time'])
+                        grants.append(route_grant(name, poses, robot_tube, start))
+                        break
+                else:
+                    raise RuntimeError(f'no grantable route for {name} in 100 draws')
+            samples: dict[str, list[float]] = {'wall': [], 'cpu': [], 'pure': []}
+            refused = 0
+            for request in range(repeats + 1):      # request 0 warms up, not counted
+                request_time = REQUEST_TIME + 1e4 * (request + 1)
+                service.set_clock(request_time)
+                poses = routes_bench.random_route(rng, robot_tube)
+                service.publish_route(PROBE, poses)
+                answer, wall, cpu = service.call(service.requests[PROBE])
+                begin = time.process_time()
+                try:
+                    pure = certify_route(PROBE, poses, robot_tube, request_time, grants,
+                                         tolerance)
+                    expected = f'{pure.start_time:.9f}'
+                except NoFeasibleStartError:
+                    expected = None
+                pure_cpu = time.process_time() - begin
+                found = (parse_message(answer.message)['start_time'] if answer.success
+                         else None)
+                if found != expected:
+                    print(f'  MISMATCH at {count} grants, request {request}: service '
+                          f'{found}, pure call {expected}: {answer.message}')
+                    status = 1
+                if answer.success:
+                    service.set_clock(request_time + 9000.0)
+                    released, _, _ = service.call(service.releases[PROBE])
+                    if not released.success:
+                        raise RuntimeError(f'release refused: {released.message}')
+                if request == 0:
+                    continue
+                refused += not answer.success
+                samples['wall'].append(wall)
+                samples['cpu'].append(cpu)
+                samples['pure'].append(pure_cpu)
+        finally:
+            service.close()
+    print(f'  {count:6d} | {percentiles(samples["wall"])}, {percentiles(samples["cpu"])} | '
+          f'{percentiles(samples["pure"])} | {refused}/{repeats}')
+    return status
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse the arguments and run the benchmark."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--grants', type=int, nargs='+', default=[10, 20, 50])
+    parser.add_argument('--repeats', type=int, default=20,
+                        help='probe requests per grant count (default 20)')
+    parser.add_argument('--seed', type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.repeats < 1 or any(count < 1 for count in args.grants):
+        parser.error('expected --repeats >= 1 and grant counts >= 1')
+    rng = np.random.default_rng(args.seed)
+    print(f'route service, seed {args.seed}, {args.repeats} probe requests per grant count, '
+          f'coordinator in process (DDS domain {DOMAIN}), sim time {REQUEST_TIME:g} s')
+    print('  grants | request_start round trip wall, cpu (whole process) | pure '
+          'certify_route cpu | refused')
+    status = 0
+    for count in args.grants:
+        status |= run(count, args.repeats, rng)
+    return status
+
+
+if __name__ == '__main__':
+    sys.exit(main())
