@@ -45,7 +45,10 @@ from skidsync_ros.core.offline.pipeline import OfflineResult, run_offline
 from skidsync_ros.core.offline.tube import Tube
 from skidsync_ros.core.offline.windows import fleet_windows, pair_windows
 from skidsync_ros.core.offline.windows.fleet import pair_safety_distance
-from skidsync_ros.core.online.routes import certify_route, RobotTube, tube_from_delays
+from skidsync_ros.core.online.grants import RouteCertifier
+from skidsync_ros.core.online.plans import load_robot_type, load_robot_types
+from skidsync_ros.core.online.routes import (certify_route, RobotTube, route_grant,
+                                             tube_from_delays)
 from skidsync_ros.tools import offline as offline_tool
 from test_routes import grid_separation, GRID_STEP, inside, ROUTE_A, ROUTE_B, tube_separation
 
@@ -451,3 +454,45 @@ def test_a_mixed_scenario_pickles_and_copies_still_refusing() -> None:
         with pytest.raises(MixedFleetError):
             twin.nominal_speed
         assert twin.gamma_of('robot2') == scenario.gamma_of('robot2')
+
+
+# --------------------------------------------------------------------------- route mode
+
+def test_route_mode_gives_each_robot_its_type_from_a_mixed_tube_file(
+        no_synthesis: list[Scenario], tmp_path: Path) -> None:
+    """load_robot_types and RouteCertifier: each robot's own type, pairs at gamma_i + gamma_j."""
+    scenario = load_scenario(MIXED_EXAMPLE)
+    path = tmp_path / 'mixed_delays.yaml'
+    write_delays(path, run_offline(scenario, nonlinear_check='off').delays_data())
+    data, types = load_robot_types(str(path), str(MIXED_EXAMPLE), ['robot1', 'robot2'])
+    assert data.mixed and set(types) == {'robot1', 'robot2'}
+    assert types['robot1'].gamma == pytest.approx(scenario.gamma_of('robot1'))
+    assert types['robot2'].gamma == pytest.approx(scenario.gamma_of('robot2'))
+    assert types['robot2'].gamma > types['robot1'].gamma
+    with pytest.raises(InputError, match="robot 'robot9'.*robot not listed in this mixed"):
+        load_robot_types(str(path), str(MIXED_EXAMPLE), ['robot9'])
+    with pytest.raises(InputError, match="key 'robot_types': a mixed fleet's file"):
+        load_robot_type(str(path), str(MIXED_EXAMPLE))
+    view, large = load_robot_type(str(path), str(MIXED_EXAMPLE), 'robot2')
+    assert not view.mixed and view.gamma == large.gamma
+    # The certifier certifies each route with its robot's type: robot2 (large) against a
+    # grant of robot1 (paper) gets the windows of certify_route at gamma_1 + gamma_2.
+    certifier = RouteCertifier(types, data.departure_tolerance)
+    first = certify_route('robot1', ROUTE_A, types['robot1'], 0.0, [], data.departure_tolerance)
+    direct = certify_route('robot2', ROUTE_B, types['robot2'], 0.0, [first.grant()],
+                           data.departure_tolerance)
+    assert certifier.tube_of('robot2') is types['robot2']
+    assert direct.windows['robot1'] == certify_route(
+        'robot2', ROUTE_B, types['robot2'], 0.0,
+        [route_grant('robot1', ROUTE_A, types['robot1'], first.start_time)],
+        data.departure_tolerance).windows['robot1']
+    small_only = certify_route('robot2', ROUTE_B, types['robot1'], 0.0, [first.grant()],
+                               data.departure_tolerance)
+    assert _total(direct.windows['robot1']) > _total(small_only.windows['robot1'])
+    with pytest.raises(InputError, match="robot 'robot5'.*no robot type"):
+        certifier.tube_of('robot5')
+
+
+def _total(windows: list[tuple[float, float]]) -> float:
+    """Return the total length of a list of windows, s."""
+    return float(sum(high - low for low, high in windows))

@@ -402,8 +402,9 @@ def test_route_mode_start_up_refusals_name_the_parameter(
         ({**ROUTE_MODE, 'scenario_file': str(other)},
          f"{PAPER_DELAYS}, key 'scenario_digest': the tube file was made from scenario "
          'digest'),
-        ({**ROUTE_MODE, 'tube_file': str(mixed)},
-         f"{mixed}, key 'robot_types': a mixed fleet's file (robot types ['slow', 'fast'])"),
+        ({**ROUTE_MODE, 'tube_file': str(mixed)},       # a mixed file of another scenario
+         f"{mixed}, key 'scenario_digest': the tube file was made from scenario digest "
+         "'fixture'"),
         ({**ROUTE_MODE, 'gamma': 0.5}, "unknown parameter 'gamma'"),
         ({**ROUTE_MODE, 'robot_name': 'bad name'}, "key 'robot_name': expected a ROS name "
                                                    "token as the robot name, got 'bad name'"),

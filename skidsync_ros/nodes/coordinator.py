@@ -75,12 +75,13 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from skidsync_ros.core.io.delays import check_delays_size, DelaysData
+from skidsync_ros.core.io.scenario import load_scenario
 from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.online.grants import (check_route_frames, format_failure_message,
                                              format_grant_message, Grant, GrantBook,
                                              MAP_FRAME, NoRouteError, parse_tracker_status,
                                              RefusedRequest, RouteCertifier, StateWriteError)
-from skidsync_ros.core.online.plans import load_robot_type
+from skidsync_ros.core.online.plans import load_robot_types
 from skidsync_ros.core.online.routes import route_digest
 from skidsync_ros.core.online.health import (GrantCounters, grants_health, Health,
                                              state_file_health)
@@ -374,14 +375,17 @@ class Coordinator(Node):
         for key in ('tube_file', 'scenario_file'):
             if not values[key]:
                 raise InputError(f'route mode needs {key}:=PATH', key=key)
-        # The robot type as the route-mode trackers read it (core.online.plans).
-        self.data, robot_tube = load_robot_type(values['tube_file'], values['scenario_file'])
-        scenario = robot_tube.scenario
+        # The robot types as the route-mode trackers read them (core.online.plans): one, or
+        # each robot's own in a mixed fleet's tube file.
+        self.data, robot_tubes = load_robot_types(values['tube_file'], values['scenario_file'],
+                                                  robots)
+        scenario = load_scenario(values['scenario_file'])
         self.robots = list(robots)
         self.book = GrantBook.for_routes(self.robots, self.data.departure_tolerance, mode,
                                          state_file or None, scenario.digest, scenario.name,
                                          clock_guard=True)
-        self.certifier = RouteCertifier(robot_tube, self.data.departure_tolerance)
+        self.certifier = RouteCertifier({robot: robot_tubes[robot] for robot in robots},
+                                        self.data.departure_tolerance)
         for grant in self.book.grants().values():
             self.certifier.trajectory_of(grant)
 

@@ -262,7 +262,9 @@ class TrackerNode(Node):
         #: Route mode: the level schedule of a plan's timed reference (None offline).
         self._plan_levels: Optional[Callable[[np.ndarray], np.ndarray]] = None
         if self.route_mode:
-            self._data = self._load_robot_type(values['tube_file'], values['scenario_file'])
+            robot = self._robot_name(values['robot_name'])
+            self._data = self._load_robot_type(values['tube_file'], values['scenario_file'],
+                                               robot)
         else:
             refuse_unknown_parameters(self, KNOWN_PARAMETERS)
             if values['scenario_file']:
@@ -273,15 +275,7 @@ class TrackerNode(Node):
         values.update(declare_parameters(
             self, [DEPARTURE_TOLERANCE],
             {DEPARTURE_TOLERANCE.name: float(self._data.departure_tolerance)}))
-        robot = values['robot_name']
-        if not robot:
-            robot = self.get_namespace().rstrip('/').split('/')[-1]
-        if not robot:
-            raise InputError('no robot name: set robot_name or run in the namespace /<robot>',
-                             key='robot_name')
-        if self.route_mode and not valid_robot_name(robot):
-            raise InputError(f'expected a ROS name token as the robot name, got {robot!r}',
-                             key='robot_name')
+        robot = self._robot_name(values['robot_name'])
         self._robot = robot
         if not self.route_mode and robot in self._data.robots:
             # A mixed fleet's file: this robot's type (gain, tube, vD, limits, R, G).
@@ -363,8 +357,23 @@ class TrackerNode(Node):
                              '-p scenario_file:=SCENARIO.yaml (the robot type)',
                              key=DELAYS_FILE) from None
 
-    def _load_robot_type(self, tube_file: str, scenario_file: str) -> DelaysData:
-        """Route mode: the robot type from tube_file and scenario_file; no delays file."""
+    def _robot_name(self, robot_name: str) -> str:
+        """Return the robot: ``robot_name``, else the last namespace token (route mode: valid)."""
+        robot = robot_name or self.get_namespace().rstrip('/').split('/')[-1]
+        if not robot:
+            raise InputError('no robot name: set robot_name or run in the namespace /<robot>',
+                             key='robot_name')
+        if self.route_mode and not valid_robot_name(robot):
+            raise InputError(f'expected a ROS name token as the robot name, got {robot!r}',
+                             key='robot_name')
+        return robot
+
+    def _load_robot_type(self, tube_file: str, scenario_file: str, robot: str) -> DelaysData:
+        """
+        Route mode: the robot type from tube_file and scenario_file; no delays file.
+
+        A mixed fleet's tube file gives ``robot`` the type its ``robot_type`` lists.
+        """
         given = parameter_overrides(self)
         if given.get(DELAYS_FILE) or 'format_version' in given:
             raise InputError('route mode (tube_file set) takes no delays file (neither '
@@ -377,7 +386,7 @@ class TrackerNode(Node):
         # Imported here: the level schedule is the offline phase's (its module pulls in the
         # LMI solvers, seconds of start-up), which an offline-mode tracker never needs.
         from skidsync_ros.core.online.plans import load_robot_type, plan_level_schedule
-        data, robot_tube = load_robot_type(tube_file, scenario_file)
+        data, robot_tube = load_robot_type(tube_file, scenario_file, robot)
         self._plan_levels = functools.partial(plan_level_schedule, robot_tube=robot_tube)
         return data
 

@@ -1190,9 +1190,19 @@ class RouteCertifier:
     :func:`~skidsync_ros.core.online.routes.route_grant`, which computes no window.
     """
 
-    def __init__(self, robot_tube: RobotTube, departure_tolerance: float) -> None:
-        """Certify with ``robot_tube`` and windows widened by ``departure_tolerance``."""
-        self.robot_tube = robot_tube
+    def __init__(self, robot_tube: RobotTube | Mapping[str, RobotTube],
+                 departure_tolerance: float) -> None:
+        """
+        Certify with the robot type(s) and windows widened by ``departure_tolerance``.
+
+        ``robot_tube``: one type for every robot, or robot -> its type (a mixed fleet,
+        :func:`skidsync_ros.core.online.plans.load_robot_types`); each route is certified
+        with its robot's type and each pair at ``gamma_i + gamma_j``.
+        """
+        self.robot_tubes: Optional[dict[str, RobotTube]] = (
+            dict(robot_tube) if isinstance(robot_tube, Mapping) else None)
+        self.robot_tube: Optional[RobotTube] = (
+            None if isinstance(robot_tube, Mapping) else robot_tube)
         self.departure_tolerance = float(departure_tolerance)
         self._kept: dict[str, tuple[RouteGrant, TimedTrajectory]] = {}
         self._lock = threading.Lock()
@@ -1203,7 +1213,7 @@ class RouteCertifier:
                     mode: str) -> tuple[StartDecision, GrantedRoute]:
             grants = [self.route_grant_of(grant) for grant in counting.values()]
             try:
-                certified = certify_route(robot, poses, self.robot_tube, now, grants,
+                certified = certify_route(robot, poses, self.tube_of(robot), now, grants,
                                           self.departure_tolerance, mode)
             except InputError as error:
                 raise BadRouteError(robot, str(error)) from None
@@ -1214,6 +1224,16 @@ class RouteCertifier:
             return certified.decision, route
         return certify
 
+    def tube_of(self, robot: str) -> RobotTube:
+        """Return ``robot``'s type (the one type, or its entry of a mixed fleet)."""
+        if self.robot_tube is not None:
+            return self.robot_tube
+        assert self.robot_tubes is not None
+        if robot not in self.robot_tubes:
+            raise InputError(f'no robot type for this robot (known: '
+                             f'{", ".join(self.robot_tubes)})', key='robots', robot=robot)
+        return self.robot_tubes[robot]
+
     def _kept_for(self, grant: Grant) -> tuple[RouteGrant, TimedTrajectory]:
         """Return the pieces and reference of ``grant``, rebuilt if not kept."""
         if grant.route is None:
@@ -1223,9 +1243,9 @@ class RouteCertifier:
         if kept is not None and kept[0].route_digest == grant.route.digest \
                 and kept[0].start == grant.start_time:
             return kept
-        rebuilt = route_grant(grant.robot, grant.route.poses, self.robot_tube,
-                              grant.start_time)
-        _, trajectory, _, _ = route_reference(grant.robot, grant.route.poses, self.robot_tube)
+        robot_tube = self.tube_of(grant.robot)
+        rebuilt = route_grant(grant.robot, grant.route.poses, robot_tube, grant.start_time)
+        _, trajectory, _, _ = route_reference(grant.robot, grant.route.poses, robot_tube)
         if trajectory.duration != grant.route.duration:
             raise InputError(f'the route of grant #{grant.sequence} lasts '
                              f'{trajectory.duration!r} s with this robot type, the state '

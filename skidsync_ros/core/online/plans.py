@@ -6,9 +6,10 @@ schedule of its own): it knows only its robot type, and takes its timed referenc
 coordinator's granted plan (``<robot>/plan``). This module gives it the two things it needs
 besides the plan:
 
-* :func:`load_robot_type`: the robot type from a tube file (a delays file of the type's
-  scenario: its tube, controller and control parameters; its routes and windows are not
-  used) and the type's scenario, as the coordinator's route mode reads them;
+* :func:`load_robot_type`, :func:`load_robot_types`: the robot type(s) from a tube file (a
+  delays file of the type's scenario: its tube, controller and control parameters; its
+  routes and windows are not used; a mixed fleet's file lists each robot's type) and the
+  scenario, as the coordinator's route mode reads them;
 * :func:`plan_level_schedule`: the guaranteed tube-level schedule ``c(tau)`` of the plan,
   by the offline phase's own steps after the fillet
   (:func:`skidsync_ros.core.offline.pipeline.prepare_references`: the poses timed at vD by
@@ -48,38 +49,84 @@ from skidsync_ros.core.offline.tube import level_profile
 from skidsync_ros.core.online.routes import RobotTube, tube_from_delays
 
 
-def load_robot_type(tube_file: str, scenario_file: str) -> tuple[DelaysData, RobotTube]:
+def load_robot_type(tube_file: str, scenario_file: str, robot: str = ''
+                    ) -> tuple[DelaysData, RobotTube]:
     """
     Read a robot type: its tube file (a delays file) and the scenario it was made from.
 
+    A single-type file is the type of every robot. A mixed fleet's file (``robot_types``)
+    holds several; then ``robot`` names the robot whose type is wanted, and the file's
+    ``robot_type`` must list it (:func:`load_robot_types` for a whole fleet).
+
     Returns
     -------
-        The tube file's data (controller K, P, lambda, vD, Ts, Nbar, G, R, limits and the
-        departure tolerance; its robots, routes and windows are not the caller's) and the
-        robot type (:class:`~skidsync_ros.core.online.routes.RobotTube`).
+        The tube file's data for that type (controller K, P, lambda, vD, Ts, Nbar, G, R,
+        limits and the departure tolerance; its robots, routes and windows are not the
+        caller's; ``DelaysData.for_robot`` of a mixed file) and the robot type
+        (:class:`~skidsync_ros.core.online.routes.RobotTube`).
 
     Raises
     ------
     InputError
-        an oversized or bad tube or scenario file, a mixed fleet's file (key
-            ``robot_types``), a tube file made from another scenario (key
+        an oversized or bad tube or scenario file, a mixed fleet's file without a robot
+            it lists (key ``robot_type``), a tube file made from another scenario (key
             ``scenario_digest``, naming the tube file), or a tube that does not belong to
             the scenario (:func:`~skidsync_ros.core.online.routes.tube_from_delays`).
 
     """
+    data, types = load_robot_types(tube_file, scenario_file, [robot] if robot else [])
+    if data.mixed and not robot:
+        raise InputError(f'a mixed fleet\'s file (robot types {list(data.robot_types)}): '
+                         'expected the delays file of one robot type, or the robot whose '
+                         'type it lists', file=tube_file, key='robot_types')
+    if not robot:
+        return data, types['']
+    return (data.for_robot(robot) if data.mixed else data), types[robot]
+
+
+def load_robot_types(tube_file: str, scenario_file: str, robots: Sequence[str]
+                     ) -> tuple[DelaysData, dict[str, RobotTube]]:
+    """
+    Read the robot types of a fleet in route mode: robot -> its :class:`RobotTube`.
+
+    A single-type tube file gives every robot of ``robots`` its one type (also under the
+    key ``''``); a mixed fleet's file gives each robot the type its ``robot_type`` lists
+    (the offline phase's scenario names each robot's type), one :class:`RobotTube` per
+    type, shared by the robots of that type. The scenario must be the one the file was
+    made from (its digest).
+
+    Raises
+    ------
+    InputError
+        see :func:`load_robot_type`; a robot a mixed file does not list is refused naming
+            it and the robots it lists.
+
+    """
     check_delays_size(tube_file)
     data = load_delays(tube_file)
-    if data.mixed:
-        raise InputError(f'a mixed fleet\'s file (robot types {list(data.robot_types)}): '
-                         'expected the delays file of one robot type (route mode takes one)',
-                         file=tube_file, key='robot_types')
     scenario = load_scenario(scenario_file)
     if data.scenario_digest != scenario.digest:
         raise InputError(f'the tube file was made from scenario digest '
                          f'{data.scenario_digest!r}, scenario_file has '
                          f'{scenario.digest!r}: expected the tube of this robot type',
                          file=tube_file, key='scenario_digest')
-    return data, RobotTube(scenario, tube_from_delays(data, scenario))
+    if not data.mixed:
+        single = RobotTube(scenario, tube_from_delays(data, scenario))
+        return data, {'': single, **{robot: single for robot in robots}}
+    by_type: dict[str, RobotTube] = {}
+    out: dict[str, RobotTube] = {}
+    for robot in robots:
+        if robot not in data.robot_type:
+            raise InputError(f'robot not listed in this mixed fleet\'s robot_type (it lists '
+                             f'{", ".join(data.robot_type)}): expected each robot of a '
+                             'mixed fleet in the tube file, with its type', file=tube_file,
+                             key='robot_type', robot=robot)
+        kind = data.robot_type[robot]
+        if kind not in by_type:
+            view = scenario.robot_type_of(robot)
+            by_type[kind] = RobotTube(view, tube_from_delays(data.for_robot(robot), view))
+        out[robot] = by_type[kind]
+    return data, out
 
 
 def plan_level_schedule(positions: Sequence[Sequence[float]] | np.ndarray,
