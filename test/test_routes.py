@@ -30,6 +30,7 @@ from skidsync_ros.core.common.trajectory import TubePiece
 from skidsync_ros.core.io.delays import DelaysData, load_delays
 from skidsync_ros.core.io.scenario import load_scenario
 from skidsync_ros.core.offline.windows import candidate_piece_pairs, pair_windows
+from skidsync_ros.core.offline.windows.exact import windows_solver
 from skidsync_ros.core.offline.windows.fleet import prepared_pair_windows
 from skidsync_ros.core.offline.windows.pieces import RobotPieces
 from skidsync_ros.core.offline.windows.pruning import swept_boxes_apart
@@ -590,6 +591,31 @@ def test_fast_paths_give_the_slow_paths_answers(mixed: tuple[RobotTube, RobotTub
     # The fleet exercised both branches: some grants skipped whole, some windows found.
     assert skipped > 0 and conflicting > 0 and waited > 0, (skipped, conflicting, waited)
     assert 0 < refusals < 7 and early, (refusals, early)
+
+
+def test_the_direct_socp_path_gives_cvxpy_answers(mixed: tuple[RobotTube, RobotTube]
+                                                  ) -> None:
+    """Certifications with the SOCPs through cvxpy (the reference) equal the default's."""
+    rng = np.random.default_rng(23)
+    grants: list[RouteGrant] = []
+    found = 0
+    for index in range(6):
+        robot_tube = mixed[index % 2]
+        route = random_route(rng, robot_tube, (10.0, 10.0), int(rng.integers(3, 6)))
+        robot = f'r{index}'
+        request = float(rng.uniform(0.0, 4.0))
+        direct = answer(robot, route, robot_tube, request, grants, prepared=True)
+        with windows_solver('cvxpy'):
+            reference = answer(robot, route, robot_tube, request, grants, prepared=True)
+        assert direct == reference
+        if direct[0] != 'refused':
+            found += any(direct[3].values())
+            start = direct[0]
+        else:
+            start = request
+        assert isinstance(start, float)
+        grants.append(route_grant(robot, route, robot_tube, start))
+    assert found > 0
 
 
 def test_the_swept_box_skip_at_its_boundary(mixed: tuple[RobotTube, RobotTube]) -> None:
