@@ -1228,7 +1228,7 @@ def run_routes(args: argparse.Namespace, out_dir: Path, command: str,
         if run.driver is not None and run.driver.tick is not None:
             # What was measured up to here is reported (the tasks done so far).
             run.driver.notes.append(f'the run stopped at t = {run.driver.tick * 1e-9:.1f} s: '
-                                    f'{error or "interrupted"}')
+                                    f'{str(error) or "interrupted (SIGINT or SIGTERM)"}')
             write_routes_outputs(run, run.driver, command)
         if isinstance(error, KeyboardInterrupt):
             raise
