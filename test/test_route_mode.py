@@ -33,7 +33,9 @@ from skidsync_ros.core.io.delays import DelaysData, load_delays, write_delays
 from skidsync_ros.core.io.scenario import load_scenario
 from skidsync_ros.core.online import grants as grants_module
 from skidsync_ros.core.online.grants import parse_message
-from skidsync_ros.core.offline.pipeline import widen_windows
+from skidsync_ros.core.online.plans import load_robot_types
+from skidsync_ros.core.offline import pipeline
+from skidsync_ros.core.offline.pipeline import run_offline, widen_windows
 from skidsync_ros.core.offline.windows import pair_windows
 from skidsync_ros.core.online.routes import (certify_route, CertifiedRoute, route_digest,
                                              route_reference, RobotTube, tube_from_delays)
@@ -593,3 +595,51 @@ def test_a_parked_robot_keeps_its_goal(paper: tuple[DelaysData, RobotTube, dict]
     free = grants_module.GrantBook.for_routes(['a', 'b'], tolerance, 'exact', None, 'digest')
     assert free.request('b', arrival + 1.0, certify=certifier.certify('b', through),
                         route_digest=route_digest('b', through)).new
+
+
+MIXED_EXAMPLE = ROOT / 'config' / 'examples' / 'mixed_scenario.yaml'
+#: Two routes that cross in the middle of the mixed example's floor (test_routes.py).
+CROSSING = {'robot1': [[1.0, 5.0], [6.0, 5.0], [11.0, 6.0]],
+            'robot2': [[6.0, 1.0], [6.5, 8.0], [9.0, 10.0]]}
+
+
+def test_a_mixed_fleet_certifies_each_route_with_its_robot_type(
+        tmp_path: FilePath, monkeypatch: pytest.MonkeyPatch,
+        paper: tuple[DelaysData, RobotTube, dict]) -> None:
+    """Route mode on a mixed tube file: robot2 (large) waits out gamma_1 + gamma_2."""
+    _, paper_type, _ = paper
+    # The mixed example's offline phase with the shipped paper tube for both types (the
+    # large type has the same tracks; no LMIs solved here).
+    monkeypatch.setattr(pipeline, 'synthesize_tube', lambda view, **kwargs: paper_type.tube)
+    scenario = load_scenario(MIXED_EXAMPLE)
+    tube_file = tmp_path / 'mixed_delays.yaml'
+    write_delays(tube_file, run_offline(scenario, nonlinear_check='off').delays_data())
+    _, types = load_robot_types(str(tube_file), str(MIXED_EXAMPLE), ['robot1', 'robot2'])
+    assert types['robot2'].gamma > types['robot1'].gamma
+    robots = ('robot1', 'robot2')
+    fleet = Fleet(robots, [Parameter('mode', value='route'),
+                           Parameter('robots', value=list(robots)),
+                           Parameter('tube_file', value=str(tube_file)),
+                           Parameter('scenario_file', value=str(MIXED_EXAMPLE)),
+                           Parameter('state_file', value=str(tmp_path / 'state.json'))])
+    try:
+        tolerance = fleet.coordinator.data.departure_tolerance
+        fleet.set_clock(10.0)
+        fleet.publish_route('robot2', route_message(CROSSING['robot2']))
+        granted(fleet.request('robot2'))
+        direct2 = certify_route('robot2', CROSSING['robot2'], types['robot2'], 10.0, [],
+                                tolerance)
+        fleet.set_clock(12.0)
+        fleet.publish_route('robot1', route_message(CROSSING['robot1']))
+        first = granted(fleet.request('robot1'))
+        direct1 = certify_route('robot1', CROSSING['robot1'], types['robot1'], 12.0,
+                                [direct2.grant()], tolerance)
+        assert first['start_time'] == f'{direct1.start_time:.9f}'
+        # With the paper type for both (2 gamma = 0.86 m instead of 1.00 m) the window
+        # is shorter and robot1 would have been granted earlier.
+        single = certify_route('robot1', CROSSING['robot1'], types['robot1'], 12.0,
+                               [certify_route('robot2', CROSSING['robot2'], types['robot1'],
+                                              10.0, [], tolerance).grant()], tolerance)
+        assert direct1.start_time > single.start_time
+    finally:
+        fleet.close()

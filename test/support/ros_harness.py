@@ -79,7 +79,7 @@ DOMAIN_RANGES: dict[str, tuple[int, ...]] = {
     'test_launch_file': (170, 171, *range(70, 78)),
     # Not converted yet: test_protocol_adversarial.py passes these ids by hand.
     'test_protocol_adversarial': tuple(range(140, 150)),
-    'test_route_mode': tuple(range(220, 230)),
+    'test_route_mode': (*range(220, 230), 98),
     # Passed to the experiment tool as --domain-ids (its own lock claims them).
     'test_experiment_routes': tuple(range(10, 20)),
     'test_tracker_route': tuple(range(181, 186)),
