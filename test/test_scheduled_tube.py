@@ -165,8 +165,8 @@ def test_the_scheduled_relaxation_without_spread_is_the_linear_problem(
     assert margin == pytest.approx(linear_capped[1], rel=1e-3)
 
 
-def test_an_exactly_known_speed_does_not_rescue_a_spread_of_a_tenth(still: object) -> None:
-    """Form (a), idealised: vertices vD -+ 0.1 m/s with their own gains, common Q: t* > 0."""
+def test_at_tight_caps_a_known_speed_does_not_rescue_a_spread_of_a_tenth(still: object) -> None:
+    """Form (a), idealised, caps 20 deg, 0.3 rad/s: vertices vD -+ 0.1 m/s, common Q: t* > 0."""
     synthesizer = st.scheduled_relaxation(still, CAPS, LEVEL_CAP, speed_spread=0.1,
                                           remainders=False)
     status, margin, _ = synthesizer.solve(LAMBDA)
@@ -198,3 +198,20 @@ def test_an_unknown_lyapunov_form_is_refused(still: object) -> None:
     """A typo in the form is an error, not the common Q."""
     with pytest.raises(ValueError, match='lyapunov'):
         st.scheduled_relaxation(still, CAPS, LEVEL_CAP, lyapunov='shared')
+
+
+def test_the_idealised_scheduled_gain_with_remainders_is_feasible_at_wider_caps(
+        still: object) -> None:
+    """Form (a), idealised, heading cap 25 deg, yaw cap 0.5: t* < 0; each vertex LMI checks."""
+    caps = st.SignalCaps(heading=math.radians(25.0), speed=0.1, yaw=0.5)
+    synthesizer = st.scheduled_relaxation(still, caps, LEVEL_CAP, speed_spread=0.1)
+    status, margin, _ = synthesizer.solve(0.98)
+    assert status == 'optimal'
+    assert margin is not None and margin < 0.0
+    vertices = synthesizer.vertex_certificates(0.98)
+    assert len(vertices) == 2
+    for gain, shape, certificate in vertices:
+        report = lmi_certificate(certificate, shape, gain, 0.98)
+        assert report.holds(CERTIFICATE_TOLERANCE)
+        assert report.min_eigenvalue >= -margin * (1.0 - 1e-2)
+    assert not np.allclose(vertices[0][0], vertices[1][0])

@@ -17,16 +17,19 @@ module tries the forms listed in issue 10 and returns verdicts, not only tubes:
   included) and ``|e_theta| <= heading``. The bounds handed to ``nonlinear_terms`` are
   the caps themselves, so a feasible solution is self-consistent by construction;
 - **a gain scheduled on the applied speed** (form (a)), in an idealised version that
-  any implementable scheduling is a restriction of (:func:`scheduled_relaxation`);
+  any implementable scheduling is a restriction of (:func:`scheduled_relaxation`), with
+  optionally one Q per grid speed (form (b), necessary conditions only);
 - every problem is solved as a margin problem (:class:`MarginSynthesizer`), which
   returns a verdict where Clarabel fails numerically on the problem of ``tube.py``.
 
 What was found (docs/paper-deviations.md, "Nonlinear certificate: forms tried (session
 5)"): at zero slip the linear capped LMIs are feasible, the same LMIs with the nonlinear
-terms are not for any caps or lambda tried, and the idealised scheduled gain with a
-common Q does not contract for applied speeds ``vD -+ 0.1`` m/s even without the
-remainders. No form here certifies the nonlinear plant, so nothing here is wired into
-the synthesis.
+terms are not for any caps or lambda tried; the idealised scheduled gain (applied speed
+``vD -+ 0.1`` m/s known exactly, common Q, remainders in) is feasible at caps 25 deg,
+0.1 m/s, 0.5 rad/s and lambda 0.98, and fails at tighter caps, where a Q per grid speed
+(form (b)) helps only while the speed stays frozen. The idealisation is not a
+certificate (the tracker does not know which command is applied), so no form here
+certifies the nonlinear plant and nothing here is wired into the synthesis.
 
 Departure from the shipped tube: the departure is consistent with the delay. With the
 stop commands (``du = -vD``) in the history at the start, ``|dv| = vD`` is in the
@@ -344,6 +347,8 @@ class MarginSynthesizer:
                    else np.asarray(fixed_gain, dtype=float) @ self.qs[shape_of_gain[group]]
                    for group in range(max(groups) + 1)]
         self.y = self.ys[0]
+        self.gain_of_model = groups
+        self.shape_of_model = shapes
         self.margin = cp.Variable()
         self.mus: list[list[cp.Variable]] = []
         self.scalings: list[list[cp.Variable]] = []
@@ -425,6 +430,35 @@ class MarginSynthesizer:
         size = sum(sizes)
         return [_sym(cp.bmat(grid)) + self.margin * np.eye(size) >> 0,
                 self.lam + sum(mus) <= 1.0]
+
+    def vertex_certificates(
+            self, lam: float) -> list[tuple[np.ndarray, np.ndarray, Certificate]]:
+        """
+        Return ``(K_g, P_i, certificate)`` per gain of the last solve, for a numerical check.
+
+        Each certificate holds the LMI models of that gain and their multipliers, so
+        :func:`skidsync_ros.core.offline.lmi.lmi_certificate` checks them with ``K_g`` and
+        ``P_i = Q_i^-1`` (one shape per gain, common next shape only: the check of
+        ``tube.lmi`` has one P).
+        """
+        out = []
+        for group, y in enumerate(self.ys):
+            members = [index for index, g in enumerate(self.gain_of_model) if g == group]
+            now = self.shape_of_model[members[0]][0]
+            if any(self.shape_of_model[index] != (now, now) for index in members):
+                raise ValueError('the numerical check needs V_i -> V_i pairs only')
+            q = np.asarray(self.qs[now].value)
+            p = np.linalg.inv(0.5 * (q + q.T))
+            certificate = Certificate(
+                lmi_models=tuple(self.lmi_models[index] for index in members),
+                disturbance_multipliers=tuple(tuple(float(mu.value) for mu in self.mus[index])
+                                              for index in members),
+                block_scalings=tuple(tuple(np.array(0.5 * (s.value + s.value.T))
+                                           for s in self.scalings[index])
+                                     for index in members),
+                status=str(self.problem.status))
+            out.append((np.asarray(y.value) @ p, 0.5 * (p + p.T), certificate))
+        return out
 
     def solve(self, lam: float) -> tuple[str, Optional[float], Optional[Tube]]:
         """
