@@ -24,6 +24,7 @@ import yaml
 
 from skidsync_ros.core.online.routes import route_digest
 from skidsync_ros.core.online.tasks import Warehouse
+from skidsync_ros.tools.experiment import EXIT_BAD_INPUT, main
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOTS = 4
@@ -134,3 +135,31 @@ def test_the_same_seed_gives_the_same_routes_and_starts(runs: tuple[dict, dict])
     assert decisions(first) == decisions(second)
     assert first['min_distance'] == second['min_distance']
     assert first['max_tube_level'] == second['max_tube_level']
+
+
+def _moved_station(path: Path) -> Path:
+    """Write the warehouse scenario with robot3 parked 1 m off its station."""
+    data = yaml.safe_load((ROOT / 'config' / 'warehouse_scenario.yaml').read_text())
+    data['robots'][2]['waypoints_m'][0][0] += 1.0
+    target = path / 'moved.yaml'
+    target.write_text(yaml.safe_dump(data, sort_keys=False))
+    return target
+
+
+@pytest.mark.parametrize(('options', 'expected'), [
+    (['--robots', '21'], "key '--robots': expected 1 to 20 robots (the scenario has 20), got 21"),
+    (['--robots', '0'], "key '--robots': expected at least 1 robot, got 0"),
+    (['--tasks', '0'], "key '--tasks': expected 1 to 1000 tasks, got 0"),
+    (['--scenario', str(ROOT / 'config' / 'paper_scenario.yaml')],
+     "paper_scenario.yaml, key 'warehouse': missing section"),
+    (['--scenario', 'MOVED'], "robot 'robot3', waypoint 0: (26, 3) is no station"),
+])
+def test_bad_input_is_one_line_and_status_2(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                            options: list, expected: str) -> None:
+    """Bad options and scenarios stop before any node starts, naming the key or robot."""
+    options = [str(_moved_station(tmp_path)) if o == 'MOVED' else o for o in options]
+    status = main(['--routes', 'online', '--quiet', '--output', str(tmp_path / 'out'),
+                   *options])
+    error = capsys.readouterr().err
+    assert status == EXIT_BAD_INPUT
+    assert error.count('\n') == 1 and expected in error, error

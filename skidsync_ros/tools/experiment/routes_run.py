@@ -1206,11 +1206,10 @@ def run_routes(args: argparse.Namespace, out_dir: Path, command: str,
     otherwise or when the run failed; :class:`InputError` propagates (status 2).
     """
     source = Path(args.scenario)
-    load_scenario(source)                     # refuses a bad file before anything runs
+    given = load_scenario(source)             # refuses a bad file before anything runs
+    parked_stations(given, warehouse_of(given), [plan.name for plan in given.robots])
     scenario_path = fleet_scenario(source, args.robots, out_dir).resolve()
     scenario = load_scenario(scenario_path)
-    warehouse_of(scenario)
-    parked_stations(scenario, warehouse_of(scenario), [p.name for p in scenario.robots])
     reused = Path(args.delays) if args.delays else None
     if reused is not None and load_delays(reused).scenario_digest == scenario.digest:
         delays_path = out_dir / 'delays.yaml'
