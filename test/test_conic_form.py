@@ -223,6 +223,24 @@ def test_fleet_windows_identical_on_both_paths() -> None:
     assert direct == reference and any(direct.values())
 
 
+def test_an_unknown_compiled_form_falls_back_to_cvxpy(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Another cvxpy's internals: the direct path warns once and solves through cvxpy."""
+    rng = np.random.default_rng(18)
+    pairs = [(random_piece(rng), random_piece(rng)) for _ in range(10)]
+    expected = [piece_pair_window(p, q, SAFETY, 'cvxpy') for p, q in pairs]
+
+    def unknown(*args: object) -> None:
+        raise AttributeError('no reduced_A')
+
+    monkeypatch.setattr(ConicForm, '__init__', unknown)
+    fresh = exact_module._PairProblem()
+    monkeypatch.setattr(exact_module, '_pair_problem', lambda: fresh)
+    with pytest.warns(RuntimeWarning, match='direct SOCP path is not available'):
+        found = [piece_pair_window(p, q, SAFETY, 'direct') for p, q in pairs]
+    assert found == expected and any(window is not None for window in found)
+
+
 def test_windows_solver_restores_and_refuses() -> None:
     with windows_solver('cvxpy'):
         assert exact_module.check_solver(None) == 'cvxpy'

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import functools
 from typing import Callable, Iterator, Optional, Sequence
+import warnings
 
 import clarabel
 import cvxpy as cp
@@ -98,9 +99,9 @@ class ConicForm:
         parameter.value = probe
         data, _, _ = problem.get_problem_data(cp.CLARABEL)
         program = data[cp.settings.PARAM_PROB]
-        if program.P is not None or program.lb_tensor is not None \
-                or program.ub_tensor is not None or set(program.param_id_to_col) != {
-                    parameter.id, CONSTANT_ID}:
+        if program.P is not None or getattr(program, 'lb_tensor', None) is not None \
+                or getattr(program, 'ub_tensor', None) is not None \
+                or set(program.param_id_to_col) != {parameter.id, CONSTANT_ID}:
             raise ValueError('ConicForm expects a linear conic problem of one parameter')
         program.reduced_A.cache(False)
         if program.reduced_A.mapping_nonzero is not None:
@@ -183,18 +184,31 @@ class StackedProblem:
         self.distance: cp.Problem
         self._forms: Optional[tuple[ConicForm, ConicForm]] = None
         self._variables: list[cp.Variable] = []
+        self._direct_unavailable = False
 
     def _build_distance(self, gap: cp.Expression, bounds: list[cp.Constraint]) -> None:
         level = cp.Variable()
         self.distance = cp.Problem(cp.Minimize(level), bounds + [cp.norm(gap, 2) <= level])
         assert self.distance.is_dpp()
 
-    def _conic_forms(self) -> tuple[ConicForm, ConicForm]:
-        """Compile ``problem`` and ``distance`` once for the direct path (on first use)."""
-        if self._forms is None:
+    def _conic_forms(self) -> Optional[tuple[ConicForm, ConicForm]]:
+        """
+        Compile ``problem`` and ``distance`` once for the direct path (on first use).
+
+        None if this cvxpy's compiled form is not the one :class:`ConicForm` knows (other
+        internals in another cvxpy version): the direct path then solves through cvxpy,
+        the same answers, and says so once in a warning.
+        """
+        if self._forms is None and not self._direct_unavailable:
             probe = np.ones(self.values.size)
-            self._forms = (ConicForm(self.problem, self.values, probe),
-                           ConicForm(self.distance, self.values, probe))
+            try:
+                self._forms = (ConicForm(self.problem, self.values, probe),
+                               ConicForm(self.distance, self.values, probe))
+            except (AttributeError, KeyError, TypeError, ValueError) as error:
+                self._direct_unavailable = True
+                warnings.warn(f'forbidden windows: the direct SOCP path is not available with '
+                              f'cvxpy {cp.__version__} ({error}); solving through cvxpy',
+                              RuntimeWarning, stacklevel=2)
             self._variables = self.problem.variables()
         return self._forms
 
@@ -236,7 +250,10 @@ class StackedProblem:
 
     def _solve_direct(self, values: np.ndarray, distance: bool) -> tuple[Optional[bool], float]:
         """Solve by the direct path (:class:`ConicForm`): the same status, solution, value."""
-        form = self._conic_forms()[1 if distance else 0]
+        forms = self._conic_forms()
+        if forms is None:
+            return self._solve_cvxpy(values, distance)
+        form = forms[1 if distance else 0]
         status, solution, value = form.solve(values)
         if status == _INFEASIBLE:
             return False, float('nan')
