@@ -502,6 +502,11 @@ def test_interval_relaxation_is_infeasible_only_when_every_lambda_is(
     assert reduced.interval_infeasible(0.2, 0.3)
     assert reduced.solve(0.2) is None and reduced.solve(0.3) is None
     assert not reduced.interval_infeasible(0.2, 0.96)
+    # With a cutoff on the objective: below the optimum is refused, above it is not.
+    screen = tube_module._screen(reduced, 0.96)
+    assert screen.status == 'optimal'
+    assert reduced.interval_infeasible(0.96, 0.96, cutoff=0.9 * screen.objective)
+    assert not reduced.interval_infeasible(0.96, 0.96, cutoff=1.1 * screen.objective)
 
 
 def test_screened_lambdas_solve_in_full_only_what_can_be_chosen(

@@ -423,6 +423,9 @@ def mirror_reduction(models: Sequence[AugmentedErrorModel],
 #: order 1: a relaxation by 1e-6 is far above the solver's 1e-8 tolerances).
 PHASE_ONE_MARGIN = 1e-6
 
+#: The objective cutoff of the phase-one problem when none is asked for (m^2: inactive).
+NO_CUTOFF = 1e3
+
 
 class MirroredSynthesizer(TubeSynthesizer):
     """
@@ -461,6 +464,7 @@ class MirroredSynthesizer(TubeSynthesizer):
             raise ValueError('the tube LMI problem is not mirror-symmetric')
         self.images = images
         self.phase_one: Optional[cp.Problem] = None
+        self.cutoff: Optional[cp.Parameter] = None
         self.representatives = tuple(sorted({min(image.source, image.target)
                                              for image in images}))
         super().__init__(model, error_box, input_box, initial_states, level_max,
@@ -488,16 +492,22 @@ class MirroredSynthesizer(TubeSynthesizer):
         self.lam.value = lam
         self.lam_sum.value = lam
 
-    def infeasibility_margin(self, low: float, high: float) -> Optional[float]:
+    def infeasibility_margin(self, low: float, high: float,
+                             cutoff: Optional[float] = None) -> Optional[float]:
         """
         Least ``s`` for which every constraint, relaxed by ``s``, holds over ``[low, high]``.
+
+        With ``cutoff`` the constraint ``trace(Q_xy) <= cutoff`` is added (relaxed alike):
+        a margin above :data:`PHASE_ONE_MARGIN` then proves that no lambda of the interval
+        reaches that objective.
 
         The phase-one problem: ``s I`` added to every LMI, ``s`` to every scalar inequality,
         minimise ``s >= -1``. Always strictly feasible, so the solver answers where the
         problem itself makes it stall (Clarabel stops with a numerical error on most
         infeasible tube LMIs instead of certifying them). A margin above
         :data:`PHASE_ONE_MARGIN` proves every lambda of the interval infeasible (the
-        relaxation of the class docstring); None when the solver does not reach ``optimal``.
+        relaxation of the class docstring); None when the solver does not reach ``optimal``
+        (tried twice, the second time with :data:`SCREEN_RETRY_OPTIONS`).
         """
         if self.phase_one is None:
             slack = cp.Variable()
@@ -510,24 +520,30 @@ class MirroredSynthesizer(TubeSynthesizer):
                     relaxed.append(constraint.args[0] <= constraint.args[1] + slack)
                 else:
                     relaxed.append(constraint)
+            self.cutoff = cp.Parameter(nonneg=True, value=NO_CUTOFF)
+            relaxed.append(self.objective <= self.cutoff + slack)
             self.slack = slack
             self.phase_one = cp.Problem(cp.Minimize(slack), relaxed)
+        assert self.cutoff is not None
+        self.cutoff.value = NO_CUTOFF if cutoff is None else float(cutoff)
         self.lam.value = float(high)
         self.lam_sum.value = float(low)
-        try:
-            with warnings.catch_warnings():
-                warnings.filterwarnings('ignore', message='Solution may be inaccurate',
-                                        category=UserWarning)
-                self.phase_one.solve(solver=cp.CLARABEL)
-        except cp.error.SolverError:
-            return None
-        if self.phase_one.status != cp.OPTIMAL or self.slack.value is None:
-            return None
-        return float(self.slack.value)
+        for options in ({}, SCREEN_RETRY_OPTIONS):
+            try:
+                with warnings.catch_warnings():
+                    warnings.filterwarnings('ignore', message='Solution may be inaccurate',
+                                            category=UserWarning)
+                    self.phase_one.solve(solver=cp.CLARABEL, **options)
+            except cp.error.SolverError:
+                continue
+            if self.phase_one.status == cp.OPTIMAL and self.slack.value is not None:
+                return float(self.slack.value)
+        return None
 
-    def interval_infeasible(self, low: float, high: float) -> bool:
-        """Return True when every lambda of ``[low, high]`` is proven infeasible."""
-        margin = self.infeasibility_margin(low, high)
+    def interval_infeasible(self, low: float, high: float,
+                            cutoff: Optional[float] = None) -> bool:
+        """Return True when no lambda of ``[low, high]`` is feasible (with the cutoff)."""
+        margin = self.infeasibility_margin(low, high, cutoff)
         return margin is not None and margin > PHASE_ONE_MARGIN
 
     def _multipliers(self) -> tuple[tuple[tuple[float, ...], ...],
@@ -636,13 +652,15 @@ def _solve_one(round_key: str, arguments: tuple[Any, ...], lam: Any, kind: str,
     """
     Solve (``full``: a Tube or None) or screen (``screen``: a Screen) one lambda.
 
-    ``proof``: ``lam`` is an interval ``(low, high)``; True when every lambda of it is
-    proven infeasible (:meth:`MirroredSynthesizer.interval_infeasible`).
+    ``proof``: ``lam`` is an interval ``(low, high)`` or ``(low, high, cutoff)``; True when
+    no lambda of it is feasible (below the cutoff):
+    :meth:`MirroredSynthesizer.interval_infeasible`.
     """
     if kind == 'proof':
         synthesizer = _synthesizer(round_key, arguments, 'screen', cache)
         assert isinstance(synthesizer, MirroredSynthesizer)
-        return synthesizer.interval_infeasible(float(lam[0]), float(lam[1]))
+        return synthesizer.interval_infeasible(float(lam[0]), float(lam[1]),
+                                               lam[2] if len(lam) > 2 else None)
     synthesizer = _synthesizer(round_key, arguments, kind, cache)
     return _screen(synthesizer, lam) if kind == 'screen' else synthesizer.solve(lam)
 
@@ -694,7 +712,9 @@ def solve_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
 
 def _lambda_text(lam: Any) -> str:
     if isinstance(lam, tuple):
-        return f'{lam[0]:.3f}..{lam[1]:.3f}'
+        below = (f' with trace(Q_xy) <= {lam[2]:.4f} m^2'
+                 if len(lam) > 2 and lam[2] is not None else '')
+        return f'{lam[0]:.3f}..{lam[1]:.3f}{below}'
     return f'{lam:.3f}'
 
 
@@ -719,8 +739,10 @@ def screened_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
     tube solved is below every unsolved screened objective by :data:`SCREEN_MARGIN`
     (relative). A lambda screened ``infeasible`` (the solver's certificate) is not solved;
     one whose screen is ``unknown`` is solved, with the first candidates, unless its
-    phase-one problem proves it infeasible (:meth:`MirroredSynthesizer.interval_infeasible`;
-    when no screen found a solution, first over the whole grid at once). The entries of
+    phase-one problem proves it infeasible, or (without ``accept``) unable to go below the
+    best screened objective plus the margin
+    (:meth:`MirroredSynthesizer.interval_infeasible`; when no screen found a solution,
+    first over the whole grid at once). The entries of
     the lambdas not solved are None. If a solved objective differs from its screen by
     more than half the margin, the screen is not trusted and every lambda is solved, as
     without screening.
@@ -755,8 +777,13 @@ def screened_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
                     key=lambda i: screens[i].objective)   # type: ignore[arg-type,return-value]
     unknown = [i for i, screen in enumerate(screens) if screen.status == 'unknown']
     if unknown:
-        proofs = solve_lambdas(arguments, [(lambdas[i], lambdas[i]) for i in unknown], pool,
-                               round_key, say, f'{label} (proof)', workers, kind='proof',
+        # Without ``accept`` the best screen (within half the margin of its full solve, or
+        # every lambda is solved) bounds the chosen objective: an unknown lambda that
+        # cannot go below it cannot be chosen.
+        cutoff = (screens[ranked[0]].objective * (1.0 + SCREEN_MARGIN)  # type: ignore
+                  if ranked and accept is None else None)
+        proofs = solve_lambdas(arguments, [(lambdas[i], lambdas[i], cutoff) for i in unknown],
+                               pool, round_key, say, f'{label} (proof)', workers, kind='proof',
                                cache=cache)
         unknown = [i for i, proven in zip(unknown, proofs) if not proven]
     while True:
