@@ -1,11 +1,12 @@
 # A warehouse for route mode (docs/route-mode.md, "End-to-end run"): 20 robots of the
 # paper's type (robot, control, limits, initial_error and tube as config/paper_scenario.yaml,
 # so the shipped tube applies and comes from the tube cache) parked at stations of a grid of
-# aisles. Schema: docs/scenario.md. Each robot's waypoints_m are its station and its spur
-# junction: the simulation starts it on its station facing the aisle, and `offline` makes a
-# delays file for the trackers and the simulation; in route mode only its tube is used, and
-# every task's route comes from `warehouse` (skidsync_ros/core/online/tasks.py) at run time.
-name: warehouse_5x3
+# aisles, in drive-through bays. Schema: docs/scenario.md. Each robot's waypoints_m are its
+# parking pose and its bay's exit corner: the simulation starts it heading along its lay-by,
+# as it will leave, and `offline` makes a delays file for the trackers and the simulation;
+# in route mode only its tube is used, and every task's route comes from `warehouse`
+# (skidsync_ros/core/online/tasks.py) at run time.
+name: warehouse_6x3
 robot:
   footprint_width_m: 0.50        # paper: 0.50 x 0.70 m footprint => 2 gamma = 0.86 m
   footprint_length_m: 0.70
@@ -39,74 +40,77 @@ tube:
   lambda_grid: [0.95, 0.96, 0.97, 0.98]
   level_excess_ratio: 0.25
 
-environment:                     # the grid spans [0, 40] x [0, 20] m, stations 3 m off it
-  bounds_m: [[-5.0, -5.0], [45.0, 25.0]]
+environment:                     # the grid spans [0, 80] x [0, 32] m, bays 5 m off it
+  bounds_m: [[-5.0, -10.0], [85.0, 42.0]]
   slip_variation_period_s: 5.0
   default_mu: 1.0
   default_variation: 0.05
   areas:                         # CHOSEN: the paper's three areas, as bands across the grid
     - name: loading
-      polygon_m: [[-5.0, -5.0], [12.0, -5.0], [12.0, 25.0], [-5.0, 25.0]]
+      polygon_m: [[-5.0, -10.0], [28.0, -10.0], [28.0, 42.0], [-5.0, 42.0]]
       mu_left: 1.0
       mu_right: 1.0
       variation: 0.12
     - name: racks
-      polygon_m: [[12.0, -5.0], [28.0, -5.0], [28.0, 25.0], [12.0, 25.0]]
+      polygon_m: [[28.0, -10.0], [56.0, -10.0], [56.0, 42.0], [28.0, 42.0]]
       mu_left: 0.97
       mu_right: 1.03
       variation: 0.09
     - name: dispatch
-      polygon_m: [[28.0, -5.0], [45.0, -5.0], [45.0, 25.0], [28.0, 25.0]]
+      polygon_m: [[56.0, -10.0], [85.0, -10.0], [85.0, 42.0], [56.0, 42.0]]
       mu_left: 0.95
       mu_right: 0.95
       variation: 0.07
 # Read by `experiment --routes online` only (the scenario loader leaves it to other tools):
-# Warehouse(columns, rows, spacing, spur) of skidsync_ros/core/online/tasks.py.
+# Warehouse(columns, rows, spacing, spur, bay) of skidsync_ros/core/online/tasks.py.
 warehouse:
-  columns: 5
+  columns: 6
   rows: 3
-  spacing_m: 10.0
-  spur_m: 3.0
+  spacing_m: 16.0
+  spur_m: 5.0
+  bay_m: 6.0
 robots:
-  # Robot k parks at station s(2(k-1) + (k-1) mod 2): one robot per aisle segment (22), on
-  # alternating sides, so no two share a spur junction (their goals would coincide).
-  - name: robot1             # station s0
-    waypoints_m: [[5.0, 3.0], [5.0, 0.0]]
-  - name: robot2             # station s3
-    waypoints_m: [[15.0, -3.0], [15.0, 0.0]]
-  - name: robot3             # station s4
-    waypoints_m: [[25.0, 3.0], [25.0, 0.0]]
-  - name: robot4             # station s7
-    waypoints_m: [[35.0, -3.0], [35.0, 0.0]]
-  - name: robot5             # station s8
-    waypoints_m: [[5.0, 13.0], [5.0, 10.0]]
-  - name: robot6             # station s11
-    waypoints_m: [[15.0, 7.0], [15.0, 10.0]]
-  - name: robot7             # station s12
-    waypoints_m: [[25.0, 13.0], [25.0, 10.0]]
-  - name: robot8             # station s15
-    waypoints_m: [[35.0, 7.0], [35.0, 10.0]]
-  - name: robot9             # station s16
-    waypoints_m: [[5.0, 23.0], [5.0, 20.0]]
-  - name: robot10             # station s19
-    waypoints_m: [[15.0, 17.0], [15.0, 20.0]]
-  - name: robot11             # station s20
-    waypoints_m: [[25.0, 23.0], [25.0, 20.0]]
-  - name: robot12             # station s23
-    waypoints_m: [[35.0, 17.0], [35.0, 20.0]]
-  - name: robot13             # station s24
-    waypoints_m: [[-3.0, 5.0], [0.0, 5.0]]
-  - name: robot14             # station s27
-    waypoints_m: [[3.0, 15.0], [0.0, 15.0]]
-  - name: robot15             # station s28
-    waypoints_m: [[7.0, 5.0], [10.0, 5.0]]
-  - name: robot16             # station s31
-    waypoints_m: [[13.0, 15.0], [10.0, 15.0]]
-  - name: robot17             # station s32
-    waypoints_m: [[17.0, 5.0], [20.0, 5.0]]
-  - name: robot18             # station s35
-    waypoints_m: [[23.0, 15.0], [20.0, 15.0]]
-  - name: robot19             # station s36
-    waypoints_m: [[27.0, 5.0], [30.0, 5.0]]
-  - name: robot20             # station s39
-    waypoints_m: [[33.0, 15.0], [30.0, 15.0]]
+  # 20 robots parked in 20 of the 30 bays (docs/route-mode.md, "End-to-end run"): the
+  # bay above every x segment (s0, s2, ..., s28) and the bay below every third one
+  # (s1, s7, s13, s19, s25). Waypoints: the parking pose and the bay's exit corner, so the
+  # simulation starts each robot heading along its lay-by (+x), as it will leave.
+  - name: robot1            # station s0
+    waypoints_m: [[8.0, 5.0], [11.0, 5.0]]
+  - name: robot2            # station s2
+    waypoints_m: [[24.0, 5.0], [27.0, 5.0]]
+  - name: robot3            # station s4
+    waypoints_m: [[40.0, 5.0], [43.0, 5.0]]
+  - name: robot4            # station s6
+    waypoints_m: [[56.0, 5.0], [59.0, 5.0]]
+  - name: robot5            # station s8
+    waypoints_m: [[72.0, 5.0], [75.0, 5.0]]
+  - name: robot6            # station s10
+    waypoints_m: [[8.0, 21.0], [11.0, 21.0]]
+  - name: robot7            # station s12
+    waypoints_m: [[24.0, 21.0], [27.0, 21.0]]
+  - name: robot8            # station s14
+    waypoints_m: [[40.0, 21.0], [43.0, 21.0]]
+  - name: robot9            # station s16
+    waypoints_m: [[56.0, 21.0], [59.0, 21.0]]
+  - name: robot10           # station s18
+    waypoints_m: [[72.0, 21.0], [75.0, 21.0]]
+  - name: robot11           # station s20
+    waypoints_m: [[8.0, 37.0], [11.0, 37.0]]
+  - name: robot12           # station s22
+    waypoints_m: [[24.0, 37.0], [27.0, 37.0]]
+  - name: robot13           # station s24
+    waypoints_m: [[40.0, 37.0], [43.0, 37.0]]
+  - name: robot14           # station s26
+    waypoints_m: [[56.0, 37.0], [59.0, 37.0]]
+  - name: robot15           # station s28
+    waypoints_m: [[72.0, 37.0], [75.0, 37.0]]
+  - name: robot16           # station s1
+    waypoints_m: [[8.0, -5.0], [11.0, -5.0]]
+  - name: robot17           # station s7
+    waypoints_m: [[56.0, -5.0], [59.0, -5.0]]
+  - name: robot18           # station s13
+    waypoints_m: [[24.0, 11.0], [27.0, 11.0]]
+  - name: robot19           # station s19
+    waypoints_m: [[72.0, 11.0], [75.0, 11.0]]
+  - name: robot20           # station s25
+    waypoints_m: [[40.0, 27.0], [43.0, 27.0]]

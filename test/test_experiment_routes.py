@@ -6,7 +6,7 @@ stations rule), two tasks each, run twice with one seed in separate processes (D
 10-14 and 15-19, claimed by the tool's own lock). Checked from the run's
 ``routes_summary.json``: every task done; every grant's answer names the route the driver
 sent (its digest recomputed here from the route's poses, and its pose count); the routes
-leave the robot's station and end at the drawn goal through both junctions; no pair came
+leave the robot's bay forward and enter the goal's (each departs as it arrived); no pair came
 closer than its safety distance at any instant; the same seed gives the same routes,
 requests, starts and arrivals.
 """
@@ -42,12 +42,13 @@ def _small_scenario(path: Path) -> Path:
     house = Warehouse(columns=3, rows=2)
     stations = house.stations()
     data['name'] = 'warehouse_3x2_test'
-    data['warehouse'] = {'columns': 3, 'rows': 2, 'spacing_m': 10.0, 'spur_m': 3.0}
+    data['warehouse'] = {'columns': 3, 'rows': 2}        # 16 m aisles, 5 m spurs, 6 m bays
     data['robots'] = []
     for k in range(ROBOTS):
         station = stations[2 * k + k % 2]
         data['robots'].append({'name': f'robot{k + 1}',
-                               'waypoints_m': [list(station.position), list(station.junction)]})
+                               'waypoints_m': [list(station.position),
+                                               list(station.leave[0])]})
     target = path / 'warehouse_small.yaml'
     target.write_text(yaml.safe_dump(data, sort_keys=False))
     return target
@@ -108,7 +109,8 @@ def test_every_answer_names_the_route_sent(runs: tuple[dict, dict]) -> None:
         start, goal = stations[task['start_station']], stations[task['goal']]
         poses = np.array(task['route'])
         assert tuple(poses[0]) == start.position and tuple(poses[-1]) == goal.position
-        assert tuple(poses[1]) == start.junction and tuple(poses[-2]) == goal.junction
+        # It leaves its bay forward and enters the goal's: it departs as it arrived.
+        assert tuple(poses[1]) == start.leave[0] and tuple(poses[-2]) == goal.enter[1]
 
 
 def test_no_pair_comes_closer_than_its_safety_distance(runs: tuple[dict, dict]) -> None:
@@ -152,7 +154,7 @@ def _moved_station(path: Path) -> Path:
     (['--tasks', '0'], "key '--tasks': expected 1 to 1000 tasks, got 0"),
     (['--scenario', str(ROOT / 'config' / 'paper_scenario.yaml')],
      "paper_scenario.yaml, key 'warehouse': missing section"),
-    (['--scenario', 'MOVED'], "robot 'robot3', waypoint 0: (26, 3) is no station"),
+    (['--scenario', 'MOVED'], "robot 'robot3', waypoint 0: (41, 5) is no station"),
 ])
 def test_bad_input_is_one_line_and_status_2(tmp_path: Path, capsys: pytest.CaptureFixture,
                                             options: list, expected: str) -> None:

@@ -40,99 +40,128 @@ def _turn_angles(poses: np.ndarray) -> list[float]:
             for a, b in zip(headings[:-1], headings[1:])]
 
 
-def test_stations_stay_a_spur_away_from_every_aisle_and_apart() -> None:
-    """Each station is exactly `spur` from its own aisle and no nearer to any aisle."""
+def _path_length(poses: np.ndarray) -> float:
+    """Return the length of a polyline, m."""
+    return float(np.sum(np.hypot(*np.diff(poses, axis=0).T)))
+
+
+def test_bays_stay_a_spur_away_from_every_aisle_and_apart() -> None:
+    """Each parking pose is `spur` from its aisle, no nearer to any, and bays keep apart."""
     house = Warehouse(columns=5, rows=3)
     stations = house.stations()
-    assert len(stations) == 2 * len(house.segments()) == 2 * (3 * 4 + 5 * 2)
+    assert len(stations) == 2 * 4 * 3                    # two per x segment
     assert len({s.name for s in stations}) == len(stations)
+    segments = [(np.array(house.crossing(a)), np.array(house.crossing(b)))
+                for a, b in house.segments()]
     for station in stations:
         position = np.array(station.position)
-        nearest = min(_point_segment_distance(position, np.array(house.crossing(a)),
-                                              np.array(house.crossing(b)))
-                      for a, b in house.segments())
+        nearest = min(_point_segment_distance(position, a, b) for a, b in segments)
         assert nearest == pytest.approx(house.spur)
-    gaps = [np.hypot(*(np.subtract(a.position, b.position)))
+        # The lay-by is parallel to the aisle, its spurs perpendicular, both `spur` long.
+        (exit_corner, exit_junction), (entry_junction, entry_corner) = (station.leave,
+                                                                        station.enter)
+        assert exit_corner[1] == entry_corner[1] == station.position[1]
+        assert exit_corner[0] - entry_corner[0] == pytest.approx(house.bay)
+        assert abs(exit_corner[1] - exit_junction[1]) == pytest.approx(house.spur)
+        assert exit_corner[0] == exit_junction[0] and entry_corner[0] == entry_junction[0]
+    # Parked robots: every two parking poses at least 2 x spur (across an aisle) apart.
+    gaps = [np.hypot(*np.subtract(a.position, b.position))
             for a, b in itertools.combinations(stations, 2)]
-    assert min(gaps) == pytest.approx(np.hypot(2.0, 2.0))    # two spurs meeting a crossing
+    assert min(gaps) == pytest.approx(min(2 * house.spur, house.spacing - 2 * house.spur))
 
 
-def test_routes_are_shortest_turn_at_right_angles_and_never_turn_back() -> None:
-    """Every station pair: shortest length, 90 deg turns only, ends at both stations."""
+def test_routes_leave_forward_turn_at_right_angles_and_are_shortest() -> None:
+    """Every station pair: departs along +x as it arrived, 90 deg turns, shortest."""
     house = Warehouse(columns=4, rows=3)
     stations = house.stations()
     rng = np.random.default_rng(7)
     for start, goal in itertools.permutations(stations, 2):
-        if start.junction == goal.junction:
-            with pytest.raises(InputError, match='share the junction'):
-                house.route(start, goal)
-            continue
         poses = house.route(start, goal, rng)
         assert tuple(poses[0]) == start.position and tuple(poses[-1]) == goal.position
+        # Leaves heading +x (as every robot arrives at its bay) and arrives heading +x.
+        assert poses[1][0] > poses[0][0] and poses[1][1] == poses[0][1]
+        assert poses[-1][0] > poses[-2][0] and poses[-1][1] == poses[-2][1]
         assert all(angle == pytest.approx(90.0) for angle in _turn_angles(poses))
-        length = float(np.sum(np.hypot(*np.diff(poses, axis=0).T)))
-        # Brute force over the four pairs of segment ends: the route is the shortest.
-        best = min(np.hypot(*np.subtract(start.junction, house.crossing(a)))
-                   + house.spacing * (abs(a[0] - b[0]) + abs(a[1] - b[1]))
-                   + np.hypot(*np.subtract(house.crossing(b), goal.junction))
-                   for a in start.segment for b in goal.segment)
-        assert length == pytest.approx(best + 2 * house.spur)
+        # Brute force over the pairs of segment ends (and the straight aisle when both
+        # bays share a segment): the route is the shortest.
+        via = [_distance(start.leave[1], house.crossing(a))
+               + house.spacing * (abs(a[0] - b[0]) + abs(a[1] - b[1]))
+               + _distance(house.crossing(b), goal.enter[0])
+               for a in start.segment for b in goal.segment]
+        if start.segment == goal.segment:
+            via.append(_distance(start.leave[1], goal.enter[0]))
+        ends = (_path_length(np.array([start.position, *start.leave]))
+                + _path_length(np.array([*goal.enter, goal.position])))
+        assert _path_length(poses) == pytest.approx(min(via) + ends)
+    with pytest.raises(InputError, match='the goal is the start station s0'):
+        house.route(stations[0], stations[0])
 
 
-def test_the_coordinator_certifies_random_task_routes(paper_type: RobotTube) -> None:
-    """Routes drawn as the end-to-end run draws them go through certify_route."""
+def _distance(a: tuple[float, float], b: tuple[float, float]) -> float:
+    """Return the distance of two points, m."""
+    return float(np.hypot(a[0] - b[0], a[1] - b[1]))
+
+
+def test_the_coordinator_certifies_task_after_task(paper_type: RobotTube) -> None:
+    """Chained tasks as the end-to-end run draws them: each route certified from the bay."""
     house = Warehouse(columns=5, rows=3)
     stations = house.stations()
     rng = np.random.default_rng(2026)
+    here = stations[0]
     for _ in range(12):
-        start = stations[int(rng.integers(len(stations)))]
-        goal = draw_goal(stations, start, [], rng)
-        poses = house.route(start, goal, rng)
+        goal = draw_goal(stations, here, [], rng)
+        poses = house.route(here, goal, rng)
         answer = certify_route('robot1', poses, paper_type, 0.0, [], 1.0)
         assert answer.start_time == 0.0 and answer.pose_count == len(poses)
+        # The next task starts where and how this one ended: in the bay, heading +x.
+        headings = np.arctan2(*np.diff(poses, axis=0)[[0, -1]][:, ::-1].T)
+        assert headings[0] == pytest.approx(0.0) and headings[1] == pytest.approx(0.0)
+        here = goal
 
 
-@pytest.mark.parametrize(('spacing', 'spur', 'level'),
-                         [(10.0, 2.0, '4.09'), (8.0, 3.0, '3.09')])
-def test_tighter_grids_are_refused_by_the_level_cap(paper_type: RobotTube, spacing: float,
-                                                    spur: float, level: str) -> None:
-    """Why 10 m and 3 m: a 2 m spur or an 8 m grid lifts the tube level above its cap."""
-    house = Warehouse(columns=3, rows=2, spacing=spacing, spur=spur)
+@pytest.mark.parametrize(('spacing', 'spur', 'bay', 'level'),
+                         [(14.0, 4.0, 6.0, '3.09')])
+def test_tighter_bays_are_refused_by_the_level_cap(paper_type: RobotTube, spacing: float,
+                                                   spur: float, bay: float,
+                                                   level: str) -> None:
+    """Why 16 m, 5 m and 6 m: with corners 4 m apart the tube level exceeds its cap."""
+    house = Warehouse(columns=3, rows=2, spacing=spacing, spur=spur, bay=bay)
     stations = house.stations()
-    poses = house.route(stations[0], stations[-1])
-    assert _turn_angles(poses)                           # at least one corner
+    poses = house.route(stations[0], stations[2])        # along the aisle, next segment
+    assert _turn_angles(poses)
     expected = f'tube level reaches {level} along .* tube.corner_level_max = 3'
     with pytest.raises(InputError, match=expected):
         certify_route('robot1', poses, paper_type, 0.0, [], 1.0)
 
 
-def test_goals_are_free_stations_off_the_start_segment() -> None:
-    """draw_goal never picks a taken station or one sharing the start's junction."""
-    house = Warehouse(columns=2, rows=2)
+def test_goals_are_free_stations() -> None:
+    """draw_goal never picks a taken station or the start."""
+    house = Warehouse(columns=3, rows=2)
     stations = house.stations()
     start = stations[0]
-    taken = [s.name for s in stations[2:6]]
+    taken = [s.name for s in stations[2:5]]
     rng = np.random.default_rng(1)
-    drawn = {draw_goal(stations, start, taken, rng).name for _ in range(200)}
-    allowed = {s.name for s in stations if s.name not in taken and s.junction != start.junction}
-    assert drawn == allowed
+    drawn = {draw_goal(stations, start, taken, rng).name for _ in range(300)}
+    assert drawn == {s.name for s in stations if s.name not in taken and s is not start}
     with pytest.raises(InputError, match='no free station for a robot at s0'):
         draw_goal(stations, start, [s.name for s in stations], rng)
 
 
 @pytest.mark.parametrize(('kwargs', 'message'), [
-    ({'columns': 1, 'rows': 1}, 'expected at least two crossings'),
-    ({'columns': 3, 'rows': 2, 'spacing': 3.0}, 'expected at least 4.0 m'),
-    ({'columns': 3, 'rows': 2, 'spur': 5.0}, 'less than half the spacing'),
+    ({'columns': 1, 'rows': 3}, 'expected at least 2 columns and 1 row'),
+    ({'columns': 3, 'rows': 2, 'bay': 16.0}, 'less than the spacing'),
+    ({'columns': 3, 'rows': 2, 'spur': 8.0}, 'less than half the spacing'),
     ({'columns': 3, 'rows': 2, 'spur': 0.5}, 'expected at least 1.0 m'),
 ])
 def test_a_bad_warehouse_is_refused(kwargs: dict, message: str) -> None:
-    """Grids that cannot host a certified corner are refused naming the key."""
+    """Grids whose bays do not fit are refused naming the key."""
     with pytest.raises(InputError, match=message):
         Warehouse(**kwargs)
 
 
 def test_station_is_a_plain_value() -> None:
     """Stations compare by value (the driver keeps them in sets and dictionaries)."""
-    a = Station('s0', (0.0, 3.0), (0.0, 0.0), ((0, 0), (1, 0)))
-    assert a == Station('s0', (0.0, 3.0), (0.0, 0.0), ((0, 0), (1, 0))) and hash(a)
+    a = Station('s0', (8.0, 5.0), ((11.0, 5.0), (11.0, 0.0)), ((5.0, 0.0), (5.0, 5.0)),
+                ((0, 0), (1, 0)))
+    assert a == Station('s0', (8.0, 5.0), ((11.0, 5.0), (11.0, 0.0)),
+                        ((5.0, 0.0), (5.0, 5.0)), ((0, 0), (1, 0))) and hash(a)

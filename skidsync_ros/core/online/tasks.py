@@ -1,30 +1,33 @@
 """
-Warehouse tasks for route mode: parking stations off a grid of aisles, and random routes.
+Warehouse tasks for route mode: drive-through parking bays off a grid of aisles, routes.
 
 A fleet in route mode gets a new route for every task (docs/route-mode.md). This module
 draws such tasks the way a small warehouse would give them, so that the end-to-end run and
-its baselines have routes that the coordinator can certify:
+its baselines have routes that the coordinator can certify, task after task:
 
 - **Aisles** are the lines ``x = i * spacing`` (``i = 0..columns-1``) and
   ``y = j * spacing`` (``j = 0..rows-1``); robots drive on their centre lines.
-- **Stations** (where a robot parks between tasks) sit at the end of a spur of length
-  ``spur`` perpendicular to an aisle, at the middle of each aisle segment between two
-  crossings, on both sides. A route leaves its station along the spur, turns 90 deg onto
-  the aisle at the spur's *junction*, follows a shortest grid path (random among the
-  shortest ones) and turns into the goal's spur.
+- **Bays** (where a robot parks between tasks) sit beside the middle of every aisle segment
+  along x, one on each side. A bay is drive-through: an entry spur of length ``spur``
+  perpendicular to the aisle, a lay-by of length ``bay`` parallel to it, and an exit spur
+  back to the aisle. The robot parks in the middle of the lay-by, heading along x.
+- **A route** leaves the bay forward (along the lay-by, down the exit spur), follows a
+  shortest grid path (random among the shortest ones) and enters the goal's bay by its
+  entry spur, stopping in the middle of the lay-by. So a robot always departs facing along
+  its route: the heading it arrived with is the heading its next route starts with, and
+  the departure stays inside the tube's initial-error box task after task (a station at
+  the end of a dead-end spur would leave the robot facing away from its next route).
 
 Why these numbers (the defaults, for the paper's robot type): a corner becomes an arc of
-radius ``vD / max_turn_rate`` (0.2 m/s at 6 deg/s: 1.91 m), which must fit on both segments
-of the corner, so a segment with a turn at both ends needs 3.82 m; a junction in the middle
-of a 10 m segment leaves 5 m to each crossing. The tube level after the departure and each
-corner transient must also stay under the level cap (``tube.corner_level_max``): with the
-shipped tube, routes on a 10 m grid with 2.5 m or 3 m spurs are certified, while 2 m spurs
-(level 4.09 > 3: the departure runs into the spur's corner) and an 8 m grid (3.09 > 3: two
-corners 4 m apart) are refused; ``test/test_tasks.py`` checks both with
-:func:`~skidsync_ros.core.online.routes.certify_route`. The 3 m default keeps a margin.
-A parked robot is ``spur`` from the aisle and at least ``spacing / 2`` from any crossing,
-so it never blocks a route that passes its junction (a granted robot's goal keeps counting
-until its next grant, docs/route-mode.md).
+radius ``vD / max_turn_rate`` (0.2 m/s at 6 deg/s: 1.91 m) on both of its segments, and the
+tube level after the departure and each corner transient must stay under the level cap
+(``tube.corner_level_max``). With the shipped tube, corners 5 m apart and a departure 3 m
+before the first corner are certified, while corners 4 m apart are refused (level 3.09 >
+3); hence spurs of 5 m, a 6 m lay-by parked in its middle (3 m to each corner) and a 16 m
+grid (5 m from a spur to the next crossing). ``test/test_tasks.py`` checks both with
+:func:`~skidsync_ros.core.online.routes.certify_route`. A parked robot is ``spur`` from the
+aisle and 6 m or more from any other bay's lay-by, so it never blocks a route on the aisles
+(a granted robot's goal keeps counting until its next grant, docs/route-mode.md).
 
 No rclpy here: the experiment driver publishes the poses as ``nav_msgs/Path``.
 """
@@ -39,40 +42,48 @@ import numpy as np
 
 from skidsync_ros.core.common.errors import InputError
 
-#: Smallest aisle spacing and spur accepted, m (below them no 90 deg corner fits at the
-#: paper's vD and turn rate; a scenario with a slower type may go lower, but not this tool).
-MIN_SPACING_M = 4.0
+#: Smallest spur and lay-by accepted, m (the corner fillets need more; certification says).
 MIN_SPUR_M = 1.0
+MIN_BAY_M = 1.0
 
 
 @dataclass(frozen=True)
 class Station:
-    """A parking station: its name, position, the junction of its spur and its segment."""
+    """
+    A drive-through bay: where a robot parks, and the poses to leave and to enter it.
+
+    ``position`` is the parking pose (middle of the lay-by, heading along +x); ``leave`` the
+    lay-by's exit corner and the exit spur's junction on the aisle; ``enter`` the entry
+    spur's junction and the lay-by's entry corner.
+    """
 
     name: str
     position: tuple[float, float]
-    junction: tuple[float, float]
-    #: The two grid crossings (column, row) of the aisle segment the spur meets.
+    leave: tuple[tuple[float, float], tuple[float, float]]
+    enter: tuple[tuple[float, float], tuple[float, float]]
+    #: The two grid crossings (column, row) of the aisle segment the bay sits beside.
     segment: tuple[tuple[int, int], tuple[int, int]]
 
 
 @dataclass(frozen=True)
 class Warehouse:
-    """A grid of aisles with stations off the middle of every segment (module docstring)."""
+    """A grid of aisles with a drive-through bay each side of every x segment (module doc)."""
 
     columns: int
     rows: int
-    spacing: float = 10.0
-    spur: float = 3.0
+    spacing: float = 16.0
+    spur: float = 5.0
+    bay: float = 6.0
 
     def __post_init__(self) -> None:
-        """Refuse a grid without segments, or spacing and spur too small for corners."""
-        if self.columns < 1 or self.rows < 1 or self.columns * self.rows < 2:
+        """Refuse a grid without x segments, or a bay that does not fit its segment."""
+        if self.columns < 2 or self.rows < 1:
             raise InputError(f'warehouse of {self.columns} x {self.rows} aisles: expected at '
-                             'least two crossings', key='columns')
-        if not self.spacing >= MIN_SPACING_M:
-            raise InputError(f'aisle spacing {self.spacing} m: expected at least '
-                             f'{MIN_SPACING_M} m', key='spacing')
+                             'least 2 columns and 1 row (bays sit beside x segments)',
+                             key='columns')
+        if not MIN_BAY_M <= self.bay < self.spacing:
+            raise InputError(f'bay {self.bay} m: expected at least {MIN_BAY_M} m and less '
+                             f'than the spacing ({self.spacing} m)', key='bay')
         if not MIN_SPUR_M <= self.spur < self.spacing / 2.0:
             raise InputError(f'spur {self.spur} m: expected at least {MIN_SPUR_M} m and less '
                              f'than half the spacing ({self.spacing / 2.0} m)', key='spur')
@@ -91,17 +102,20 @@ class Warehouse:
         return out
 
     def stations(self) -> list[Station]:
-        """Return the stations: two per segment (one each side), named ``s0``, ``s1``..."""
+        """Return the bays: two per x segment (above, then below), named ``s0``, ``s1``..."""
         out: list[Station] = []
+        inset = (self.spacing - self.bay) / 2.0
         for first, second in self.segments():
-            a, b = np.array(self.crossing(first)), np.array(self.crossing(second))
-            junction = (a + b) / 2.0
-            direction = (b - a) / np.linalg.norm(b - a)
-            normal = np.array([-direction[1], direction[0]])
+            if first[1] != second[1]:
+                continue                                   # bays only beside x segments
+            x0, y0 = self.crossing(first)
             for side in (1.0, -1.0):
-                position = junction + side * self.spur * normal
-                out.append(Station(f's{len(out)}', (float(position[0]), float(position[1])),
-                                   (float(junction[0]), float(junction[1])), (first, second)))
+                lane = y0 + side * self.spur
+                entry, exit_ = x0 + inset, x0 + inset + self.bay
+                out.append(Station(
+                    f's{len(out)}', (x0 + inset + self.bay / 2.0, lane),
+                    leave=((exit_, lane), (exit_, y0)), enter=((entry, y0), (entry, lane)),
+                    segment=(first, second)))
         return out
 
     def route(self, start: Station, goal: Station,
@@ -109,28 +123,30 @@ class Warehouse:
         """
         Return the poses (turning points) of a route from ``start`` to ``goal``.
 
-        Station, junction, the crossings where the grid path turns, the goal's junction,
-        the goal station. The grid path is a shortest one over the segments' end crossings
-        (ties broken by ``rng``, the first in a fixed order without it); it never turns
-        back on itself. Two stations on one segment (same junction) have no such route.
+        Parking pose, ``start.leave``, the crossings where a shortest grid path turns,
+        ``goal.enter``, the goal's parking pose. The path is shortest over the two
+        segments' end crossings, or straight along the aisle when both bays sit beside the
+        same segment (ties broken by ``rng``, the first in a fixed order without it).
         """
-        if start.junction == goal.junction:
-            raise InputError(f'stations {start.name} and {goal.name} share the junction '
-                             f'{start.junction}: expected stations on different segments',
-                             key='goal')
-        candidates = []
+        if start.name == goal.name:
+            raise InputError(f'the goal is the start station {start.name}: expected another '
+                             'station', key='goal')
+        out_junction, in_junction = start.leave[1], goal.enter[0]
+        candidates: list[tuple[float, Optional[tuple[tuple[int, int], tuple[int, int]]]]] = []
+        if start.segment == goal.segment:
+            candidates.append((round(_distance(out_junction, in_junction), 9), None))
         for begin, end in itertools.product(start.segment, goal.segment):
-            length = (_distance(start.junction, self.crossing(begin))
+            length = (_distance(out_junction, self.crossing(begin))
                       + self.spacing * _grid_distance(begin, end)
-                      + _distance(self.crossing(end), goal.junction))
-            candidates.append((round(length, 9), begin, end))
-        shortest = min(length for length, _, _ in candidates)
-        best = [(begin, end) for length, begin, end in candidates if length == shortest]
-        begin, end = best[0] if rng is None else best[int(rng.integers(len(best)))]
-        path = _grid_path(begin, end, rng)
-        points = [start.position, start.junction]
-        points += [self.crossing(node) for node in path]
-        points += [goal.junction, goal.position]
+                      + _distance(self.crossing(end), in_junction))
+            candidates.append((round(length, 9), (begin, end)))
+        shortest = min(length for length, _ in candidates)
+        best = [ends for length, ends in candidates if length == shortest]
+        ends = best[0] if rng is None else best[int(rng.integers(len(best)))]
+        points = [start.position, *start.leave]
+        if ends is not None:
+            points += [self.crossing(node) for node in _grid_path(ends[0], ends[1], rng)]
+        points += [*goal.enter, goal.position]
         return _turning_points(np.array(points, dtype=float))
 
 
@@ -190,12 +206,10 @@ def draw_goal(stations: Sequence[Station], start: Station, taken: Sequence[str],
     """
     Draw a goal station for a robot parked at ``start``: uniform among the free ones.
 
-    ``taken`` names the stations other robots are parked at or bound for; a goal on the
-    start's own segment (same junction) is never drawn.
+    ``taken`` names the stations other robots are parked at or bound for.
     """
     free = [station for station in stations
-            if station.name not in taken and station.name != start.name
-            and station.junction != start.junction]
+            if station.name not in taken and station.name != start.name]
     if not free:
         raise InputError(f'no free station for a robot at {start.name}: expected fewer '
                          f'robots than stations ({len(stations)})', key='robots')

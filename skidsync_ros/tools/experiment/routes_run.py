@@ -3,7 +3,7 @@
 
 A warehouse scenario (``config/warehouse_scenario.yaml``: robots of one type parked at
 stations of a :class:`~skidsync_ros.core.online.tasks.Warehouse`, whose columns, rows,
-spacing and spur the scenario's ``warehouse`` section gives) is run through the real
+spacing, spur and bay the scenario's ``warehouse`` section gives) is run through the real
 nodes, each in its own process, as the experiment runs them (``runner.py``): the
 simulation in lockstep, the coordinator in route mode (``mode:=route``, the delays file of
 the scenario as its ``tube_file``), one tracker per robot, the monitor (advisory). This
@@ -131,18 +131,18 @@ def warehouse_of(scenario: Scenario) -> Warehouse:
     section = scenario.raw.get('warehouse') if isinstance(scenario.raw, dict) else None
     if not isinstance(section, dict):
         raise InputError('missing section: expected warehouse: {columns, rows, spacing_m, '
-                         'spur_m} (experiment --routes)', file=scenario.source,
+                         'spur_m, bay_m} (experiment --routes)', file=scenario.source,
                          key='warehouse')
-    allowed = ('columns', 'rows', 'spacing_m', 'spur_m')
+    allowed = ('columns', 'rows', 'spacing_m', 'spur_m', 'bay_m')
+    defaults = {'spacing_m': 16.0, 'spur_m': 5.0, 'bay_m': 6.0}
     for key in section:
         if key not in allowed:
             raise InputError(f'unknown key: expected one of {", ".join(allowed)}',
                              file=scenario.source, key=f'warehouse.{key}')
     values: dict[str, Any] = {}
     for key, kind in (('columns', int), ('rows', int), ('spacing_m', float),
-                      ('spur_m', float)):
-        value = section.get(key, 10.0 if key == 'spacing_m' else 3.0 if key == 'spur_m'
-                            else None)
+                      ('spur_m', float), ('bay_m', float)):
+        value = section.get(key, defaults.get(key))
         if value is None:
             raise InputError('missing required key: expected an integer >= 1',
                              file=scenario.source, key=f'warehouse.{key}')
@@ -153,7 +153,8 @@ def warehouse_of(scenario: Scenario) -> Warehouse:
         values[key] = kind(value)
     try:
         return Warehouse(columns=values['columns'], rows=values['rows'],
-                         spacing=values['spacing_m'], spur=values['spur_m'])
+                         spacing=values['spacing_m'], spur=values['spur_m'],
+                         bay=values['bay_m'])
     except InputError as error:
         raise InputError(error.detail, file=scenario.source,
                          key=f'warehouse.{error.key or "columns"}') from None
@@ -162,13 +163,13 @@ def warehouse_of(scenario: Scenario) -> Warehouse:
 def parked_stations(scenario: Scenario, warehouse: Warehouse,
                     robots: Sequence[str]) -> dict[str, Station]:
     """
-    Return each robot's station: its first waypoint, the second being the spur's junction.
+    Return each robot's station: its first waypoint, the second its bay's exit corner.
 
     Raises
     ------
     InputError
-        a robot whose waypoints are not a station and its junction (naming the robot and
-            the waypoint).
+        a robot whose waypoints are not a station and its exit corner (naming the robot
+            and the waypoint).
 
     """
     by_position = {station.position: station for station in warehouse.stations()}
@@ -183,8 +184,8 @@ def parked_stations(scenario: Scenario, warehouse: Warehouse,
             raise InputError(f'({key[0]:g}, {key[1]:g}) is no station of the warehouse: '
                              'expected a robot parked at a station', file=scenario.source,
                              key='waypoints_m', robot=robot, waypoint=0)
-        if len(points) != 2 or np.hypot(*(points[1] - np.array(station.junction))) > 1e-6:
-            raise InputError(f'expected the station\'s junction {list(station.junction)} as '
+        if len(points) != 2 or np.hypot(*(points[1] - np.array(station.leave[0]))) > 1e-6:
+            raise InputError(f'expected the bay\'s exit corner {list(station.leave[0])} as '
                              'the last of two waypoints', file=scenario.source,
                              key='waypoints_m', robot=robot, waypoint=len(points) - 1)
         result[robot] = station
@@ -1111,7 +1112,8 @@ def report_text(summary: dict[str, Any]) -> str:
              f'Command: `{s["command"]}`', '',
              f'{len(s["robots"])} robots, {s["tasks_per_robot"]} tasks each, seed {s["seed"]}, '
              f'warehouse {s["warehouse"]["columns"]} x {s["warehouse"]["rows"]} aisles '
-             f'({s["warehouse"]["spacing"]:g} m, spurs {s["warehouse"]["spur"]:g} m), '
+             f'({s["warehouse"]["spacing"]:g} m, spurs {s["warehouse"]["spur"]:g} m, bays '
+             f'{s["warehouse"]["bay"]:g} m), '
              f'windows {s["windows_mode"]}, trackers on the {s["tracker_mode"]}, '
              f'dwell {s["dwell"]:g} s, retry after {s["retry_wait"]:g} s, sim-time limit '
              f'{s["sim_limit"]:g} s; domain {s["domain_id"]}; {_fmt(s["wall_time"], 1)} s '
