@@ -35,8 +35,9 @@ from skidsync_ros.core.offline.windows.fleet import prepared_pair_windows
 from skidsync_ros.core.offline.windows.pieces import RobotPieces
 from skidsync_ros.core.offline.windows.pruning import swept_boxes_apart
 from skidsync_ros.core.online import routes
-from skidsync_ros.core.online.routes import (certify_route, CertifiedRoute, quantised_route,
-                                             ROUTE_RESOLUTION_M, route_digest,
+from skidsync_ros.core.online.grants import RouteCertifier
+from skidsync_ros.core.online.routes import (certify_route, CertifiedRoute, prepare_route,
+                                             quantised_route, ROUTE_RESOLUTION_M, route_digest,
                                              route_grant, route_reference, RobotTube,
                                              RouteGrant, tube_from_delays)
 from skidsync_ros.core.online.scheduler import (earliest_start, NoFeasibleStartError,
@@ -616,6 +617,57 @@ def test_the_direct_socp_path_gives_cvxpy_answers(mixed: tuple[RobotTube, RobotT
         assert isinstance(start, float)
         grants.append(route_grant(robot, route, robot_tube, start))
     assert found > 0
+
+
+def test_a_route_prepared_on_arrival_gives_the_same_answers(
+        mixed: tuple[RobotTube, RobotTube], monkeypatch: pytest.MonkeyPatch) -> None:
+    """prepare_route then certify_route: same bits, no reference computed at the request."""
+    paper, large = mixed
+    rng = np.random.default_rng(31)
+    grants: list[RouteGrant] = []
+    for index in range(5):
+        robot_tube = (paper, large)[index % 2]
+        route = random_route(rng, robot_tube, (10.0, 10.0), int(rng.integers(3, 6)))
+        robot, request = f'r{index}', float(rng.uniform(0.0, 4.0))
+        ready = prepare_route(robot, route, robot_tube)
+        calls: list[str] = []
+
+        def counted(*args: object, **kwargs: object) -> object:
+            calls.append('route_reference')
+            return route_reference(*args, **kwargs)    # type: ignore[arg-type]
+
+        monkeypatch.setattr(routes, 'route_reference', counted)
+        try:
+            with_prepared = certify_route(robot, route, robot_tube, request, grants, 0.5,
+                                          route=ready)
+        except NoFeasibleStartError as error:
+            with_prepared = str(error)
+        assert calls == []                                 # nothing of the route redone
+        monkeypatch.setattr(routes, 'route_reference', route_reference)
+        assert answer(robot, route, robot_tube, request, grants, prepared=True) == (
+            ('refused', with_prepared) if isinstance(with_prepared, str) else
+            (with_prepared.start_time, with_prepared.decision.binding, with_prepared.windows,
+             with_prepared.exact_windows, with_prepared.route_digest))
+        start = request if isinstance(with_prepared, str) else with_prepared.start_time
+        grants.append(route_grant(robot, route, robot_tube, start))
+    # A preparation of another route, robot or robot type is not used.
+    other = prepare_route('r9', [[0.0, 0.0], [3.0, 0.0]], paper)
+    assert not other.serves('r9', route_digest('r9', [[0.0, 0.0], [4.0, 0.0]]), paper)
+    assert not other.serves('r8', other.route_digest, paper)
+    assert not other.serves('r9', other.route_digest, large)
+    assert other.serves('r9', other.route_digest, paper)
+    found = certify_route('r9', [[0.0, 0.0], [4.0, 0.0]], paper, 0.0, [], 0.5, route=other)
+    assert found.poses[-1][0] == 4.0                       # computed afresh
+
+
+def test_the_certifier_prepares_good_routes_and_leaves_bad_ones_to_the_request(
+        mixed: tuple[RobotTube, RobotTube]) -> None:
+    """RouteCertifier.prepare: True and used for a good route; False for a too-sharp one."""
+    paper, _ = mixed
+    certifier = RouteCertifier(paper, 0.5)
+    assert certifier.prepare('r1', [[0.0, 0.0], [4.0, 0.0], [4.0, 4.0]])
+    assert not certifier.prepare('r1', [[0.0, 0.0], [1.0, 0.0], [0.0, 0.1]])
+    assert 'r1' not in certifier._prepared                 # the bad one replaced the good
 
 
 def test_the_swept_box_skip_at_its_boundary(mixed: tuple[RobotTube, RobotTube]) -> None:

@@ -456,8 +456,16 @@ class Coordinator(Node):
         self.held = held
 
     def _on_route(self, robot: str, msg: Path) -> None:
-        """Keep the robot's latest route; it is checked and certified at a request."""
+        """
+        Keep the robot's latest route; it is checked and certified at a request.
+
+        Its reference (fillets, timing, levels, pieces: no window) is prepared now, so the
+        request computes only the windows (:meth:`RouteCertifier.prepare`); a route that
+        cannot be prepared is refused at the request with the reason.
+        """
         self.routes[robot] = msg
+        if self.certifier is not None:
+            self.certifier.prepare(robot, route_poses(msg))
 
     def _certify_latest(self, robot: str) -> Any:
         """Return the ``certify`` of the robot's latest route, converted when called."""

@@ -79,9 +79,9 @@ from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.io.fileio import atomic_write_text
 from skidsync_ros.core.io.schema import SchemaReader
 from skidsync_ros.core.common.trajectory import TimedTrajectory
-from skidsync_ros.core.online.routes import (certify_route, quantised_route, route_digest,
-                                             route_grant, route_reference, RobotTube,
-                                             RouteGrant)
+from skidsync_ros.core.online.routes import (certify_route, prepare_route, PreparedRoute,
+                                             quantised_route, route_digest, route_grant,
+                                             route_reference, RobotTube, RouteGrant)
 from skidsync_ros.core.online.scheduler import (Binding, earliest_start, horizon, MODES,
                                                 StartDecision, windows_for_mode, WindowsOf)
 
@@ -1205,16 +1205,40 @@ class RouteCertifier:
             None if isinstance(robot_tube, Mapping) else robot_tube)
         self.departure_tolerance = float(departure_tolerance)
         self._kept: dict[str, tuple[RouteGrant, TimedTrajectory]] = {}
+        #: Per robot, its latest route prepared on arrival (:meth:`prepare`).
+        self._prepared: dict[str, PreparedRoute] = {}
         self._lock = threading.Lock()
+
+    def prepare(self, robot: str, poses: Sequence[Sequence[float]] | np.ndarray) -> bool:
+        """
+        Prepare ``robot``'s new route before its request (its reference, levels, pieces).
+
+        What a request would compute first and that no grant changes
+        (:func:`~skidsync_ros.core.online.routes.prepare_route`); the request then computes
+        only the windows. A route that cannot be prepared (a bad pose, a corner too sharp)
+        is left to the request, which refuses it with the reason. Returns True when
+        prepared.
+        """
+        try:
+            route = prepare_route(robot, poses, self.tube_of(robot))
+        except InputError:
+            with self._lock:
+                self._prepared.pop(robot, None)
+            return False
+        with self._lock:
+            self._prepared[robot] = route
+        return True
 
     def certify(self, robot: str, poses: Sequence[Sequence[float]] | np.ndarray) -> Certify:
         """Return the ``certify`` of :meth:`GrantBook.request` for ``robot``'s route."""
         def certify(now: float, counting: Mapping[str, Grant],
                     mode: str) -> tuple[StartDecision, GrantedRoute]:
             grants = [self.route_grant_of(grant) for grant in counting.values()]
+            with self._lock:
+                route = self._prepared.get(robot)
             try:
                 certified = certify_route(robot, poses, self.tube_of(robot), now, grants,
-                                          self.departure_tolerance, mode)
+                                          self.departure_tolerance, mode, route=route)
             except InputError as error:
                 raise BadRouteError(robot, str(error)) from None
             with self._lock:

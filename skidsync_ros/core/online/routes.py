@@ -353,6 +353,49 @@ def route_reference(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
     return quantised, trajectory, profile, pieces
 
 
+@dataclass(frozen=True)
+class PreparedRoute:
+    """
+    A route's reference prepared before its request (:func:`prepare_route`).
+
+    The work of :func:`route_reference` and the prepared pieces depend only on the route
+    and its robot's type, not on the grants, so a coordinator may do it when the route
+    arrives; :func:`certify_route` then only computes the windows. It is used only for
+    the same robot, the same route digest and the same robot type (object identity).
+    """
+
+    robot: str
+    route_digest: str
+    robot_tube: RobotTube
+    poses: np.ndarray
+    trajectory: TimedTrajectory
+    levels: np.ndarray
+    pieces: tuple[TubePiece, ...]
+    prepared_pieces: RobotPieces
+
+    def serves(self, robot: str, digest: str, robot_tube: RobotTube) -> bool:
+        """Return True when this preparation is the one of ``robot``'s route ``digest``."""
+        return (self.robot == robot and self.route_digest == digest
+                and self.robot_tube is robot_tube)
+
+
+def prepare_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
+                  robot_tube: RobotTube) -> PreparedRoute:
+    """
+    Prepare a route for :func:`certify_route`: its reference, levels and pieces.
+
+    Raises
+    ------
+    InputError
+        as :func:`route_reference` (a bad pose, a corner that cannot be filleted, a level
+            above the cap).
+
+    """
+    quantised, trajectory, levels, pieces = route_reference(robot, poses, robot_tube)
+    return PreparedRoute(robot, route_digest(robot, poses), robot_tube, quantised, trajectory,
+                         levels, tuple(pieces), RobotPieces(pieces))
+
+
 def route_grant(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
                 robot_tube: RobotTube, start: float) -> RouteGrant:
     """
@@ -447,7 +490,8 @@ def _refuse_early(request_time: float, robot: str, others: Sequence[RouteGrant],
 def certify_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
                   robot_tube: RobotTube, request_time: float,
                   grants: Sequence[RouteGrant], departure_tolerance: float,
-                  mode: str = 'exact', prepared: bool = True) -> CertifiedRoute:
+                  mode: str = 'exact', prepared: bool = True,
+                  route: Optional[PreparedRoute] = None) -> CertifiedRoute:
     """
     Certify a robot's route against the grants that count and give its earliest start.
 
@@ -482,6 +526,10 @@ def certify_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
             forbids every later start (:func:`_refuse_early`), with the error the slow
             path raises after computing every window. The answers are the same
             (``test_routes.py``).
+    route
+        the route prepared when it arrived (:func:`prepare_route`); used only with
+            ``prepared`` and when it is this robot's route (same digest, same robot
+            type), else the reference is computed here. The answer is the same.
 
     Returns
     -------
@@ -509,11 +557,16 @@ def certify_route(robot: str, poses: Sequence[Sequence[float]] | np.ndarray,
                          robot=robot)
     others = _check_grants(robot, grants)
     digest = route_digest(robot, poses)
-    quantised, trajectory, levels, pieces = route_reference(robot, poses, robot_tube)
+    if prepared and route is not None and route.serves(robot, digest, robot_tube):
+        quantised, trajectory, levels = route.poses, route.trajectory, route.levels
+        pieces = list(route.pieces)
+        route_prepared: Optional[RobotPieces] = route.prepared_pieces
+    else:
+        quantised, trajectory, levels, pieces = route_reference(robot, poses, robot_tube)
+        route_prepared = RobotPieces(pieces) if prepared else None
     gamma = robot_tube.gamma
     exact: dict[str, list[Interval]] = {}
     windows: dict[str, list[Interval]] = {}
-    route_prepared = RobotPieces(pieces) if prepared else None
     for grant in others:    # sorted by robot, the scheduler's order
         if route_prepared is not None:
             exact[grant.robot] = prepared_pair_windows(grant.prepared_pieces, route_prepared,
