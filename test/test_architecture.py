@@ -136,3 +136,20 @@ def test_the_checks_can_fail(tmp_path: Path) -> None:
     assert 'skidsync_ros.core.offline.tube' in imported_modules(source)
     with pytest.raises(graphlib.CycleError):
         tuple(graphlib.TopologicalSorter({'a': {'b'}, 'b': {'a'}}).static_order())
+
+
+def test_every_module_has_a_row_in_design_md() -> None:
+    """docs/design.md's module table names every module (package __init__s excepted)."""
+    table = (PACKAGE.parent / 'docs' / 'design.md').read_text(encoding='utf-8')
+    missing = []
+    for path in sorted(PACKAGE.rglob('*.py')):
+        parts = path.relative_to(PACKAGE).parts
+        if len(parts) == 1 or path.name == '__main__.py':
+            continue
+        folder = '/'.join(parts[:2]) if parts[0] == 'core' else parts[0]
+        name = '/'.join(parts[2:] if parts[0] == 'core' else parts[1:])
+        if path.name == '__init__.py' and name.count('/') == 0:
+            continue                                  # a layer package, not a module
+        if f'| `{folder}` | `{name}` |' not in table:
+            missing.append(f'{folder}/{name}')
+    assert not missing, f'add a row to docs/design.md for: {", ".join(missing)}'
