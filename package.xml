@@ -42,7 +42,8 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <!-- No Debian or Ubuntu package of cvxpy: this key installs cvxpy from PyPI with pip, and
-       the cvxpy distribution depends on clarabel (the solver the tube synthesis uses), osqp
+       the cvxpy distribution depends on clarabel (the solver of the tube synthesis and of the
+       window SOCPs, which call it directly), osqp
        and scs, so Clarabel needs no key of its own. Current cvxpy needs numpy >= 2: on
        Ubuntu 24.04 install it into a venv pinned to apt's numpy (README, Install). -->
   <exec_depend>python3-cvxpy-pip</exec_depend>

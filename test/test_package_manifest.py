@@ -34,13 +34,15 @@ PACKAGE_NAME = 'skidsync_ros'
 #: Python modules that are not ROS packages -> their rosdep key (ros/rosdistro
 #: rosdep/python.yaml). cvxpy has no Debian/Ubuntu package: the -pip key installs it
 #: from PyPI, together with clarabel, osqp and scs (dependencies of the cvxpy
-#: distribution), so Clarabel, which the tube synthesis selects by name, needs no key.
+#: distribution), so Clarabel, which the tube synthesis selects by name and the window
+#: SOCPs call directly (core/offline/windows/exact.py), comes with cvxpy's key.
 PYTHON_MODULE_KEYS = {
     'numpy': 'python3-numpy',
     'scipy': 'python3-scipy',
     'yaml': 'python3-yaml',
     'matplotlib': 'python3-matplotlib',
     'cvxpy': 'python3-cvxpy-pip',
+    'clarabel': 'python3-cvxpy-pip',
     'rosbags': 'python3-rosbags-pip',
     'pytest': 'python3-pytest',
     'hypothesis': 'python3-hypothesis',
