@@ -288,28 +288,37 @@ def test_coordinator_in_its_own_process(delays_file, tmp_path: FilePath) -> None
     domain = domain_id(__file__)
     process = coordinator_process(path, domain, '-p', f'state_file:={state}')
     harness = CoordinatorHarness(domain)
+    unanswered = ''
     try:
         client_node = harness.node('remote_client')
         order = ['robot3', 'robot1', 'robot5', 'robot2']
         answers = {}
         for robot in order:
-            response = call(client_node.create_client(Trigger, f'/{robot}/request_start'))
+            try:
+                response = call(client_node.create_client(Trigger, f'/{robot}/request_start'))
+            except AssertionError as error:   # a hang guard: failed below, with the log
+                unanswered = str(error)
+                break
             assert response.success, response.message
             answers[robot] = parse_message(response.message)
-        grants, _ = StateFile(state, data.robots, data.scenario_digest).load()
-        granted: dict[str, float] = {}
-        windows_of = windows_for_mode(data, 'exact')
-        for robot in sorted(order, key=lambda r: grants[r].sequence):
-            grant = grants[robot]
-            expected = earliest_start_rule(grant.request_time, granted, robot, windows_of)
-            assert grant.start_time == expected.start_time
-            assert answers[robot]['start_time'] == f'{grant.start_time:.9f}'
-            assert answers[robot]['request_time'] == f'{grant.request_time:.9f}'
-            granted[robot] = grant.start_time
-        assert [grants[r].sequence for r in order] == [1, 2, 3, 4]
+        if not unanswered:
+            grants, _ = StateFile(state, data.robots, data.scenario_digest).load()
+            granted: dict[str, float] = {}
+            windows_of = windows_for_mode(data, 'exact')
+            for robot in sorted(order, key=lambda r: grants[r].sequence):
+                grant = grants[robot]
+                expected = earliest_start_rule(grant.request_time, granted, robot, windows_of)
+                assert grant.start_time == expected.start_time
+                assert answers[robot]['start_time'] == f'{grant.start_time:.9f}'
+                assert answers[robot]['request_time'] == f'{grant.request_time:.9f}'
+                granted[robot] = grant.start_time
+            assert [grants[r].sequence for r in order] == [1, 2, 3, 4]
     finally:
         harness.close()
         _, stderr = stop(process)
+    # With what the coordinator saw (the request taken or not, an answer it could not
+    # send): one such timeout was seen in a clean-clone run of the suite.
+    assert not unanswered, f'{unanswered}; the coordinator\'s log: {stderr[-3000:]!r}'
     assert process.returncode == 0, stderr
     assert 'grant #1 [exact] robot3' in stderr
     binding_lines = [line for line in stderr.splitlines() if ' waits for ' in line]
