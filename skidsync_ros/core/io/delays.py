@@ -299,7 +299,6 @@ def delays_to_parameters(data: DelaysData) -> dict[str, Any]:
             'tube_levels': {name: _flat(table) for name, table in data.tube_levels.items()},
             **_plain(data.extra),
         }
-    n = data.tube.shape_matrix.shape[0]
     return {
         'format_version': FORMAT_VERSION,
         'scenario_name': data.scenario_name,
@@ -317,53 +316,49 @@ def delays_to_parameters(data: DelaysData) -> dict[str, Any]:
         'delta_lower': _flat(data.delta_lower),
         'delta_upper': _flat(data.delta_upper),
         'windows': windows,
-        'tube': {
-            'xy': _flat(data.tube.xy_shape),
-            'K': _flat(data.tube.gain),
-            'K_shape': [2, int(n)],
-            'P': _flat(data.tube.shape_matrix),
-            'P_shape': [int(n), int(n)],
-            'lambda': float(data.tube.contraction),
-            'margin': float(data.tube.margin),
-            'corner_level_max': float(data.tube.corner_level_max),
-        },
+        'tube': _tube_parameters(data.tube),
         'trajectories': {name: traj.as_flat() for name, traj in data.trajectories.items()},
         'tube_levels': {name: _flat(table) for name, table in data.tube_levels.items()},
-        'limits': {
-            'error_box': [float(v) for v in data.error_box],
-            'speed_min': float(data.speed_min),
-            'speed_max': float(data.speed_max),
-            'yaw_rate_max': float(data.yaw_rate_max),
-        },
+        'limits': _limits_parameters(data),
         **_plain(data.extra),
+    }
+
+
+def _tube_parameters(tube: TubeData) -> dict[str, Any]:
+    """Return a tube's section of the delays file (plain Python types)."""
+    n = tube.shape_matrix.shape[0]
+    return {
+        'xy': _flat(tube.xy_shape),
+        'K': _flat(tube.gain),
+        'K_shape': [2, int(n)],
+        'P': _flat(tube.shape_matrix),
+        'P_shape': [int(n), int(n)],
+        'lambda': float(tube.contraction),
+        'margin': float(tube.margin),
+        'corner_level_max': float(tube.corner_level_max),
+    }
+
+
+def _limits_parameters(kind: Any) -> dict[str, Any]:
+    """Return the ``limits`` section of a robot type (a single-type file's or one type's)."""
+    return {
+        'error_box': [float(v) for v in kind.error_box],
+        'speed_min': float(kind.speed_min),
+        'speed_max': float(kind.speed_max),
+        'yaw_rate_max': float(kind.yaw_rate_max),
     }
 
 
 def _type_parameters(kind: RobotTypeData) -> dict[str, Any]:
     """Return the section of one robot type under ``robot_types.<type>`` (plain Python types)."""
-    n = kind.tube.shape_matrix.shape[0]
     return {
         'gamma': float(kind.gamma),
         'nominal_speed': float(kind.nominal_speed),
         'delay_steps': int(kind.delay_steps),
         'track_gauge': float(kind.track_gauge),
         'gear_radius': float(kind.gear_radius),
-        'tube': {
-            'xy': _flat(kind.tube.xy_shape),
-            'K': _flat(kind.tube.gain),
-            'K_shape': [2, int(n)],
-            'P': _flat(kind.tube.shape_matrix),
-            'P_shape': [int(n), int(n)],
-            'lambda': float(kind.tube.contraction),
-            'margin': float(kind.tube.margin),
-            'corner_level_max': float(kind.tube.corner_level_max),
-        },
-        'limits': {
-            'error_box': [float(v) for v in kind.error_box],
-            'speed_min': float(kind.speed_min),
-            'speed_max': float(kind.speed_max),
-            'yaw_rate_max': float(kind.yaw_rate_max),
-        },
+        'tube': _tube_parameters(kind.tube),
+        'limits': _limits_parameters(kind),
     }
 
 
