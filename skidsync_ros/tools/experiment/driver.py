@@ -31,7 +31,6 @@ from typing import Any, Optional, Sequence
 from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.context import Context
 from rclpy.node import Node
-from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from skidsync_ros.core.common.errors import InputError
@@ -39,31 +38,19 @@ from skidsync_ros.core.io.bagio import BagTopic, ScheduleSample, StatusRecord
 from skidsync_ros.core.io.delays import DelaysData
 from skidsync_ros.core.online.grants import parse_message
 from skidsync_ros.core.report.metrics import GrantRecord
-from skidsync_ros.nodes.rosconv import (nanoseconds_from_seconds, nanoseconds_from_stamp,
-                                        stamp_from_nanoseconds)
+from skidsync_ros.nodes.rosconv import nanoseconds_from_seconds, nanoseconds_from_stamp
+from skidsync_ros.tools.experiment.lockstep import (CONFIRM_WAIT, DRIVER, LockstepParticipant,
+                                                    MONITOR_WAIT, plan_start_nanoseconds,
+                                                    STEP_KINDS)
 from skidsync_ros.tools.experiment.recorder import Handler, TopicRecorder
 
-DRIVER = 'driver'
-#: Wall seconds the driver waits for the monitor's distances of one instant before it
-#: counts the round as lost (the run itself does not depend on the monitor).
-MONITOR_WAIT = 5.0
-#: Wall seconds the driver waits for a tracker to confirm a new plan (then it notes it).
-CONFIRM_WAIT = 10.0
-#: The per-robot topics whose stamp of t_k completes an instant.
-STEP_KINDS = ('cmd_vel', 'pose', 'odom')
+__all__ = ('CONFIRM_WAIT', 'DRIVER', 'MONITOR_WAIT', 'STEP_KINDS', 'Driver', 'DriverState',
+           'plan_start_nanoseconds', 'request_order')
 
 
 def request_order(robots: Sequence[str], requests_ns: dict[str, int]) -> list[str]:
     """Sort the robots by request instant, ties in fleet order."""
     return sorted(requests_ns, key=lambda r: (requests_ns[r], list(robots).index(r)))
-
-
-def plan_start_nanoseconds(text: str) -> Optional[int]:
-    """Return ``tracker_status``'s ``plan_start`` (s, 9 decimals) in ns; None when empty."""
-    try:
-        return nanoseconds_from_seconds(float(text)) if text else None
-    except ValueError:
-        return None
 
 
 @dataclass
@@ -92,9 +79,11 @@ class DriverState:
     alarms: int = 0
 
 
-class Driver:
+class Driver(LockstepParticipant):
     """
     The experiment's lockstep participant, request maker and recorder (a node).
+
+    The lockstep part (readiness, clock, instant, ack) is :class:`LockstepParticipant`'s.
 
     Parameters
     ----------
@@ -118,19 +107,11 @@ class Driver:
         self.data = data
         self.robots = list(data.robots)
         self.end_ns = end_ns
-        self.period_ns = int(round(data.sampling_time * 1e9))
         # Wall time: the driver reads the sim time from its own /clock subscription (one
         # /clock subscription per node, as the simulation's clock_subscribers counts).
         self.node = Node(DRIVER, namespace=namespace, context=context)
         self.state = DriverState()
-        self.failure: Optional[str] = None
-        self.finished = False
-        self.tick: Optional[int] = None
-        self.ticks = 0
-        self.acked: Optional[int] = None
-        self.tick_wall = time.monotonic()
-        self.first_wall: Optional[float] = None
-        self.monitor_missed = 0
+        self._init_lockstep(data.sampling_time)
         order = request_order(self.robots, {r: v[0] for r, v in requests.items()})
         self._pending = [_Pending(r, requests[r][0], requests[r][1]) for r in order]
         self._in_flight: Optional[_InFlight] = None
@@ -139,15 +120,9 @@ class Driver:
         self.clock: list[int] = []
         self.error_stamps: dict[str, list[int]] = {r: [] for r in self.robots}
         self.level_indices: dict[str, list[int]] = {r: [] for r in self.robots}
-        self.plans: dict[str, list[int]] = {r: [] for r in self.robots}
-        #: Granted starts (ns) each tracker reported holding (``plan_start``).
-        self.confirmed: dict[str, list[int]] = {r: [] for r in self.robots}
         self.schedule: list[ScheduleSample] = []
-        self._last: dict[tuple[str, str], int] = {}
         self._distance_count = 0
         self._min_count = 0
-        self._status_count = {robot: 0 for robot in self.robots}
-        self._ack_pub: Any = None
 
         handlers: dict[str, Handler] = {'/clock': self._on_clock,
                                         '/distances': self._on_distances,
@@ -168,61 +143,36 @@ class Driver:
         self.clients = {robot: self.node.create_client(Trigger, f'{robot}/request_start')
                         for robot in self.robots}
 
+    FLEET_PUBLISHERS = ('/distances', '/min_distance', '/schedule')
+    ROBOT_PUBLISHERS = ('cmd_vel', 'tracking_error', 'tube_level', 'tracker_status', 'plan')
+
     def _now(self) -> int:
         return self.tick if self.tick is not None else 0
 
-    # -------------------------------------------------------------- readiness
+    # -------------------------------------------------------------- lockstep hooks
+
+    def note(self, text: str) -> None:
+        """Record a note of the run (:attr:`DriverState.notes`)."""
+        self.state.notes.append(text)
 
     def _matched(self, topic: str) -> bool:
         return self.recorder.publisher_count(topic) > 0
 
-    def nodes_ready(self) -> list[str]:
-        """List what is missing before the simulation may be started (empty: ready)."""
-        missing = [f'service {r}/request_start' for r, c in self.clients.items()
-                   if not c.service_is_ready()]
-        for topic in ('/distances', '/min_distance', '/schedule'):
-            if not self._matched(topic):
-                missing.append(f'publisher {topic}')
-        for robot in self.robots:
-            for kind in ('cmd_vel', 'tracking_error', 'tube_level', 'tracker_status', 'plan'):
-                if not self._matched(f'/{robot}/{kind}'):
-                    missing.append(f'publisher /{robot}/{kind}')
-            if self.node.count_subscribers(f'{robot}/pose') < 2:
-                missing.append(f'monitor subscription /{robot}/pose')
-            if self.node.count_subscribers(f'{robot}/odom') < 2:
-                missing.append(f'tracker subscription /{robot}/odom')
-        return missing
-
-    def simulation_ready(self) -> list[str]:
-        """List what of the simulation is still missing (empty: ready)."""
-        missing = [topic for topic in ['/clock'] + [f'/{r}/{k}' for r in self.robots
-                                                    for k in ('pose', 'odom')]
-                   if not self._matched(topic)]
-        if self.node.count_subscribers('lockstep_ack') < 1:
-            missing.append('subscription lockstep_ack')
-        return missing
-
-    def arm(self) -> None:
-        """Create the lockstep_ack publisher: the simulation starts once it sees it."""
-        self._ack_pub = self.node.create_publisher(Header, 'lockstep_ack', 10)
+    def _monitor_rounds(self) -> int:
+        return min(self._distance_count, self._min_count)
 
     # -------------------------------------------------------------- callbacks
 
     def _on_clock(self, msg: Any, index: int) -> int:
         t = nanoseconds_from_stamp(msg.clock)
         self.clock.append(t)
-        if self.tick is None or t > self.tick:
-            self.tick = t
-            self.ticks += 1
-            self.tick_wall = time.monotonic()
-            if self.first_wall is None:
-                self.first_wall = self.tick_wall
+        self._take_clock(t)
         self.advance()
         return t
 
     def _on_step(self, kind: str, robot: str, msg: Any) -> int:
         t = nanoseconds_from_stamp(msg.header.stamp)
-        self._last[(kind, robot)] = t
+        self._take_step(kind, robot, t)
         self.advance()
         return t
 
@@ -244,9 +194,7 @@ class Driver:
         if not self.requesting():
             self._status_count[robot] += 1
         values = {kv.key: kv.value for kv in msg.values}
-        start = plan_start_nanoseconds(values.get('plan_start', ''))
-        if start is not None and start not in self.confirmed[robot]:
-            self.confirmed[robot].append(start)
+        self._take_plan_start(robot, values.get('plan_start', ''))
         now = round(self.tick * 1e-9, 9) if self.tick is not None else math.nan
         state = values.get('state')
         if state == 'tracking' and robot not in self.state.departures:
@@ -304,29 +252,11 @@ class Driver:
         return (self._in_flight is not None or self._awaiting_plan is not None
                 or self._confirm is not None)
 
-    def _instant_complete(self, tick: int) -> bool:
-        for robot in self.robots:
-            for kind in STEP_KINDS:
-                if self._last.get((kind, robot)) != tick:
-                    return False
-            if self._status_count[robot] < self.ticks:
-                return False
-        expected = self.ticks - self.monitor_missed
-        if self._distance_count >= expected and self._min_count >= expected:
-            return True
-        if time.monotonic() - self.tick_wall > MONITOR_WAIT:
-            self.monitor_missed += 1
-            self.state.notes.append(f'the monitor\'s distances of t = {tick * 1e-9:.1f} s '
-                                    f'did not arrive within {MONITOR_WAIT:g} s')
-            return True
-        return False
-
     def advance(self) -> None:
         """Do whatever the current instant allows: requests, then the acknowledgement."""
-        tick = self.tick
-        if (tick is None or self.acked == tick or self.finished or self.failure
-                or self._ack_pub is None):
+        if not self._may_advance():
             return
+        tick = self.tick
         if self._in_flight is not None:
             if not self._in_flight.future.done():
                 return
@@ -336,7 +266,7 @@ class Driver:
                 return
         if self._awaiting_plan is not None:
             robot, start_ns = self._awaiting_plan
-            if not any(abs(start - start_ns) <= 1 for start in self.plans[robot]):
+            if not self._held(self.plans[robot], start_ns):
                 return
             self._awaiting_plan = None
             self._confirm = (robot, start_ns, time.monotonic())
@@ -345,7 +275,7 @@ class Driver:
             # as it holds the plan: acknowledging only after that makes it follow the plan
             # from the next instant on.
             robot, start_ns, since = self._confirm
-            if not any(abs(start - start_ns) <= 1 for start in self.confirmed[robot]):
+            if not self._held(self.confirmed[robot], start_ns):
                 if time.monotonic() - since < CONFIRM_WAIT:
                     return
                 self.state.notes.append(
@@ -364,12 +294,7 @@ class Driver:
             # it is still running, so nothing of this last instant can be lost.
             self.finished = True
             return
-        if self._ack_pub.get_subscription_count() < 1:
-            # Not matched yet: an ack published now would be lost and the simulation would
-            # wait for it until its lockstep_timeout. The spin loop calls advance() again.
-            return
-        self._ack_pub.publish(Header(stamp=stamp_from_nanoseconds(tick), frame_id=DRIVER))
-        self.acked = tick
+        self._acknowledge(tick)
 
     def _granted(self, flight: _InFlight) -> None:
         try:
@@ -411,10 +336,7 @@ class Driver:
             return f'the plan of {self._awaiting_plan[0]}'
         if self._confirm is not None:
             return f'the tracker of {self._confirm[0]} to confirm its plan'
-        missing = [f'{kind} of {robot}' for robot in self.robots for kind in STEP_KINDS
-                   if self._last.get((kind, robot)) != self.tick]
-        missing += [f'tracker_status of {robot}' for robot in self.robots
-                    if self._status_count[robot] < self.ticks]
+        missing = self._missing_steps()
         if not missing and self._ack_pub.get_subscription_count() < 1:
             return 'the simulation to match lockstep_ack'
         return ', '.join(missing) or 'the monitor\'s distances'
@@ -449,10 +371,6 @@ class Driver:
                 self.recorder.retime(index, stamp)
         self.recorder.note_publishers()
         return self.recorder.bag_topics(), self.recorder.recorded()
-
-    def destroy(self) -> None:
-        """Destroy the node."""
-        self.node.destroy_node()
 
 
 def _level(value: Any) -> int:

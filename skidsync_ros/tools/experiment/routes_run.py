@@ -64,7 +64,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
-from std_msgs.msg import Float64, Header
+from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 import yaml
 
@@ -79,13 +79,12 @@ from skidsync_ros.core.common.trajectory import TimedTrajectory
 from skidsync_ros.core.online.routes import (RobotTube, route_digest, route_reference,
                                              tube_from_delays)
 from skidsync_ros.core.online.tasks import draw_goal, Station, Warehouse
-from skidsync_ros.nodes.rosconv import (LATCHED, nanoseconds_from_stamp, quaternion_from_yaw,
-                                        stamp_from_nanoseconds)
+from skidsync_ros.nodes.rosconv import LATCHED, nanoseconds_from_stamp, quaternion_from_yaw
 from skidsync_ros.nodes.runtime import events_executor_class
+from skidsync_ros.tools.experiment.lockstep import CONFIRM_WAIT, DRIVER, LockstepParticipant
 from skidsync_ros.tools.experiment.processes import (claim_domain, NodeProcess,
                                                      parse_domain_ids, RunError, stop_all)
 
-DRIVER = 'driver'
 #: The values of ``--routes``.
 ROUTES_MODES = ('online',)
 #: The default scenario of ``--routes``.
@@ -94,10 +93,6 @@ ROUTES_SCENARIO = 'config/warehouse_scenario.yaml'
 PROGRESS_PERIOD = 4.0
 #: Wall seconds for the nodes to match the simulation before it may start.
 SETTLE_SECONDS = 2.0
-#: Wall seconds the driver waits for the monitor's round of one instant.
-MONITOR_WAIT = 5.0
-#: Wall seconds the driver waits for a tracker to confirm a new plan (then notes it).
-CONFIRM_WAIT = 10.0
 #: Wall seconds between two asks of a stale route at one instant, and how many at most.
 STALE_RETRY_WALL = 0.05
 STALE_RETRIES_MAX = 400
@@ -108,7 +103,6 @@ RETRIED_REFUSALS = ('no_feasible_start', 'busy', 'robot_moving', 'held', 'clock_
 CLOCK_SUBSCRIBERS_BESIDES_TRACKERS = 3
 #: Subscriptions of every <robot>/pose: the monitor and the driver.
 POSE_SUBSCRIBERS = 2
-STEP_KINDS = ('cmd_vel', 'pose', 'odom')
 
 STREAM_QOS = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
                         reliability=ReliabilityPolicy.RELIABLE,
@@ -307,9 +301,11 @@ class Measures:
 # ------------------------------------------------------------------------ the driver
 
 
-class RouteDriver:
+class RouteDriver(LockstepParticipant):
     """
     The lockstep participant that gives every robot its tasks (the module docstring).
+
+    The lockstep part (readiness, clock, instant, ack) is :class:`LockstepParticipant`'s.
 
     Parameters
     ----------
@@ -334,30 +330,17 @@ class RouteDriver:
         self.all_stations = warehouse.stations()
         self.settings = settings
         self.limit_ns = limit_ns
-        self.period_ns = int(round(data.sampling_time * 1e9))
         self.node = Node(DRIVER, context=context)
         self.state = {r: _Robot(r, i, stations[r]) for i, r in enumerate(self.robots)}
         self.tasks: list[TaskRecord] = []
         self.requests: list[RequestRecord] = []
         self.notes: list[str] = []
         self.measures = Measures()
-        self.failure: Optional[str] = None
-        self.finished = False
-        self.tick: Optional[int] = None
-        self.ticks = 0
-        self.acked: Optional[int] = None
-        self.tick_wall = time.monotonic()
-        self.first_wall: Optional[float] = None
-        self.monitor_missed = 0
+        self._init_lockstep(data.sampling_time)
         self._measured: Optional[int] = None
         self._ask: Optional[_Ask] = None
-        self._last: dict[tuple[str, str], int] = {}
         self._poses: dict[str, tuple[float, float, float]] = {}
-        self._status_count = {r: 0 for r in self.robots}
         self._min_count = 0
-        self.plans: dict[str, list[int]] = {r: [] for r in self.robots}
-        self.confirmed: dict[str, list[int]] = {r: [] for r in self.robots}
-        self._ack_pub: Any = None
         self._pairs = [(a, b) for i, a in enumerate(self.robots) for b in self.robots[i + 1:]]
         self._first = np.array([self.robots.index(a) for a, _ in self._pairs], dtype=int)
         self._second = np.array([self.robots.index(b) for _, b in self._pairs], dtype=int)
@@ -366,7 +349,7 @@ class RouteDriver:
         node.create_subscription(Clock, '/clock', self._on_clock, STREAM_QOS)
         node.create_subscription(Float64, 'min_distance', self._on_min_distance, STREAM_QOS)
         self.route_pubs = {}
-        self.clients = {}
+        self.clients: dict[str, Any] = {}
         for robot in self.robots:
             node.create_subscription(PoseStamped, f'{robot}/pose',
                                      lambda m, r=robot: self._on_pose(r, m), STREAM_QOS)
@@ -390,51 +373,26 @@ class RouteDriver:
             return float(pair(first, second))
         return 2.0 * float(self.data.gamma)
 
-    # -------------------------------------------------------------- readiness
+    # -------------------------------------------------------------- lockstep hooks
 
-    def nodes_ready(self) -> list[str]:
-        """List what is missing before the simulation may start (empty: ready)."""
-        node = self.node
-        missing = [f'service {r}/request_start' for r, c in self.clients.items()
-                   if not c.service_is_ready()]
-        if node.count_publishers('min_distance') < 1:
-            missing.append('publisher /min_distance')
-        for robot in self.robots:
-            if self.route_pubs[robot].get_subscription_count() < 1:
-                missing.append(f'coordinator subscription /{robot}/route')
-            for kind in ('cmd_vel', 'tracker_status', 'plan'):
-                if node.count_publishers(f'{robot}/{kind}') < 1:
-                    missing.append(f'publisher /{robot}/{kind}')
-            if node.count_subscribers(f'{robot}/pose') < POSE_SUBSCRIBERS:
-                missing.append(f'monitor subscription /{robot}/pose')
-            if node.count_subscribers(f'{robot}/odom') < 2:
-                missing.append(f'tracker subscription /{robot}/odom')
-        return missing
+    FLEET_PUBLISHERS = ('/min_distance',)
+    POSE_SUBSCRIBERS = POSE_SUBSCRIBERS
 
-    def simulation_ready(self) -> list[str]:
-        """List what of the simulation is still missing (empty: ready)."""
-        node = self.node
-        missing = [t for t in ['/clock'] + [f'{r}/{k}' for r in self.robots
-                                            for k in ('pose', 'odom')]
-                   if node.count_publishers(t) < 1]
-        if node.count_subscribers('lockstep_ack') < 1:
-            missing.append('subscription lockstep_ack')
-        return missing
+    def note(self, text: str) -> None:
+        """Record a note of the run (:attr:`notes`)."""
+        self.notes.append(text)
 
-    def arm(self) -> None:
-        """Create the lockstep_ack publisher: the simulation starts once it sees it."""
-        self._ack_pub = self.node.create_publisher(Header, 'lockstep_ack', 10)
+    def _monitor_rounds(self) -> int:
+        return self._min_count
+
+    def _missing_subscriptions(self) -> list[str]:
+        return [f'coordinator subscription /{robot}/route' for robot in self.robots
+                if self.route_pubs[robot].get_subscription_count() < 1]
 
     # -------------------------------------------------------------- callbacks
 
     def _on_clock(self, msg: Clock) -> None:
-        t = nanoseconds_from_stamp(msg.clock)
-        if self.tick is None or t > self.tick:
-            self.tick = t
-            self.ticks += 1
-            self.tick_wall = time.monotonic()
-            if self.first_wall is None:
-                self.first_wall = self.tick_wall
+        self._take_clock(nanoseconds_from_stamp(msg.clock))
         self.advance()
 
     def _on_pose(self, robot: str, msg: PoseStamped) -> None:
@@ -444,7 +402,7 @@ class RouteDriver:
         self._on_step('pose', robot, msg)
 
     def _on_step(self, kind: str, robot: str, msg: Any) -> None:
-        self._last[(kind, robot)] = nanoseconds_from_stamp(msg.header.stamp)
+        self._take_step(kind, robot, nanoseconds_from_stamp(msg.header.stamp))
         self.advance()
 
     def _on_min_distance(self, msg: Float64) -> None:
@@ -465,13 +423,7 @@ class RouteDriver:
         if self._ask is None:
             self._status_count[robot] += 1
         values = {kv.key: kv.value for kv in msg.values}
-        text = values.get('plan_start', '')
-        try:
-            start = int(round(float(text) * 1e9)) if text else None
-        except ValueError:
-            start = None
-        if start is not None and start not in self.confirmed[robot]:
-            self.confirmed[robot].append(start)
+        start = self._take_plan_start(robot, values.get('plan_start', ''))
         robot_state = self.state[robot]
         task = robot_state.task
         now = self.tick or 0
@@ -519,22 +471,6 @@ class RouteDriver:
 
     # -------------------------------------------------------------- lockstep
 
-    def _instant_complete(self, tick: int) -> bool:
-        for robot in self.robots:
-            for kind in STEP_KINDS:
-                if self._last.get((kind, robot)) != tick:
-                    return False
-            if self._status_count[robot] < self.ticks:
-                return False
-        if self._min_count >= self.ticks - self.monitor_missed:
-            return True
-        if time.monotonic() - self.tick_wall > MONITOR_WAIT:
-            self.monitor_missed += 1
-            self.notes.append(f'the monitor\'s round of t = {tick * 1e-9:.1f} s did not '
-                              f'arrive within {MONITOR_WAIT:g} s')
-            return True
-        return False
-
     def _measure(self, tick: int) -> None:
         """Take the distance of every pair at this instant (true poses)."""
         self._measured = tick
@@ -559,10 +495,9 @@ class RouteDriver:
 
     def advance(self) -> None:
         """Do what the current instant allows: requests, then the acknowledgement."""
-        tick = self.tick
-        if (tick is None or self.acked == tick or self.finished or self.failure
-                or self._ack_pub is None):
+        if not self._may_advance():
             return
+        tick = self.tick
         if self._ask is not None:
             self._progress_ask(self._ask)
             if self._ask is not None or self.failure:
@@ -582,10 +517,7 @@ class RouteDriver:
         if all(r.done for r in self.state.values()) or tick >= self.limit_ns:
             self.finished = True
             return
-        if self._ack_pub.get_subscription_count() < 1:
-            return
-        self._ack_pub.publish(Header(stamp=stamp_from_nanoseconds(tick), frame_id=DRIVER))
-        self.acked = tick
+        self._acknowledge(tick)
 
     def _begin_task(self, robot: _Robot, tick: int) -> None:
         """Draw the robot's next goal and route and publish the route."""
@@ -625,11 +557,11 @@ class RouteDriver:
             if self._ask is None or ask.phase != 'plan':
                 return
         if ask.phase == 'plan':
-            if not any(abs(s - ask.start_ns) <= 1 for s in self.plans[ask.robot]):
+            if not self._held(self.plans[ask.robot], ask.start_ns):
                 return
             ask.phase, ask.since = 'confirm', time.monotonic()
         if ask.phase == 'confirm':
-            if not any(abs(s - ask.start_ns) <= 1 for s in self.confirmed[ask.robot]):
+            if not self._held(self.confirmed[ask.robot], ask.start_ns):
                 if time.monotonic() - ask.since < CONFIRM_WAIT:
                     return
                 self.notes.append(f'{ask.robot}: its tracker did not confirm the plan within '
@@ -699,19 +631,11 @@ class RouteDriver:
             return 'the start of the simulation'
         if self._ask is not None:
             return f'the request of {self._ask.robot} ({self._ask.phase})'
-        missing = [f'{kind} of {robot}' for robot in self.robots for kind in STEP_KINDS
-                   if self._last.get((kind, robot)) != self.tick]
-        missing += [f'tracker_status of {robot}' for robot in self.robots
-                    if self._status_count[robot] < self.ticks]
-        return ', '.join(missing[:6]) or 'the monitor or the simulation'
+        return ', '.join(self._missing_steps()[:6]) or 'the monitor or the simulation'
 
     def tasks_done(self) -> int:
         """Return the number of tasks completed so far."""
         return sum(r.tasks_done for r in self.state.values())
-
-    def destroy(self) -> None:
-        """Destroy the node."""
-        self.node.destroy_node()
 
 
 def _seconds(nanoseconds: int) -> float:
