@@ -194,17 +194,24 @@ def tracker_class() -> tuple[Optional[type], str]:
 
 
 def echo_node(case: RosCase, robots: list[str]) -> Any:
-    """Make a trivial tracker for every robot: one constant cmd_vel per odom."""
+    """
+    Make a trivial tracker for every robot: one constant cmd_vel per odom.
+
+    Raw (serialized) both ways, so that the echo costs only its callbacks and the cost
+    measured is the simulation node's.
+    """
     from geometry_msgs.msg import Twist
     from nav_msgs.msg import Odometry
     from rclpy.node import Node
+    from rclpy.serialization import serialize_message
     node = Node('bench_echo', context=case.context)
+    twist = Twist()
+    twist.linear.x = SPEED
+    command = serialize_message(twist)
     for robot in robots:
         publisher = node.create_publisher(Twist, f'/{robot}/cmd_vel', 10)
-        twist = Twist()
-        twist.linear.x = SPEED
         node.create_subscription(Odometry, f'/{robot}/odom',
-                                 lambda _msg, p=publisher, m=twist: p.publish(m), 10)
+                                 lambda _data, p=publisher: p.publish(command), 10, raw=True)
     return node
 
 
@@ -321,8 +328,48 @@ def process_cpu(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
+def old_tree(ref: str, directory: Path) -> Path:
+    """Extract the package, the benchmarks and test/support at git ``ref`` into a folder."""
+    target = directory / 'against'
+    target.mkdir()
+    archive = subprocess.run(['git', '-C', str(ROOT), 'archive', ref, 'skidsync_ros',
+                              'benchmarks', 'test/support'], check=True, capture_output=True)
+    subprocess.run(['tar', '-x', '-C', str(target)], input=archive.stdout, check=True)
+    return target
+
+
+def run_old(tree: Path, robots: int, mode: str, args: argparse.Namespace) -> tuple[float, str]:
+    """Run one case with the old tree's benchmark in a subprocess; return its RTF and note."""
+    command = [sys.executable, str(tree / 'benchmarks' / 'bench_lockstep.py'), '--robots',
+               str(robots), '--modes', mode, '--sim-seconds', str(args.sim_seconds),
+               '--seed', str(args.seed), '--domain-id', str(args.domain_id),
+               '--executor', args.executor]
+    env = {**os.environ, 'PYTHONPATH': str(tree), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    done = subprocess.run(command, env=env, capture_output=True, text=True, cwd=tree)
+    for line in done.stdout.splitlines():
+        fields = line.split(maxsplit=3)
+        if len(fields) >= 3 and fields[:2] == [str(robots), mode]:
+            try:
+                return float(fields[2]), fields[3] if len(fields) > 3 else ''
+            except ValueError:
+                break
+    return math.nan, f'old run failed ({done.returncode}): {done.stderr.strip()[-300:]}'
+
+
+def run_case(scenario_path: Path, delays_path: Path, scenario: Scenario, delays: DelaysData,
+             mode: str, args: argparse.Namespace) -> tuple[float, str]:
+    """Run one case with this tree; return its RTF and note."""
+    if mode == 'physics':
+        return bench_physics(scenario, delays, args.sim_seconds, args.seed), 'FleetSimulator only'
+    if mode in ('echo', 'inprocess'):
+        return bench_inprocess(scenario_path, delays, args.sim_seconds, args.seed,
+                               args.domain_id, mode == 'inprocess', args.executor)
+    return bench_split(scenario_path, delays_path, delays, args.sim_seconds, args.seed,
+                       args.domain_id, args.executor)
+
+
 def main(argv: Optional[list[str]] = None) -> int:
-    """Run the benchmark and print one line per case."""
+    """Run the benchmark and print one line per case (and the old tree's, with --against)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--robots', type=int, nargs='+', default=[3, 10])
     parser.add_argument('--sim-seconds', type=float, default=60.0)
@@ -334,27 +381,47 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument('--executor', choices=['single', 'events'], default='single',
                         help='executor of every process (the simulation node\'s main picks '
                              'events where available); default single')
+    parser.add_argument('--against', metavar='GIT_REF', default='',
+                        help='also run every case with the tree at this git commit (its own '
+                             'benchmark, in a subprocess, alternating with this tree) and '
+                             'print the ratio of the real time factors')
+    parser.add_argument('--repeat', type=int, default=1,
+                        help='runs of every case (alternating with --against); the median '
+                             'real time factor is printed')
     args = parser.parse_args(argv)
     print(f'executor: {args.executor}')
     print(f'{"robots":>6} {"mode":<10} {"RTF":>8}  notes')
     with tempfile.TemporaryDirectory() as tmp:
+        tree = old_tree(args.against, Path(tmp)) if args.against else None
         for robots in args.robots:
             scenario_path, delays_path, scenario, delays = make_case(robots, Path(tmp))
             for mode in args.modes:
-                if mode == 'physics':
-                    rtf, note = bench_physics(scenario, delays, args.sim_seconds,
-                                              args.seed), 'FleetSimulator only'
-                elif mode in ('echo', 'inprocess'):
-                    rtf, note = bench_inprocess(scenario_path, delays, args.sim_seconds,
-                                                args.seed, args.domain_id, mode == 'inprocess',
-                                                args.executor)
-                else:
-                    rtf, note = bench_split(scenario_path, delays_path, delays,
-                                            args.sim_seconds, args.seed, args.domain_id,
-                                            args.executor)
+                new_runs: list[tuple[float, str]] = []
+                old_runs: list[tuple[float, str]] = []
+                for _ in range(max(args.repeat, 1)):
+                    new_runs.append(run_case(scenario_path, delays_path, scenario, delays,
+                                             mode, args))
+                    if tree is not None:
+                        old_runs.append(run_old(tree, robots, mode, args))
+                rtf, note = median_run(new_runs)
                 shown = 'skipped' if math.isnan(rtf) else f'{rtf:8.1f}'
                 print(f'{robots:>6} {mode:<10} {shown:>8}  {note}', flush=True)
+                if tree is not None:
+                    old_rtf, old_note = median_run(old_runs)
+                    shown = 'failed' if math.isnan(old_rtf) else f'{old_rtf:8.1f}'
+                    print(f'{"":>6} {"  at " + args.against[:10]:<10} {shown:>8}  {old_note}')
+                    print(f'{"":>6} {"  ratio":<10} {rtf / old_rtf:8.2f}  this tree / '
+                          f'{args.against[:10]} (medians of {len(new_runs)} runs each, '
+                          'alternating)', flush=True)
     return 0
+
+
+def median_run(runs: list[tuple[float, str]]) -> tuple[float, str]:
+    """Return the run of median real time factor (NaN first: a failed run shows)."""
+    ordered = sorted(runs, key=lambda run: (not math.isnan(run[0]), run[0]))
+    if math.isnan(ordered[0][0]):
+        return ordered[0]
+    return ordered[len(ordered) // 2]
 
 
 if __name__ == '__main__':

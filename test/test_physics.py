@@ -433,6 +433,47 @@ def test_same_seed_same_trajectories(tmp_path: Path, slip_mode: str, delay_mode:
     assert np.abs(first - other).max() > 1e-3
 
 
+class StepByStepSimulator(FleetSimulator):
+    """The integration loop written with the module's functions, one call per operation."""
+
+    def _integrate(self, state: Any, start: float, target: float) -> None:
+        h = self.physics_step
+        now = start
+        x, y, theta = state.pose
+        while now < target - 1e-9:
+            self._arrivals(state, now)
+            cell = self._cell(now)
+            if cell != state.cell:
+                mu_r, mu_l, area = self.field.coefficients(x, y, cell * h)
+                state.cell, state.mu, state.area = cell, (mu_r, mu_l), area
+            end = min(target, (cell + 1) * h)
+            if state.pending and state.pending[0][0] < end:
+                end = state.pending[0][0]
+            _, v_hat, w_hat = state.command
+            if v_hat != 0.0 or w_hat != 0.0:
+                v, w = applied_velocity(v_hat, w_hat, state.mu[0], state.mu[1],
+                                        state.track_gauge)
+                x, y, theta = integrate_arc(x, y, theta, v, w, end - now)
+                theta = wrap_angle(theta)
+            now = end
+        state.pose = [x, y, theta]
+
+
+@pytest.mark.parametrize('slip_mode', ['random', 'extreme'])
+@pytest.mark.parametrize('delay_mode', ['random', 'max'])
+def test_written_out_loop_gives_the_same_floats_as_the_calls(
+        tmp_path: Path, slip_mode: str, delay_mode: str) -> None:
+    """The inlined loop equals eq. 5 and the arc called step by step, bit for bit."""
+    scenario = make_scenario(tmp_path)
+    traj = trajectories_of(scenario)
+    options = {'slip_mode': slip_mode, 'delay_mode': delay_mode}
+    for substeps in (1, 3):
+        fast = run(FleetSimulator(scenario, traj, 5, **options), 400, substeps)
+        reference = run(StepByStepSimulator(scenario, traj, 5, **options), 400, substeps)
+        np.testing.assert_array_equal(fast, reference)
+        assert np.abs(fast[-1] - fast[0]).max() > 1.0     # the robots moved, across areas
+
+
 def test_adding_a_robot_leaves_the_others_unchanged(tmp_path: Path) -> None:
     """One stream per robot and purpose: robot1 alone moves exactly as with robot2."""
     scenario = make_scenario(tmp_path)

@@ -671,3 +671,52 @@ def test_first_step_waits_for_the_pose_subscribers(files: tuple[Path, Path, Dela
     ros.spin_until(lambda: sim.finished and len(seen) == 22 and len(tracker.clock) == 11)
     assert sorted(seen) == sorted(2 * [k * TS_NS for k in range(11)])
     assert tracker.clock == [k * TS_NS for k in range(11)]
+
+
+# ------------------------------------------------------------------ wire format (no ROS graph)
+
+@pytest.mark.parametrize('robot', ['r', 'ab', 'abc', 'robot1', 'robot_12', 'fleet/robot123'])
+def test_odometry_pose_and_clock_bytes_read_back_as_the_messages(robot: str) -> None:
+    """The serialized templates decode (rclpy) to the messages the typed API would build."""
+    from geometry_msgs.msg import Point, Pose
+    from rclpy.serialization import deserialize_message, serialize_message
+    from skidsync_ros.nodes.rosconv import quaternion_from_yaw
+    from skidsync_ros.nodes.simulation import (clock_to_cdr, odometry_covariance, OdometryWire,
+                                               PoseWire)
+    rng = np.random.default_rng(len(robot))
+    covariance = odometry_covariance(0.01, 0.02)
+    odometry_wire = OdometryWire(f'{robot}/odom', f'{robot}/base_link', covariance)
+    pose_wire = PoseWire('map')
+    for _ in range(20):
+        sec, nanosec = int(rng.integers(0, 2 ** 31 - 1)), int(rng.integers(0, 10 ** 9))
+        x, y, yaw, v, w = rng.uniform(-50.0, 50.0, 5)
+        pose = Pose(position=Point(x=float(x), y=float(y)), orientation=quaternion_from_yaw(yaw))
+        expected = Odometry()
+        expected.header.stamp.sec, expected.header.stamp.nanosec = sec, nanosec
+        expected.header.frame_id = f'{robot}/odom'
+        expected.child_frame_id = f'{robot}/base_link'
+        expected.pose.pose = pose
+        expected.pose.covariance = covariance
+        expected.twist.twist.linear.x, expected.twist.twist.angular.z = float(v), float(w)
+        data = odometry_wire.encode(sec, nanosec, np.array([x, y, yaw]), v, w)
+        assert deserialize_message(data, Odometry) == expected
+        assert len(data) == len(serialize_message(expected))
+        stamped = PoseStamped(pose=pose)
+        stamped.header.stamp, stamped.header.frame_id = expected.header.stamp, 'map'
+        data = pose_wire.encode(sec, nanosec, (x, y, yaw))
+        assert deserialize_message(data, PoseStamped) == stamped
+        assert len(data) == len(serialize_message(stamped))
+        clock = Clock(clock=expected.header.stamp)
+        assert clock_to_cdr(sec, nanosec) == serialize_message(clock)
+
+
+def test_twist_bytes_are_decoded_and_other_encodings_left_to_rclpy() -> None:
+    """twist_from_cdr reads linear.x and angular.z; big endian or short data gives None."""
+    from geometry_msgs.msg import Vector3
+    from rclpy.serialization import serialize_message
+    from skidsync_ros.nodes.simulation import twist_from_cdr
+    twist = Twist(linear=Vector3(x=0.25, y=1.0, z=2.0), angular=Vector3(x=3.0, y=4.0, z=-0.5))
+    data = serialize_message(twist)
+    assert twist_from_cdr(data) == (0.25, -0.5)
+    assert twist_from_cdr(b'\x00\x00\x00\x00' + data[4:]) is None      # CDR big endian
+    assert twist_from_cdr(data[:-1]) is None

@@ -373,3 +373,61 @@ def test_main_exits_with_status_2_on_bad_parameters(tmp_path: FilePath) -> None:
     assert result.returncode == 2
     lines = [line for line in (result.stdout + result.stderr).splitlines() if line.strip()]
     assert len(lines) == 1 and 'odom_timeout' in lines[0] and 'ERROR' in lines[0]
+
+
+# ------------------------------------------------------------------ wire format (no ROS graph)
+
+@pytest.mark.parametrize('frames', [('', ''), ('a', 'b'), ('abc', 'abcd'),
+                                    ('robot1/odom', 'robot1/base_link'), ('é', 'ü/x')])
+def test_odometry_decoder_matches_rclpy(frames: tuple[str, str]) -> None:
+    """odometry_from_cdr reads what rclpy serialized; other encodings and short data: None."""
+    from rclpy.serialization import serialize_message
+    from skidsync_ros.nodes.tracker import odometry_fields, odometry_from_cdr
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        msg = Odometry()
+        msg.header.frame_id, msg.child_frame_id = frames
+        msg.header.stamp.sec = int(rng.integers(-2 ** 31, 2 ** 31 - 1))
+        msg.header.stamp.nanosec = int(rng.integers(0, 2 ** 32 - 1))
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        p.x, p.y, p.z, q.x, q.y, q.z, q.w = (float(v) for v in rng.normal(size=7))
+        msg.twist.twist.linear.x = float(rng.normal())
+        data = serialize_message(msg)
+        assert odometry_from_cdr(data) == odometry_fields(msg)
+        assert odometry_from_cdr(b'\x00\x00\x00\x00' + data[4:]) is None
+    pose_end = len(data) - (36 + 6 + 36) * 8          # covariance, twist, covariance follow
+    assert odometry_from_cdr(data[:pose_end]) == odometry_fields(msg)
+    assert odometry_from_cdr(data[:pose_end - 1]) is None
+    assert odometry_from_cdr(data[:10]) is None
+
+
+@pytest.mark.parametrize('text', ['', 'a', 'ab', 'abc', 'abcd', 'é', 'tracking, tube level'])
+def test_published_bytes_read_back_as_the_messages(text: str) -> None:
+    """Every serialized message of the tracker decodes (rclpy) to the typed API's message."""
+    from diagnostic_msgs.msg import KeyValue
+    from geometry_msgs.msg import Vector3
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import MultiArrayDimension
+    from skidsync_ros.nodes.tracker import (diagnostic_status_to_cdr, float64_to_cdr,
+                                            twist_to_cdr, Vector3StampedWire,
+                                            wheel_speeds_to_cdr)
+    assert deserialize_message(twist_to_cdr(0.3, -0.2), Twist) == Twist(
+        linear=Vector3(x=0.3), angular=Vector3(z=-0.2))
+    assert deserialize_message(float64_to_cdr(1.25), Float64) == Float64(data=1.25)
+    wheels = Float64MultiArray(data=[2.5, -1.5])
+    wheels.layout.dim = [MultiArrayDimension(label='rho_r,rho_l', size=2, stride=2)]
+    assert deserialize_message(wheel_speeds_to_cdr(2.5, -1.5), Float64MultiArray) == wheels
+    vector = Vector3Stamped(vector=Vector3(x=0.1, y=-0.2, z=0.3))
+    vector.header.stamp.sec, vector.header.stamp.nanosec = 12, 345
+    vector.header.frame_id = f'{text}/segment'
+    data = Vector3StampedWire(f'{text}/segment').encode(12, 345, 0.1, -0.2, 0.3)
+    assert deserialize_message(data, Vector3Stamped) == vector
+    assert len(data) == len(serialize_message(vector))
+    for values in ([], [('state', text)], [(text, 'x'), ('born', text), (text, text)]):
+        status = DiagnosticStatus(level=DiagnosticStatus.ERROR, name=text, message=text + 'm',
+                                  hardware_id='robot1',
+                                  values=[KeyValue(key=k, value=v) for k, v in values])
+        data = diagnostic_status_to_cdr(DiagnosticStatus.ERROR, text, text + 'm', 'robot1',
+                                        values)
+        assert deserialize_message(data, DiagnosticStatus) == status
+        assert len(data) == len(serialize_message(status))

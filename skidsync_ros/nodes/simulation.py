@@ -47,6 +47,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
+import struct
 import time
 from typing import Any, Optional
 
@@ -57,17 +58,18 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Bool, Header
 
 from skidsync_ros.core.io.delays import DelaysData, parse_delays
 from skidsync_ros.core.common.errors import InputError
+from skidsync_ros.core.common.orientation import quaternion_of_yaw
 from skidsync_ros.core.sim.physics import DELAY_MODES, FleetSimulator, SLIP_MODES
 from skidsync_ros.core.io.scenario import load_scenario, Scenario
 from skidsync_ros.core.io.schema import SchemaReader
 from skidsync_ros.nodes.params import declare_parameters, ParameterSpec
-from skidsync_ros.nodes.rosconv import (LATCHED, nanoseconds_from_stamp, quaternion_from_yaw,
-                                        stamp_from_nanoseconds)
+from skidsync_ros.nodes.rosconv import LATCHED, nanoseconds_from_stamp, stamp_from_nanoseconds
 # make_executor is re-exported: benchmarks and tools build the same executor as main.
 from skidsync_ros.nodes.runtime import (  # noqa: F401
     DELAYS_FILE, DELAYS_KEYS, delays_from_node, events_executor_class, make_executor,
@@ -310,29 +312,29 @@ class Simulation(Node):
         self._stop_sub: dict[str, Any] = {}
         #: Robots under the monitor's safety stop (zero velocity whatever cmd_vel says).
         self.safety_stopped: set[str] = set()
-        self._odom_msg: dict[str, Odometry] = {}
-        self._pose_msg: dict[str, PoseStamped] = {}
+        #: Each robot's odometry and pose as serialized CDR templates (see :class:`OdometryWire`):
+        #: publishing bytes skips the conversion of the message objects, which dominated
+        #: the node's cost per step (docs/benchmarks.md, lockstep).
+        self._odom_wire: dict[str, OdometryWire] = {}
+        self._pose_wire = PoseWire('map')
         cmd_type = TwistStamped if config.cmd_vel_stamped else Twist
         for robot in config.robots:
             self._odom_pub[robot] = self.create_publisher(
                 Odometry, f'{robot}/odom', 10, event_callbacks=quiet)
             self._pose_pub[robot] = self.create_publisher(
                 PoseStamped, f'{robot}/pose', 10, event_callbacks=quiet)
-            odom = Odometry()
-            odom.header.frame_id = f'{robot}/odom'
-            odom.child_frame_id = f'{robot}/base_link'
             kind = (config.scenario.robot_type_of(robot) if config.scenario.mixed
                     else config.scenario)             # a mixed fleet: the robot's own type
-            odom.pose.covariance = odometry_covariance(kind.control.noise_xy,
-                                                       kind.control.noise_theta)
-            self._odom_msg[robot] = odom
-            pose = PoseStamped()
-            pose.header.frame_id = 'map'
-            self._pose_msg[robot] = pose
+            self._odom_wire[robot] = OdometryWire(
+                f'{robot}/odom', f'{robot}/base_link',
+                odometry_covariance(kind.control.noise_xy, kind.control.noise_theta))
+            if config.cmd_vel_stamped:
+                callback = (lambda msg, name=robot: self._on_cmd_vel(name, msg))
+            else:   # serialized Twist: decoded here, without building a message object
+                callback = (lambda data, name=robot: self._on_cmd_vel_bytes(name, data))
             self._cmd_sub[robot] = self.create_subscription(
-                cmd_type, f'{robot}/cmd_vel',
-                lambda msg, name=robot: self._on_cmd_vel(name, msg), 10,
-                event_callbacks=quiet_sub)
+                cmd_type, f'{robot}/cmd_vel', callback, 10, event_callbacks=quiet_sub,
+                raw=not config.cmd_vel_stamped)
             # The monitor's safety stop (docs/safety.md): while it stands the robot's
             # actuator takes zero velocity whatever cmd_vel says, as a driver mux would.
             self._stop_sub[robot] = self.create_subscription(
@@ -373,10 +375,28 @@ class Simulation(Node):
     # ---------------------------------------------------------------- inputs
 
     def _on_cmd_vel(self, robot: str, msg: Twist | TwistStamped) -> None:
+        twist = msg.twist if isinstance(msg, TwistStamped) else msg
+        stale = (isinstance(msg, TwistStamped)
+                 and nanoseconds_from_stamp(msg.header.stamp) < self.sim_time_ns)
+        self._on_command(robot, float(twist.linear.x), float(twist.angular.z), stale)
+
+    def _on_cmd_vel_bytes(self, robot: str, data: bytes) -> None:
+        """Take a serialized geometry_msgs/Twist (the raw subscription of cmd_vel)."""
+        velocity = twist_from_cdr(data)
+        if velocity is None:      # not little-endian plain CDR: rclpy's deserializer
+            try:
+                twist = deserialize_message(data, Twist)
+            except Exception as error:   # what a typed subscription would have dropped
+                self.get_logger().error(f'{robot}: cmd_vel not readable ({error})',
+                                        throttle_duration_sec=5.0)
+                return
+            velocity = (float(twist.linear.x), float(twist.angular.z))
+        self._on_command(robot, velocity[0], velocity[1], False)
+
+    def _on_command(self, robot: str, v: float, w: float, stale: bool) -> None:
+        """Apply one tracker answer [v, w]; ``stale``: a stamp before the current step."""
         if self.finished:
             return
-        twist = msg.twist if isinstance(msg, TwistStamped) else msg
-        v, w = float(twist.linear.x), float(twist.angular.z)
         if robot in self.safety_stopped:
             v, w = 0.0, 0.0
         if math.isfinite(v) and math.isfinite(w):
@@ -388,8 +408,6 @@ class Simulation(Node):
         if robot in self.not_running:
             self.not_running.discard(robot)
             self.get_logger().info(f'{robot}: its tracker answers again')
-        stale = (isinstance(msg, TwistStamped)
-                 and nanoseconds_from_stamp(msg.header.stamp) < self.sim_time_ns)
         if self.started and not stale:
             self._answered.add(robot)
             self._kick()
@@ -527,21 +545,17 @@ class Simulation(Node):
         self._expected = {robot for robot in self.config.robots
                           if robot not in self.not_running
                           and (robot in self._running or self._discovered(robot))}
-        stamp = stamp_from_nanoseconds(stamp_ns)
-        self._clock_pub.publish(Clock(clock=stamp))
+        stamp = stamp_from_nanoseconds(stamp_ns)      # range-checked: int32 seconds
+        sec, nanosec = stamp.sec, stamp.nanosec
+        self._clock_pub.publish(clock_to_cdr(sec, nanosec))
+        simulator = self.simulator
+        pose_wire = self._pose_wire
         for robot in self.config.robots:
-            # the message objects are reused: publish() serialises them at once
-            odom = self._odom_msg[robot]
-            odom.header.stamp = stamp
-            _fill_pose(odom.pose.pose, self.simulator.measured_pose(robot))
-            v, w = self.simulator.applied_velocity(robot)
-            odom.twist.twist.linear.x = v
-            odom.twist.twist.angular.z = w
-            self._odom_pub[robot].publish(odom)
-            pose = self._pose_msg[robot]
-            pose.header.stamp = stamp
-            _fill_pose(pose.pose, self.simulator.true_pose(robot))
-            self._pose_pub[robot].publish(pose)
+            v, w = simulator.applied_velocity(robot)
+            self._odom_pub[robot].publish(self._odom_wire[robot].encode(
+                sec, nanosec, simulator.measured_pose(robot), v, w))
+            self._pose_pub[robot].publish(pose_wire.encode(sec, nanosec,
+                                                           simulator.true_pose(robot)))
         self._published_at = time.monotonic()
         end_ns = int(round(self.config.end_time * 1e9))
         if self.config.end_time > 0.0 and stamp_ns >= end_ns:
@@ -564,11 +578,116 @@ def odometry_covariance(noise_xy: float, noise_theta: float) -> list[float]:
     return covariance
 
 
-def _fill_pose(pose: Any, q: Any) -> None:
-    """Write [x, y, theta] into a geometry_msgs/Pose (yaw as a quaternion about z)."""
-    pose.position.x = float(q[0])
-    pose.position.y = float(q[1])
-    pose.orientation = quaternion_from_yaw(q[2])
+# ------------------------------------------------------------------------ wire format
+#
+# The node publishes its per-step topics as serialized messages (rclpy's publish of bytes)
+# and reads cmd_vel through a raw subscription: building and converting the message objects
+# cost more than everything else the node does per step (docs/benchmarks.md, lockstep).
+# The bytes are plain CDR, little endian (XCDR1), what rmw_fastrtps and rmw_cyclonedds
+# write; test_simulation_node checks every encoder against rclpy's deserializer.
+
+#: The encapsulation header of little-endian plain CDR.
+CDR_LE = b'\x00\x01\x00\x00'
+_UINT32 = struct.Struct('<I')
+_STAMP = struct.Struct('<iI')         # builtin_interfaces/Time: sec, nanosec
+_POSE = struct.Struct('<7d')          # geometry_msgs/Pose: position xyz, orientation xyzw
+_TWIST = struct.Struct('<6d')         # geometry_msgs/Twist: linear xyz, angular xyz
+_COVARIANCE = struct.Struct('<36d')   # a row-major 6x6 covariance
+
+
+class CdrTemplate:
+    """
+    A serialized message built field by field: plain CDR, little endian.
+
+    Alignment is relative to the payload (after the 4-byte encapsulation header), as CDR
+    requires; padding is zero. :meth:`field` returns the offset of what it appended, so that
+    the variable fields can be packed into a copy of the template later.
+    """
+
+    def __init__(self) -> None:
+        """Start with the encapsulation header only."""
+        self.data = bytearray(CDR_LE)
+
+    def field(self, form: struct.Struct, *values: Any, align: int) -> int:
+        """Append ``values`` packed by ``form`` at the next multiple of ``align``."""
+        self.data += bytes(-(len(self.data) - len(CDR_LE)) % align)
+        offset = len(self.data)
+        self.data += form.pack(*values)
+        return offset
+
+    def string(self, text: str) -> None:
+        """Append a CDR string: uint32 length with the terminating NUL, UTF-8, NUL."""
+        encoded = text.encode('utf-8') + b'\0'
+        self.field(_UINT32, len(encoded), align=4)
+        self.data += encoded
+
+
+class OdometryWire:
+    """
+    One robot's nav_msgs/Odometry as serialized CDR: frames and pose covariance are fixed.
+
+    :meth:`encode` packs the stamp, the pose (yaw as a quaternion about z) and the twist
+    ``[v, 0, 0, 0, 0, w]`` into a copy of the template; the twist covariance is zero.
+    """
+
+    def __init__(self, frame_id: str, child_frame_id: str, covariance: list[float]) -> None:
+        """Build the template of the frames and the pose covariance (36 numbers)."""
+        template = CdrTemplate()
+        template.field(_STAMP, 0, 0, align=4)
+        template.string(frame_id)
+        template.string(child_frame_id)
+        self._pose_at = template.field(_POSE, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, align=8)
+        template.field(_COVARIANCE, *covariance, align=8)
+        self._twist_at = template.field(_TWIST, *([0.0] * 6), align=8)
+        template.field(_COVARIANCE, *([0.0] * 36), align=8)
+        self._template = template.data
+
+    def encode(self, sec: int, nanosec: int, pose: Any, v: float, w: float) -> bytes:
+        """Return the serialized message at stamp (sec, nanosec), pose [x, y, theta]."""
+        data = self._template
+        _STAMP.pack_into(data, 4, sec, nanosec)
+        _POSE.pack_into(data, self._pose_at, float(pose[0]), float(pose[1]), 0.0,
+                        *quaternion_of_yaw(pose[2]))
+        _TWIST.pack_into(data, self._twist_at, float(v), 0.0, 0.0, 0.0, 0.0, float(w))
+        return bytes(data)
+
+
+class PoseWire:
+    """geometry_msgs/PoseStamped in one frame as serialized CDR (stamp and pose vary)."""
+
+    def __init__(self, frame_id: str) -> None:
+        """Build the template of ``frame_id``."""
+        template = CdrTemplate()
+        template.field(_STAMP, 0, 0, align=4)
+        template.string(frame_id)
+        self._pose_at = template.field(_POSE, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, align=8)
+        self._template = template.data
+
+    def encode(self, sec: int, nanosec: int, pose: Any) -> bytes:
+        """Return the serialized message at stamp (sec, nanosec), pose [x, y, theta]."""
+        data = self._template
+        _STAMP.pack_into(data, 4, sec, nanosec)
+        _POSE.pack_into(data, self._pose_at, float(pose[0]), float(pose[1]), 0.0,
+                        *quaternion_of_yaw(pose[2]))
+        return bytes(data)
+
+
+def clock_to_cdr(sec: int, nanosec: int) -> bytes:
+    """Return a serialized rosgraph_msgs/Clock."""
+    return CDR_LE + _STAMP.pack(sec, nanosec)
+
+
+def twist_from_cdr(data: bytes) -> Optional[tuple[float, float]]:
+    """
+    Return ``(linear.x, angular.z)`` of a serialized geometry_msgs/Twist.
+
+    None when ``data`` is not little-endian plain CDR of at least a Twist's size (the
+    caller then uses rclpy's deserializer, which knows the other encodings).
+    """
+    if len(data) < len(CDR_LE) + _TWIST.size or data[:2] != CDR_LE[:2]:
+        return None
+    linear_x, _, _, _, _, angular_z = _TWIST.unpack_from(data, len(CDR_LE))
+    return linear_x, angular_z
 
 
 def main(args: Optional[list[str]] = None) -> None:

@@ -116,20 +116,23 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 import time
 from typing import Any, Callable, Optional
 import uuid
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry, Path
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
 from rclpy.task import Future
 from rclpy.time import Time
-from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, String
+from builtin_interfaces.msg import Time as TimeMsg
+from std_msgs.msg import Float64, Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from skidsync_ros.core.online.control import (ControlOutput, MISSED_DEPARTURE, STALE_ODOM,
@@ -327,7 +330,10 @@ class TrackerNode(Node):
         self._claim_pub = self.create_publisher(String, 'tracker_claim', LATCHED)
         self._client = self.create_client(Trigger, 'request_start')
         self.create_subscription(Path, 'plan', self._on_plan, LATCHED)
-        self.create_subscription(Odometry, 'odom', self._on_odom, 10)
+        # Raw: the odometry is decoded here (odometry_from_cdr), without building the
+        # message objects, the largest cost per step (docs/benchmarks.md, lockstep).
+        self.create_subscription(Odometry, 'odom', self._on_odom_bytes, 10, raw=True)
+        self._error_wire = Vector3StampedWire(f'{robot}/segment')
         self.create_subscription(String, 'tracker_claim', self._on_claim, LATCHED)
         self.create_subscription(DiagnosticArray, self._schedule_topic(), self._on_schedule,
                                  LATCHED)
@@ -563,19 +569,35 @@ class TrackerNode(Node):
 
     # ------------------------------------------------------------------ odometry
 
-    def _odometry_problem(self, msg: Odometry) -> Optional[tuple[str, str]]:
-        """Return ``(kind, text)`` when the odometry message cannot be used, else None."""
-        found = self._odom_check.check(msg.header.stamp.sec, msg.header.stamp.nanosec)
+    def _odometry_problem(self, odometry: OdometryFields) -> Optional[tuple[str, str]]:
+        """Return ``(kind, text)`` when the odometry cannot be used, else None."""
+        found = self._odom_check.check(odometry[0], odometry[1])
         if found is not None:
             return found[0], f'stamp refused: {found[1]}'
-        pose = msg.pose.pose
-        numbers = (pose.position.x, pose.position.y, pose.orientation.x, pose.orientation.y,
-                   pose.orientation.z, pose.orientation.w)
+        numbers = odometry[2:]
         if not all(math.isfinite(v) for v in numbers):
             return 'non_finite_pose', f'non-finite pose {[float(v) for v in numbers]}'
         return None
 
+    def _on_odom_bytes(self, data: bytes) -> None:
+        """Take a serialized nav_msgs/Odometry (the raw subscription of ``odom``)."""
+        odometry = odometry_from_cdr(data)
+        if odometry is None:      # not little-endian plain CDR: rclpy's deserializer
+            try:
+                msg = deserialize_message(data, Odometry)
+            except Exception as error:   # what a typed subscription would have dropped
+                self.get_logger().error(f'odometry not readable ({error})',
+                                        throttle_duration_sec=5.0)
+                return
+            odometry = odometry_fields(msg)
+        self._on_odometry(odometry)
+
     def _on_odom(self, msg: Odometry) -> None:
+        """Take a nav_msgs/Odometry message (as a typed subscription would hand it)."""
+        self._on_odometry(odometry_fields(msg))
+
+    def _on_odometry(self, odometry: OdometryFields) -> None:
+        """Answer one odometry sample with exactly one command (the lockstep answer)."""
         self._odom_fresh = True
         if self._stale:
             self._stale = False
@@ -583,7 +605,8 @@ class TrackerNode(Node):
         if self._still_duplicate():
             self._publish_status(WAITING, None)
             return
-        problem = self._odometry_problem(msg)
+        sec, nanosec, x, y, qx, qy, qz, qw = odometry
+        problem = self._odometry_problem(odometry)
         if problem is not None:
             kind, text = problem
             if kind not in self._odom_warned:
@@ -591,37 +614,29 @@ class TrackerNode(Node):
                 self.get_logger().warning(f'bad odometry, not used (holding still): {text} '
                                           f'(further {kind} faults are not logged)')
             self._odom_fault = kind
-            self._publish_zero(msg.header.stamp)
+            self._publish_zero(sec, nanosec)
             self._publish_status(STALE_ODOM, None)
             return
         if self._odom_fault:
             self.get_logger().info(f'valid odometry again after {self._odom_fault}')
             self._odom_fault = ''
-        self._last_odom_ns = nanoseconds_from_stamp(msg.header.stamp)
+        self._last_odom_ns = sec * 1_000_000_000 + nanosec
         t = self._last_odom_ns * 1e-9
-        pose = msg.pose.pose
         try:
-            yaw = yaw_from_quaternion(pose.orientation.x, pose.orientation.y,
-                                      pose.orientation.z, pose.orientation.w)
-            output = self._controller.step(t, (pose.position.x, pose.position.y, yaw))
+            yaw = yaw_from_quaternion(qx, qy, qz, qw)
+            output = self._controller.step(t, (x, y, yaw))
         except InputError as error:
             self.get_logger().error(f'bad odometry, holding still: {error}',
                                     throttle_duration_sec=5.0)
-            self._publish_zero(msg.header.stamp)
+            self._publish_zero(sec, nanosec)
             return
         if self._controller.departed and self._departed_ns is None:
             self._departed_ns = self._last_odom_ns
-        self._publish_command(output.v, output.w, msg.header.stamp)
+        self._publish_command(output.v, output.w, sec, nanosec)
         if output.has_reference:
-            vector = Vector3Stamped()
-            vector.header.stamp = msg.header.stamp
-            vector.header.frame_id = f'{self._robot}/segment'
-            vector.vector.x, vector.vector.y, vector.vector.z = output.error
-            self._error_pub.publish(vector)
-            self._level_pub.publish(Float64(data=output.tube_level))
-        wheels = Float64MultiArray(data=list(output.motor_speeds))
-        wheels.layout.dim = [MultiArrayDimension(label='rho_r,rho_l', size=2, stride=2)]
-        self._wheel_pub.publish(wheels)
+            self._error_pub.publish(self._error_wire.encode(sec, nanosec, *output.error))
+            self._level_pub.publish(float64_to_cdr(output.tube_level))
+        self._wheel_pub.publish(wheel_speeds_to_cdr(*output.motor_speeds))
         self._publish_status(output.state, output)
         if output.tube_level > 1.0 and not self._over_level:
             self.get_logger().warning(f'tube level {output.tube_level:.3f} > 1: outside the '
@@ -635,55 +650,51 @@ class TrackerNode(Node):
                     'start')
             self._request_start()
 
-    def _publish_command(self, v: float, w: float, stamp: Any) -> None:
-        twist = Twist()
-        twist.linear.x = float(v)
-        twist.angular.z = float(w)
+    def _publish_command(self, v: float, w: float, sec: int, nanosec: int) -> None:
         if self._stamped:
             message = TwistStamped()
-            message.header.stamp = stamp
+            message.header.stamp = TimeMsg(sec=sec, nanosec=nanosec)
             message.header.frame_id = f'{self._robot}/base_link'
-            message.twist = twist
+            message.twist.linear.x = float(v)
+            message.twist.angular.z = float(w)
             self._cmd_pub.publish(message)
         else:
-            self._cmd_pub.publish(twist)
+            self._cmd_pub.publish(twist_to_cdr(v, w))
 
-    def _publish_zero(self, stamp: Any) -> None:
-        self._publish_command(0.0, 0.0, stamp)
+    def _publish_zero(self, sec: int, nanosec: int) -> None:
+        self._publish_command(0.0, 0.0, sec, nanosec)
 
     def _publish_status(self, state: str, output: Optional[ControlOutput]) -> None:
-        status = DiagnosticStatus()
-        status.name = self._robot
-        status.hardware_id = self._robot
         level = math.nan if output is None else output.tube_level
         lag = math.nan if output is None else output.progress_lag
         warn = state in (STALE_ODOM, MISSED_DEPARTURE) or level > 1.0
-        status.level = DiagnosticStatus.WARN if warn else DiagnosticStatus.OK
-        status.message = state if not level > 1.0 else f'{state}, tube level above 1'
-        extra: list[KeyValue] = []
+        severity = DiagnosticStatus.WARN if warn else DiagnosticStatus.OK
+        message = state if not level > 1.0 else f'{state}, tube level above 1'
+        extra: list[tuple[str, str]] = []
         if self._odom_fault and state == STALE_ODOM:
-            status.level = DiagnosticStatus.ERROR
-            status.message = f'bad odometry ({self._odom_fault}): holding still'
-            extra.append(KeyValue(key='odom_fault', value=self._odom_fault))
+            severity = DiagnosticStatus.ERROR
+            message = f'bad odometry ({self._odom_fault}): holding still'
+            extra.append(('odom_fault', self._odom_fault))
         if self.duplicate_of is not None:
-            status.level = DiagnosticStatus.WARN
-            status.message = ('duplicate tracker: another tracker drives this robot; '
-                              'refusing to drive')
-            extra.append(KeyValue(key='duplicate_of', value=self.duplicate_of))
+            severity = DiagnosticStatus.WARN
+            message = ('duplicate tracker: another tracker drives this robot; '
+                       'refusing to drive')
+            extra.append(('duplicate_of', self.duplicate_of))
         departed = '' if self._departed_ns is None else format_nanoseconds(self._departed_ns)
-        status.values = [
-            KeyValue(key='state', value=state),
-            KeyValue(key='tube_level', value=f'{level:.6g}'),
-            KeyValue(key='progress_lag', value=f'{lag:.6g}'),
-            KeyValue(key='segment', value=str(-1 if output is None else output.segment)),
-            KeyValue(key='tau', value=f'{math.nan if output is None else output.tau:.6g}'),
-            KeyValue(key='plan_start', value=self._plan_start()),
-            KeyValue(key='incarnation', value=self.incarnation),
-            KeyValue(key='departed_at', value=departed),
-            KeyValue(key='born', value=str(self.born)),
+        values = [
+            ('state', state),
+            ('tube_level', f'{level:.6g}'),
+            ('progress_lag', f'{lag:.6g}'),
+            ('segment', str(-1 if output is None else output.segment)),
+            ('tau', f'{math.nan if output is None else output.tau:.6g}'),
+            ('plan_start', self._plan_start()),
+            ('incarnation', self.incarnation),
+            ('departed_at', departed),
+            ('born', str(self.born)),
             *extra,
         ]
-        self._status_pub.publish(status)
+        self._status_pub.publish(diagnostic_status_to_cdr(
+            severity, self._robot, message, self._robot, values))
         self._last_state = state
         self._last_level = level
         self._last_tau = math.nan if output is None else output.tau
@@ -748,7 +759,7 @@ class TrackerNode(Node):
                 self.get_logger().warning(f'no odometry for {self._odom_timeout} s: '
                                           'holding still')
             if not self._still_duplicate():
-                self._publish_zero(now.to_msg())
+                self._publish_zero(*now.seconds_nanoseconds())
             self._publish_status(STALE_ODOM, None)
         if self._request_wanted and not self._request_sent:
             self._request_start()
@@ -798,6 +809,141 @@ class TrackerNode(Node):
                 self.get_logger().error(f'request_start refused: {message}')
         else:
             self.get_logger().info(f'request_start granted: {response.message}')
+
+
+# ---------------------------------------------------------------------- wire format
+#
+# The odometry comes through a raw subscription and the per-step topics go out as
+# serialized messages (rclpy's publish of bytes): building and converting the message
+# objects cost more than the control law (docs/benchmarks.md, lockstep). The bytes are plain
+# CDR, little endian (XCDR1), what rmw_fastrtps and rmw_cyclonedds write; other encodings
+# of the odometry go through rclpy's deserializer. test_tracker_node checks every encoder
+# and the decoder against rclpy's serialization.
+
+#: The encapsulation header of little-endian plain CDR.
+CDR_LE = b'\x00\x01\x00\x00'
+_UINT32 = struct.Struct('<I')
+_STAMP = struct.Struct('<iI')        # builtin_interfaces/Time: sec, nanosec
+_POSE = struct.Struct('<7d')         # geometry_msgs/Pose: position xyz, orientation xyzw
+_TWIST = struct.Struct('<6d')        # geometry_msgs/Twist: linear xyz, angular xyz
+_DOUBLE = struct.Struct('<d')
+_VECTOR = struct.Struct('<3d')
+_WHEELS = struct.Struct('<2d')
+#: Odometry's stamp, pose position (x, y) and orientation (x, y, z, w).
+OdometryFields = tuple[int, int, float, float, float, float, float, float]
+
+
+def _aligned(offset: int, size: int) -> int:
+    """Return ``offset`` (from the start of the data) rounded up to CDR alignment ``size``."""
+    return offset + (-(offset - len(CDR_LE)) % size)
+
+
+def _cdr_string(data: bytearray, text: str) -> None:
+    """Append a CDR string (aligned uint32 length with the NUL, UTF-8 bytes, NUL)."""
+    encoded = text.encode('utf-8') + b'\0'
+    data += bytes(_aligned(len(data), 4) - len(data))
+    data += _UINT32.pack(len(encoded))
+    data += encoded
+
+
+def odometry_fields(msg: Odometry) -> OdometryFields:
+    """Return the fields the tracker uses of a nav_msgs/Odometry message."""
+    pose = msg.pose.pose
+    return (msg.header.stamp.sec, msg.header.stamp.nanosec, pose.position.x,
+            pose.position.y, pose.orientation.x, pose.orientation.y, pose.orientation.z,
+            pose.orientation.w)
+
+
+def odometry_from_cdr(data: bytes) -> Optional[OdometryFields]:
+    """
+    Return the fields the tracker uses of a serialized nav_msgs/Odometry.
+
+    None when ``data`` is not little-endian plain CDR or too short for its frame ids and
+    pose (the caller then uses rclpy's deserializer, which knows the other encodings and
+    refuses a malformed message).
+    """
+    if data[:2] != CDR_LE[:2] or len(data) < 16:
+        return None
+    sec, nanosec = _STAMP.unpack_from(data, 4)
+    offset = 12
+    for _ in range(2):                  # header.frame_id, child_frame_id
+        offset = _aligned(offset, 4)
+        if offset + 4 > len(data):
+            return None
+        offset += 4 + _UINT32.unpack_from(data, offset)[0]
+    offset = _aligned(offset, 8)
+    if offset + _POSE.size > len(data):
+        return None
+    x, y, _, qx, qy, qz, qw = _POSE.unpack_from(data, offset)
+    return sec, nanosec, x, y, qx, qy, qz, qw
+
+
+def twist_to_cdr(v: float, w: float) -> bytes:
+    """Return a serialized geometry_msgs/Twist ``[v, 0, 0, 0, 0, w]``."""
+    return CDR_LE + _TWIST.pack(float(v), 0.0, 0.0, 0.0, 0.0, float(w))
+
+
+def float64_to_cdr(value: float) -> bytes:
+    """Return a serialized std_msgs/Float64."""
+    return CDR_LE + _DOUBLE.pack(float(value))
+
+
+#: std_msgs/Float64MultiArray of wheel_speeds up to its data: one dimension
+#: ``rho_r,rho_l`` (size 2, stride 2), data_offset 0, two numbers.
+_WHEELS_PREFIX = bytearray(CDR_LE + _UINT32.pack(1))
+_cdr_string(_WHEELS_PREFIX, 'rho_r,rho_l')
+_WHEELS_PREFIX += struct.pack('<4I', 2, 2, 0, 2)
+_WHEELS_PREFIX += bytes(_aligned(len(_WHEELS_PREFIX), 8) - len(_WHEELS_PREFIX))
+_WHEELS_PREFIX = bytes(_WHEELS_PREFIX)
+
+
+def wheel_speeds_to_cdr(rho_right: float, rho_left: float) -> bytes:
+    """Return the serialized wheel_speeds message ``[rho_r, rho_l]`` (eq. 3)."""
+    return _WHEELS_PREFIX + _WHEELS.pack(float(rho_right), float(rho_left))
+
+
+class Vector3StampedWire:
+    """geometry_msgs/Vector3Stamped in one frame as serialized CDR (stamp, vector vary)."""
+
+    def __init__(self, frame_id: str) -> None:
+        """Build the template of ``frame_id``."""
+        data = bytearray(CDR_LE + _STAMP.pack(0, 0))
+        _cdr_string(data, frame_id)
+        data += bytes(_aligned(len(data), 8) - len(data))
+        self._vector_at = len(data)
+        self._template = data + _VECTOR.pack(0.0, 0.0, 0.0)
+
+    def encode(self, sec: int, nanosec: int, x: float, y: float, z: float) -> bytes:
+        """Return the serialized message at stamp (sec, nanosec)."""
+        data = self._template
+        _STAMP.pack_into(data, 4, sec, nanosec)
+        _VECTOR.pack_into(data, self._vector_at, float(x), float(y), float(z))
+        return bytes(data)
+
+
+@functools.lru_cache(maxsize=512)
+def _padded_cdr_string(text: str) -> bytes:
+    """Return a CDR string padded to a multiple of 4 bytes (cached: most texts repeat)."""
+    encoded = text.encode('utf-8') + b'\0'
+    return _UINT32.pack(len(encoded)) + encoded + bytes(-len(encoded) % 4)
+
+
+def diagnostic_status_to_cdr(level: bytes | int, name: str, message: str, hardware_id: str,
+                             values: list[tuple[str, str]]) -> bytes:
+    """Return a serialized diagnostic_msgs/DiagnosticStatus; ``values``: (key, value)."""
+    # Every field after the level byte is 4-aligned: the padding after a string is the
+    # alignment of the next field, except after the last one (cut off).
+    octet = level[0] if isinstance(level, bytes) else int(level)
+    pieces = [CDR_LE, bytes((octet, 0, 0, 0)),
+              *map(_padded_cdr_string, (name, message, hardware_id)),
+              _UINT32.pack(len(values))]
+    for key, value in values:
+        pieces.append(_padded_cdr_string(key))
+        pieces.append(_padded_cdr_string(value))
+    data = b''.join(pieces)
+    if values:
+        data = data[:len(data) - (-(len(values[-1][1].encode('utf-8')) + 1) % 4)]
+    return data
 
 
 def main(args: list[str] | None = None) -> None:

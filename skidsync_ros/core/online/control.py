@@ -287,6 +287,12 @@ class TrackingController:
                              robot=robot, key='robot_name')
         self._data = data
         self._robot = robot
+        # Plain floats read once: step() runs every period, and DelaysData's attribute
+        # access checks each field (mixed fleets).
+        self._nominal_speed = float(data.nominal_speed)
+        self._speed_box = (float(data.speed_min), float(data.speed_max),
+                           float(data.yaw_rate_max))
+        self._gear = (float(data.gear_radius), float(data.track_gauge))
         self._gain = np.asarray(data.tube.gain, dtype=float)
         self._shape = np.asarray(data.tube.shape_matrix, dtype=float)
         self._steps = int(data.delay_steps)
@@ -384,7 +390,7 @@ class TrackingController:
     def _reset_history(self) -> None:
         """Fill the history with the commands sent before departure: ``du = [-vD, 0]``."""
         self._history[:] = 0.0
-        self._history[:, 0] = -self._data.nominal_speed
+        self._history[:, 0] = -self._nominal_speed
 
     def augmented_state(self, error: Sequence[float]) -> np.ndarray:
         """``xi = [e; u_{k-1}; ...; u_{k-Nbar}]`` with the stored history (paper-notes 1)."""
@@ -392,7 +398,7 @@ class TrackingController:
 
     def _output(self, v: float, w: float, error: np.ndarray, segment: int, level: float,
                 state: str, tau: float) -> ControlOutput:
-        rho = motor_speeds((v, w), self._data.gear_radius, self._data.track_gauge)
+        rho = motor_speeds((v, w), *self._gear)
         return ControlOutput(float(v), float(w), (float(error[0]), float(error[1]),
                                                   float(error[2])),
                              int(segment), float(level), (float(rho[0]), float(rho[1])),
@@ -427,7 +433,9 @@ class TrackingController:
         if not math.isfinite(t):
             raise InputError(f'expected a finite measurement time, got {t}')
         pose_array = np.asarray(pose, dtype=float)
-        if pose_array.shape != (3,) or not np.all(np.isfinite(pose_array)):
+        if pose_array.shape != (3,) or not (math.isfinite(pose_array[0])
+                                            and math.isfinite(pose_array[1])
+                                            and math.isfinite(pose_array[2])):
             raise InputError(f'expected a finite pose (x, y, theta), got {list(pose)}')
         if self._trajectory is None:
             return self._output(0.0, 0.0, np.zeros(3), -1, math.nan, WAITING, math.nan)
@@ -456,9 +464,9 @@ class TrackingController:
             return self._output(0.0, 0.0, error, segment, level, ARRIVED, tau)
         du = self._gain @ xi
         _, feed_forward = self._trajectory.heading_and_rate_at(tau)
-        v, w = saturate(self._data.nominal_speed + float(du[0]), feed_forward + float(du[1]),
-                        self._data.speed_min, self._data.speed_max, self._data.yaw_rate_max)
+        v, w = saturate(self._nominal_speed + float(du[0]), feed_forward + float(du[1]),
+                        *self._speed_box)
         if self._steps:
             self._history[1:] = self._history[:-1]
-            self._history[0] = (v - self._data.nominal_speed, w - feed_forward)
+            self._history[0] = (v - self._nominal_speed, w - feed_forward)
         return self._output(v, w, error, segment, level, TRACKING, tau)

@@ -483,23 +483,49 @@ class FleetSimulator:
             self._refresh(state)
 
     def _integrate(self, state: _Robot, start: float, target: float) -> None:
+        """
+        Integrate one robot from ``start`` to ``target``: cells of the grid, arrivals.
+
+        The arrivals (:meth:`_arrivals`), the grid cell (:meth:`_cell`), eq. 5
+        (:func:`applied_velocity`) and the arc (:func:`integrate_arc`, then
+        :func:`~skidsync_ros.core.common.trajectory.wrap_angle`) are written out here with the
+        same operations in the same order (the same floats): this loop runs for every robot
+        and cell, and the calls were most of its cost.
+        """
         h = self.physics_step
         now = start
         x, y, theta = state.pose
         gauge = state.track_gauge
-        while now < target - TIME_EPS:
-            self._arrivals(state, now)
-            cell = self._cell(now)
+        pending = state.pending
+        coefficients = self.field.coefficients
+        sin, cos, floor = math.sin, math.cos, math.floor
+        pi, two_pi = math.pi, 2.0 * math.pi
+        last = target - TIME_EPS
+        while now < last:
+            while pending and pending[0][0] <= now + TIME_EPS:         # _arrivals
+                _, seq, v_new, w_new = pending.pop(0)
+                if seq > state.command[0]:
+                    state.command = (seq, v_new, w_new)
+            cell = int(floor(now / h + TIME_EPS))                       # _cell
             if cell != state.cell:
-                mu_r, mu_l, area = self.field.coefficients(x, y, cell * h)
+                mu_r, mu_l, area = coefficients(x, y, cell * h)
                 state.cell, state.mu, state.area = cell, (mu_r, mu_l), area
             end = min(target, (cell + 1) * h)
-            if state.pending and state.pending[0][0] < end:
-                end = state.pending[0][0]
+            if pending and pending[0][0] < end:
+                end = pending[0][0]
             _, v_hat, w_hat = state.command
             if v_hat != 0.0 or w_hat != 0.0:
-                v, w = applied_velocity(v_hat, w_hat, state.mu[0], state.mu[1], gauge)
-                x, y, theta = integrate_arc(x, y, theta, v, w, end - now)
-                theta = wrap_angle(theta)
+                mu_r, mu_l = state.mu                                   # applied_velocity
+                mean = 0.5 * (mu_r + mu_l)
+                diff = mu_r - mu_l
+                v = mean * v_hat + gauge * diff * w_hat / 4.0
+                w = diff * v_hat / gauge + mean * w_hat
+                duration = end - now                                    # integrate_arc
+                half = 0.5 * w * duration
+                chord = v * duration * (sin(half) / half if abs(half) > 1e-9
+                                        else 1.0 - half * half / 6.0)
+                mid = theta + half
+                x, y = x + chord * cos(mid), y + chord * sin(mid)
+                theta = (theta + w * duration + pi) % two_pi - pi      # wrap_angle
             now = end
         state.pose = [x, y, theta]
