@@ -37,7 +37,10 @@ limit). ``capped`` prints the linear and the nonlinear verdicts (``--variant``);
 slip; ``--spread`` overrides the vertices, ``--no-remainders`` drops the remainders).
 ``--lyapunov switched|neighbours|frozen`` with ``--vertices N`` gives each of N grid
 speeds its own Q (form (b), necessary conditions: every pair, pairs one grid step apart,
-or each speed on its own). ``--adversarial`` runs
+or each speed on its own). ``--playback`` (capped form) makes the delay constant, as a
+playback buffer on the robot would
+(:func:`skidsync_ros.core.offline.scheduled_tube.playback_model`; no adversarial search:
+the verifier has no such buffer). ``--adversarial`` runs
 :func:`skidsync_ros.core.offline.nonlinear_check.adversarial_check` (16 seeded starts
 plus the linear worst case, 200 L-BFGS-B iterations) on every tube found, at level 1 and
 the level cap::
@@ -108,7 +111,8 @@ def parse_config(text: str) -> tuple[float, ...]:
 
 def probe_margin(scenario: Scenario, config: tuple[float, ...], form: str, nonlinear: bool,
                  lambdas: Sequence[float], adversarial: bool, spread: Optional[float],
-                 remainders: bool, vertices: int = 2, lyapunov: str = 'common') -> None:
+                 remainders: bool, vertices: int = 2, lyapunov: str = 'common',
+                 playback: bool = False) -> None:
     """Print the margin verdict of one form per lambda (and the adversarial search)."""
     band, heading, speed, level = config[:4]
     changed = scheduled_tube.with_slip_band(scenario, band)
@@ -117,8 +121,9 @@ def probe_margin(scenario: Scenario, config: tuple[float, ...], form: str, nonli
     caps = scheduled_tube.SignalCaps(heading=heading, speed=speed, yaw=yaw)
     if form == 'capped':
         synthesizer = scheduled_tube.capped_synthesizer(changed, caps, level, NOISE_COMMAND,
-                                                        nonlinear)
-        name = 'capped ' + ('nonlinear' if nonlinear else 'linear')
+                                                        nonlinear, playback=playback)
+        name = ('capped ' + ('nonlinear' if nonlinear else 'linear')
+                + (', constant delay (playback)' if playback else ''))
     else:
         synthesizer = scheduled_tube.scheduled_relaxation(
             changed, caps, level, NOISE_COMMAND, speed_spread=spread, remainders=remainders,
@@ -138,7 +143,7 @@ def probe_margin(scenario: Scenario, config: tuple[float, ...], form: str, nonli
         margin_text = 'n/a' if margin is None else f'{margin:.3e}'
         print(f'{label}, lambda {lam:g}: {verdict} (t* = {margin_text}, {status}, '
               f'{seconds:.1f} s)', flush=True)
-        if tube is None or not adversarial:
+        if tube is None or not adversarial or playback:
             continue
         report = lmi_certificate(tube.certificate, tube.shape_matrix, tube.gain, lam)
         print(f'  LMI checked in numpy: smallest eigenvalue {report.min_eigenvalue:.3e}, '
@@ -165,6 +170,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--lyapunov', choices=('common', 'switched', 'neighbours', 'frozen'),
                         default='common', help='scheduled form: one Q or one per grid speed')
     parser.add_argument('--vertices', type=int, default=2, help='grid speeds (scheduled)')
+    parser.add_argument('--playback', action='store_true',
+                        help='capped form: the delay made constant by a playback buffer')
     parser.add_argument('configs', nargs='+', type=parse_config,
                         metavar='slip_band,heading_cap_deg,speed_cap,level_cap[,yaw_cap]')
     args = parser.parse_args(argv)
@@ -178,7 +185,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             for nonlinear in (variants if args.form == 'capped' else (True,)):
                 probe_margin(scenario, config, args.form, nonlinear, lambdas,
                              args.adversarial, args.spread, not args.no_remainders,
-                             args.vertices, args.lyapunov)
+                             args.vertices, args.lyapunov, args.playback)
         return 0
     grid = ', '.join(f'{lam:g}' for lam in scenario.tube.lambda_grid)
     print(f'scenario {scenario.name}, lambda grid [{grid}], delay-consistent departure')

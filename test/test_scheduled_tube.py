@@ -10,7 +10,7 @@ from skidsync_ros.core.io.scenario import load_scenario
 from skidsync_ros.core.offline import scheduled_tube as st
 from skidsync_ros.core.offline import tube as tube_module
 from skidsync_ros.core.offline.lmi import CERTIFICATE_TOLERANCE, lmi_certificate
-from skidsync_ros.core.offline.nonlinear_check import arc_step
+from skidsync_ros.core.offline.nonlinear_check import arc_step, nonlinear_step, PlantBounds
 
 SCENARIO = 'config/paper_scenario.yaml'
 #: Caps on the level cap 3 for which the linear capped LMIs are feasible at zero slip.
@@ -215,3 +215,69 @@ def test_the_idealised_scheduled_gain_with_remainders_is_feasible_at_wider_caps(
         assert report.holds(CERTIFICATE_TOLERANCE)
         assert report.min_eigenvalue >= -margin * (1.0 - 1e-2)
     assert not np.allclose(vertices[0][0], vertices[1][0])
+
+
+def _playback_gap_ratio(corner: object, bounds: PlantBounds, slip: tuple[float, float],
+                        direction: np.ndarray, command: np.ndarray) -> float:
+    """
+    ``g(1e-3) / g(1e-2)`` of the model's error against the exact step with u_{k-Nbar} applied.
+
+    ``g(s) = |E(s z) - L(s z) - (E(0) - L(0))|``: E the exact arcs (every command newer than
+    ``u_{k-Nbar}`` arrives after the period), L the model's affine step. About 0.01 when L
+    is E's first-order expansion, about 0.1 when it is not.
+    """
+    nbar = bounds.delay_steps
+    late = np.full((1, nbar + 1), 2.0 * bounds.sampling_time)
+    late[0, nbar] = -bounds.sampling_time
+
+    def gap(size: float) -> np.ndarray:
+        xi, u = size * direction, size * command
+        exact = nonlinear_step(bounds, xi[None, :], u[None, :], late,
+                               np.full((1, 2), 1.0 + slip[0]), np.full((1, 2), 1.0 + slip[1]),
+                               np.zeros(1), np.zeros(1))[0]
+        return exact - (corner.phi_xi @ xi + corner.b_xi @ u)
+
+    drift = gap(0.0)
+    return float(np.abs(gap(1e-3) - drift).max() / np.abs(gap(1e-2) - drift).max())
+
+
+def test_the_playback_model_is_the_exact_step_with_a_constant_delay_to_first_order() -> None:
+    """
+    ``playback_model`` is the exact step's first-order expansion, and each corner its image.
+
+    With a playback buffer the command applied over the whole period is ``u_{k-Nbar}``.
+    At zero slip, along a random state and command direction, the model's error against
+    the exact arcs (``nonlinear_step``) shrinks with the square of the size; the delayed
+    model of ``tube.py`` (which applies ``u_k`` over part of the period) is not this
+    plant's expansion, and the same check tells them apart. At a slip corner the applied
+    command is ``S u_{k-Nbar}`` (eq. 5): the map of the stored command is the zero-slip
+    one times S (the corner's remaining first-order term in the slip, ``d vD e_theta``, is
+    one of the nonlinear terms, ``rho_y``).
+    """
+    still = load_scenario(SCENARIO)
+    zero = st.playback_model(tube_module.scenario_lmi_models(st.with_slip_band(still, 0.0))[0])
+    delayed = tube_module.scenario_lmi_models(st.with_slip_band(still, 0.0))[0]
+    nbar, ts = zero.delay_steps, zero.sampling_time
+    bounds = PlantBounds(sampling_time=ts, speed=zero.speed, track_gauge=zero.track_gauge,
+                         delay_steps=nbar, max_delay=nbar * ts, slip_band=0.0,
+                         noise=(0.0, 0.0), turn_rate=0.0, slip_step=ts)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        direction, command = rng.normal(size=zero.state_dim), rng.normal(size=2)
+        assert _playback_gap_ratio(zero, bounds, (0.0, 0.0), direction, command) < 0.015
+        assert _playback_gap_ratio(delayed, bounds, (0.0, 0.0), direction, command) > 0.05
+    gauge = zero.track_gauge
+    maps = (np.array([[0.5, gauge / 4.0], [1.0 / gauge, 0.5]]),
+            np.array([[0.5, -gauge / 4.0], [-1.0 / gauge, 0.5]]))
+    last = slice(3 + 2 * (nbar - 1), zero.state_dim)
+    models = tube_module.scenario_lmi_models(st.with_slip_band(still, 0.12))
+    for model, (d_r, d_l) in zip(models, ((0.12, 0.12), (0.12, -0.12), (-0.12, 0.12),
+                                          (-0.12, -0.12))):
+        corner = st.playback_model(model)
+        assert not [b.name for b in corner.blocks
+                    if b.name.startswith(('delay_', 'slip_variation_'))]
+        assert not np.any(corner.b_xi[:3])
+        slip = np.eye(2) + d_r * maps[0] + d_l * maps[1]
+        np.testing.assert_allclose(corner.phi_xi[:3, last], zero.phi_xi[:3, last] @ slip,
+                                   rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(corner.phi_xi[3:], zero.phi_xi[3:])

@@ -419,7 +419,8 @@ def test_solve_lambdas_reports_every_lambda_in_grid_order(scenario: Scenario) ->
                  scenario.tube.corner_level_max,
                  departure_states(model, scenario.initial_error),
                  tube_module.scenario_lmi_models(scenario))
-    grid = [0.2, 0.96]     # 0.2: too fast a contraction (infeasible); 0.96 feasible
+    # 0.2: too fast a contraction (no tube; Clarabel stops on a numerical error); 0.96 feasible
+    grid = [0.2, 0.96]
     lines: list[str] = []
     serial = tube_module.solve_lambdas(arguments, grid, None, 'a', lines.append, 'serial')
     context = tube_module.pool_context()
@@ -429,10 +430,60 @@ def test_solve_lambdas_reports_every_lambda_in_grid_order(scenario: Scenario) ->
     assert [t is None for t in pooled] == [True, False]
     np.testing.assert_array_equal(serial[1].gain, pooled[1].gain)
     assert [line for line in lines if 'solving' not in line] == [
-        'serial: lambda = 0.200: infeasible',
+        f'serial: lambda = 0.200: {tube_module.SOLVER_FAILED}',
         f'serial: lambda = 0.960: trace(Q_xy) = {serial[1].objective:.4f} m^2',
-        'pool: lambda = 0.200: infeasible',
+        f'pool: lambda = 0.200: {tube_module.SOLVER_FAILED}',
         f'pool: lambda = 0.960: trace(Q_xy) = {pooled[1].objective:.4f} m^2']
+
+
+def test_a_solver_failure_is_not_reported_as_infeasible(
+        scenario: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
+    """
+    Clarabel's NumericalError is no verdict: the outcome, the progress and the refusal say so.
+
+    Before, ``TubeSynthesizer.solve`` returned None for both, and the refusal called a
+    solver failure "infeasible". On these LMIs Clarabel stops with NumericalError on an
+    infeasible lambda (0.2) rather than certify it (only the phase-one proofs of
+    :class:`MirroredSynthesizer` are verdicts); a certificate of infeasibility is
+    simulated by setting the status cvxpy would set.
+    """
+    model = tube_module.scenario_model(scenario)
+    arguments = (model, list(scenario.limits.error_box), tube_module._input_box(scenario),
+                 initial_corner_states(model, scenario.initial_error),
+                 scenario.tube.corner_level_max,
+                 departure_states(model, scenario.initial_error),
+                 tube_module.scenario_lmi_models(scenario))
+    synthesizer = tube_module.TubeSynthesizer(*arguments[:6], lmi_models=arguments[6])
+    assert synthesizer.solve(0.96) is not None
+    assert synthesizer.outcome == tube_module.SOLVED
+    assert synthesizer.solve(0.2) is None
+    assert synthesizer.outcome == tube_module.SOLVER_FAILED
+
+    def certify_infeasible(self: cp.Problem, *args: object, **kwargs: object) -> None:
+        self._status = cp.INFEASIBLE
+
+    monkeypatch.setattr(cp.Problem, 'solve', certify_infeasible)
+    assert synthesizer.solve(0.96) is None
+    assert synthesizer.outcome == tube_module.INFEASIBLE
+
+    def fail(*args: object, **kwargs: object) -> None:
+        raise cp.error.SolverError('Solver CLARABEL failed')
+
+    monkeypatch.setattr(cp.Problem, 'solve', fail)
+    assert synthesizer.solve(0.96) is None
+    assert synthesizer.outcome == tube_module.SOLVER_FAILED
+    lines: list[str] = []
+    outcomes: dict[float, str] = {}
+    tubes = tube_module.solve_lambdas(arguments, [0.96], None, 'c', lines.append, 'failing',
+                                      outcomes=outcomes)
+    assert tubes == [None]
+    assert outcomes == {0.96: tube_module.SOLVER_FAILED}
+    assert lines[-1] == f'failing: lambda = 0.960: {tube_module.SOLVER_FAILED}'
+    note = tube_module.no_verdict_text({0.2: tube_module.INFEASIBLE, **outcomes})
+    assert 'lambda = 0.960: solver failed' in note and '0.200' not in note
+    assert tube_module.no_verdict_text({0.2: tube_module.INFEASIBLE}) == ''
+    with pytest.raises(SynthesisError, match='not proven for every lambda'):
+        synthesize_tube(scenario, screen=False, diagnosis_budget=0.0)
 
 
 # --------------------------------------------------------------------------- speed (issue 10)

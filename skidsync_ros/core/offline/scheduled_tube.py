@@ -117,6 +117,63 @@ def delay_consistent_departure(model: AugmentedErrorModel, initial_error: Sequen
     return vertices
 
 
+def playback_model(model: AugmentedErrorModel) -> AugmentedErrorModel:
+    """
+    Return the model with a constant delay: each command applied ``tau_max`` after it was sent.
+
+    A playback buffer on the robot (each command stamped when sent and applied exactly
+    ``Nbar Ts = tau_max`` later; a network delay ``<= tau_max`` always arrives in time) turns
+    the paper's random delay in ``[0, tau_max]`` into a known one: over period k the
+    applied command is ``u_{k-Nbar}`` for the whole period. So ``xi+`` gets
+    ``F(Ts) S u_{k-Nbar}`` (the telescoped nominal part of :func:`build_error_model` plus
+    its ``F(h_c) S u_k``, for the corner's slip map S), none of the delay blocks, and,
+    since one command is held over the period, no within-period slip-variation blocks on
+    ex and e_theta (the mean slip over the period is what a corner model stands for; the
+    ey part, a disturbance, stays). A norm-bounded slip block (``slip_r``, ``slip_l``)
+    keeps only its part on ``u_{k-Nbar}``. The odometry-noise command enters with the sent
+    command, which now reaches the error only through the history. Research (issue 10):
+    neither the tracker nor the simulator has such a buffer.
+    """
+    n, nbar = model.state_dim, model.delay_steps
+    if nbar == 0:
+        return model
+    last = slice(3 + 2 * (nbar - 1), n)
+    phi = model.phi_xi.copy()
+    b_xi = model.b_xi.copy()
+    phi[:3, last] = phi[:3, last] + b_xi[:3]
+    b_xi[:3] = 0.0
+    blocks = []
+    for block in model.blocks:
+        if block.name.startswith(('delay_', 'slip_variation_')):
+            continue
+        if block.name in ('slip_r', 'slip_l'):
+            block = replace(block, b_p=block.b_p[:, :2], c_xi=block.c_xi[:2],
+                            c_u=np.zeros((2, 2)))
+        blocks.append(block)
+    groups = tuple(replace(group, h=b_xi[:, [group.input_channel]])
+                   if group.input_channel >= 0 else group for group in model.disturbances)
+    return replace(model, phi_xi=phi, b_xi=b_xi, blocks=tuple(blocks), disturbances=groups)
+
+
+def playback_departure(model: AugmentedErrorModel,
+                       initial_error: Sequence[float]) -> list[np.ndarray]:
+    """
+    Return the departure box's vertices with a playback buffer: the initial error box itself.
+
+    The tracker sends the feed-forward ``[vD, 0]`` from ``tau_max`` before the granted
+    start; the buffer applies the first of them exactly at the start, when the reference
+    starts moving, so the history holds zero deviations and the error is the initial one.
+    """
+    vertices = []
+    for sx in (1.0, -1.0):
+        for sy in (1.0, -1.0):
+            for st in (1.0, -1.0):
+                xi = np.zeros(model.state_dim)
+                xi[:3] = [sx * initial_error[0], sy * initial_error[1], st * initial_error[2]]
+                vertices.append(xi)
+    return vertices
+
+
 def ellipsoid_signal_bounds(tube: Tube, level: float) -> SignalBounds:
     """
     Exact bounds of the signals over ``{xi' P xi <= level}`` (not the caps: a check).
@@ -178,12 +235,15 @@ def fold_excursions(model: AugmentedErrorModel) -> AugmentedErrorModel:
 def capped_synthesizer(scenario: Scenario, caps: SignalCaps, level_cap: float,
                        noise: Sequence[float], nonlinear: bool = True,
                        objective: str = 'margin',
-                       fixed_gain: Optional[np.ndarray] = None) -> 'MarginSynthesizer':
+                       fixed_gain: Optional[np.ndarray] = None,
+                       playback: bool = False) -> 'MarginSynthesizer':
     """
     Build the tube LMIs with the caps as constraints and (``nonlinear``) the nonlinear terms.
 
     The error box is Table I's for ``ex``, ``ey`` and ``min(Table I, heading cap)`` for
     ``e_theta``; the stored commands get the caps plus ``noise`` (module docstring).
+    ``playback``: the delay made constant (:func:`playback_model`,
+    :func:`playback_departure`).
     """
     noise = (float(noise[0]), float(noise[1]))
     model = tube_module.scenario_model(scenario, noise)
@@ -191,17 +251,21 @@ def capped_synthesizer(scenario: Scenario, caps: SignalCaps, level_cap: float,
     if nonlinear:
         models = tuple(fold_excursions(m) for m in
                        with_nonlinear_terms(models, caps.signal_bounds(noise)))
+    if playback:
+        model = playback_model(model)
+        models = tuple(playback_model(m) for m in models)
     limits = scenario.limits.error_box
     box = [limits[0], limits[1], min(limits[2], caps.heading)]
     for _ in range(model.delay_steps):
         box += [caps.speed + noise[0], caps.yaw + noise[1]]
     table_inputs = tube_module._input_box(scenario)
     inputs = [min(table_inputs[0], caps.speed), min(table_inputs[1], caps.yaw)]
+    departure = (playback_departure(model, scenario.initial_error) if playback else
+                 delay_consistent_departure(model, scenario.initial_error,
+                                            scenario.control.slip_band))
     return MarginSynthesizer(
         model, box, inputs, tube_module.initial_corner_states(model, scenario.initial_error),
-        level_cap,
-        delay_consistent_departure(model, scenario.initial_error, scenario.control.slip_band),
-        models, objective, fixed_gain)
+        level_cap, departure, models, objective, fixed_gain)
 
 
 @dataclass(frozen=True)

@@ -128,6 +128,23 @@ def _sym(matrix: cp.Expression) -> cp.Expression:
     return 0.5 * (matrix + matrix.T)
 
 
+#: :attr:`TubeSynthesizer.outcome` values. Only ``INFEASIBLE`` is a verdict that no tube
+#: exists (Clarabel's certificate of primal infeasibility); the others leave it open.
+SOLVED = 'solved'
+INFEASIBLE = 'infeasible'
+SOLVER_FAILED = 'solver failed (no verdict: Clarabel stopped on a numerical error)'
+NO_VERDICT = 'no verdict'
+OUTCOMES = (SOLVED, INFEASIBLE, SOLVER_FAILED, NO_VERDICT)
+
+
+@dataclass(frozen=True)
+class FullSolve:
+    """One lambda solved in full: the tube (None if none) and the solver's outcome."""
+
+    tube: Optional[Tube]
+    outcome: str
+
+
 class TubeSynthesizer:
     """
     The LMI problem of the module docstring, built once with lambda as a Parameter.
@@ -179,6 +196,8 @@ class TubeSynthesizer:
         self.problem = cp.Problem(cp.Minimize(self.objective), constraints)
         #: Extra Clarabel settings of :meth:`solve` (none: the solver's defaults).
         self.solver_options: dict[str, Any] = {}
+        #: What the last :meth:`solve` ended with (:data:`OUTCOMES`): a verdict or not.
+        self.outcome = 'not solved'
 
     def _variables(self, n: int) -> tuple[cp.Expression, cp.Expression]:
         """Create lambda (one Parameter) and the unknowns Q, Y (in this order)."""
@@ -245,6 +264,8 @@ class TubeSynthesizer:
         """
         Solve for one lambda; None when infeasible or the solver fails.
 
+        The two are not the same: :attr:`outcome` says which (:data:`OUTCOMES`), so that a
+        refusal never calls a solver failure a proof of infeasibility.
         cvxpy's warning on ``optimal_inaccurate`` is silenced: such a solution is kept only
         if its LMI checks numerically (:func:`_certificate_holds`), so the warning would
         only alarm the user of the command-line tools.
@@ -256,11 +277,16 @@ class TubeSynthesizer:
                                         category=UserWarning)
                 self.problem.solve(solver=cp.CLARABEL, **self.solver_options)
         except cp.error.SolverError:
+            # cvxpy raises for Clarabel's NumericalError, InsufficientProgress, Unsolved.
+            self.outcome = SOLVER_FAILED
             return None
-        if self.problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or self.q.value is None:
+        status = self.problem.status
+        if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or self.q.value is None:
+            self.outcome = INFEASIBLE if status == cp.INFEASIBLE else f'{NO_VERDICT} ({status})'
             return None
         q = 0.5 * (self.q.value + self.q.value.T)
         if np.linalg.eigvalsh(q).min() <= 0:
+            self.outcome = f'{NO_VERDICT} (Q is not positive definite)'
             return None
         gain = self.y.value @ np.linalg.inv(q)
         p = np.linalg.inv(q)
@@ -272,7 +298,9 @@ class TubeSynthesizer:
                     contraction=float(lam), level_max=self.level_max,
                     objective=float(np.trace(q[:2, :2])), certificate=certificate)
         if self.problem.status == cp.OPTIMAL_INACCURATE and not _certificate_holds(tube):
+            self.outcome = f'{NO_VERDICT} (optimal_inaccurate, its LMIs do not check)'
             return None
+        self.outcome = SOLVED
         return tube
 
     def _multipliers(self) -> tuple[tuple[tuple[float, ...], ...],
@@ -650,7 +678,7 @@ def _screen(synthesizer: TubeSynthesizer, lam: float) -> Screen:
 def _solve_one(round_key: str, arguments: tuple[Any, ...], lam: Any, kind: str,
                cache: dict[tuple[str, str], TubeSynthesizer]) -> Any:
     """
-    Solve (``full``: a Tube or None) or screen (``screen``: a Screen) one lambda.
+    Solve (``full``: a :class:`FullSolve`) or screen (``screen``: a Screen) one lambda.
 
     ``proof``: ``lam`` is an interval ``(low, high)`` or ``(low, high, cutoff)``; True when
     no lambda of it is feasible (below the cutoff):
@@ -662,7 +690,10 @@ def _solve_one(round_key: str, arguments: tuple[Any, ...], lam: Any, kind: str,
         return synthesizer.interval_infeasible(float(lam[0]), float(lam[1]),
                                                lam[2] if len(lam) > 2 else None)
     synthesizer = _synthesizer(round_key, arguments, kind, cache)
-    return _screen(synthesizer, lam) if kind == 'screen' else synthesizer.solve(lam)
+    if kind == 'screen':
+        return _screen(synthesizer, lam)
+    tube = synthesizer.solve(lam)
+    return FullSolve(tube, synthesizer.outcome)
 
 
 def _solve_in_worker(round_key: str, arguments: tuple[Any, ...], lam: Any,
@@ -675,8 +706,8 @@ def solve_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
                   pool: Optional[ProcessPoolExecutor], round_key: str,
                   say: Callable[[str], None], label: str, workers: int = 1,
                   kind: str = 'full',
-                  cache: Optional[dict[tuple[str, str], TubeSynthesizer]] = None
-                  ) -> list[Any]:
+                  cache: Optional[dict[tuple[str, str], TubeSynthesizer]] = None,
+                  outcomes: Optional[dict[float, str]] = None) -> list[Any]:
     """
     Solve the LMIs for each lambda, in ``pool`` when given, in this process otherwise.
 
@@ -685,9 +716,20 @@ def solve_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
     every :data:`HEARTBEAT_PERIOD` seconds and report each lambda in grid order. ``kind``
     (:func:`_synthesizer`): ``full`` gives a Tube or None per lambda, ``screen`` a
     :class:`Screen`.
-    ``cache`` keeps the in-process synthesizers between calls of one round.
+    ``cache`` keeps the in-process synthesizers between calls of one round. ``outcomes``
+    receives, for ``full``, each lambda's :attr:`TubeSynthesizer.outcome`.
     """
     results: list[Any] = []
+
+    def keep(lam: Any, result: Any) -> None:
+        if isinstance(result, FullSolve):
+            if outcomes is not None:
+                outcomes[float(lam)] = result.outcome
+            say(f'{label}: lambda = {_lambda_text(lam)}: {_status(result)}')
+            results.append(result.tube)
+        else:
+            say(f'{label}: lambda = {_lambda_text(lam)}: {_status(result)}')
+            results.append(result)
     what = {'full': 'solving the LMIs', 'screen': 'screening the mirror-reduced LMIs',
             'proof': 'phase-one infeasibility proof (mirror-reduced)'}[kind]
     if pool is None:
@@ -697,16 +739,16 @@ def solve_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
         for lam in lambdas:
             with heartbeat(say, f'{label}: lambda = {_lambda_text(lam)}: {what} ({corners} '
                            'slip corners)'):
-                results.append(_solve_one(round_key, arguments, lam, kind, local))
-            say(f'{label}: lambda = {_lambda_text(lam)}: {_status(results[-1])}')
+                result = _solve_one(round_key, arguments, lam, kind, local)
+            keep(lam, result)
         return results
     futures = [pool.submit(_solve_in_worker, round_key, arguments, lam, kind)
                for lam in lambdas]
     grid = ', '.join(_lambda_text(lam) for lam in lambdas)
     for lam, future in zip(lambdas, futures):
         with heartbeat(say, f'{label}: lambda = {grid}: {what} in {workers} processes'):
-            results.append(future.result())
-        say(f'{label}: lambda = {_lambda_text(lam)}: {_status(results[-1])}')
+            result = future.result()
+        keep(lam, result)
     return results
 
 
@@ -725,7 +767,8 @@ SCREEN_MARGIN = 1e-3
 def screened_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
                      pool: Optional[ProcessPoolExecutor], round_key: str,
                      say: Callable[[str], None], label: str, workers: int = 1,
-                     accept: Optional[Callable[[Tube], bool]] = None
+                     accept: Optional[Callable[[Tube], bool]] = None,
+                     outcomes: Optional[dict[float, str]] = None
                      ) -> list[Optional[Tube]]:
     """
     Return the tubes :func:`solve_lambdas` would, for every lambda that can be chosen.
@@ -747,15 +790,17 @@ def screened_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
     more than half the margin, the screen is not trusted and every lambda is solved, as
     without screening.
     When the problem is not mirror-symmetric (:func:`mirror_reduction`), every lambda is
-    solved.
+    solved. ``outcomes`` receives each lambda's verdict (:func:`solve_lambdas`; a screen's
+    or a proof's ``infeasible`` too).
     """
+    verdicts: dict[float, str] = {} if outcomes is None else outcomes
     model, box, inputs, initial, level_max, departure, lmi_models = arguments
     cache: dict[tuple[str, str], TubeSynthesizer] = {}
 
     def full(indices: Sequence[int]) -> None:
         todo = [index for index in indices if index not in solved]
         tubes = solve_lambdas(arguments, [lambdas[i] for i in todo], pool, round_key, say,
-                              label, workers, cache=cache)
+                              label, workers, cache=cache, outcomes=verdicts)
         solved.update(zip(todo, tubes))
 
     solved: dict[int, Optional[Tube]] = {}
@@ -769,10 +814,13 @@ def screened_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
                                           cache=cache)
     if all(screen.status != 'optimal' for screen in screens) and _grid_proven_infeasible(
             arguments, lambdas, pool, round_key, say, label, workers, cache):
+        verdicts.update((float(lam), INFEASIBLE) for lam in lambdas)
         return [None] * len(lambdas)
     if len(lambdas) > workers:
         screens += solve_lambdas(arguments, list(lambdas[workers:]), pool, round_key, say,
                                  f'{label} (screen)', workers, kind='screen', cache=cache)
+    verdicts.update((float(lambdas[i]), INFEASIBLE) for i, screen in enumerate(screens)
+                    if screen.status == 'infeasible')
     ranked = sorted((i for i, screen in enumerate(screens) if screen.status == 'optimal'),
                     key=lambda i: screens[i].objective)   # type: ignore[arg-type,return-value]
     unknown = [i for i, screen in enumerate(screens) if screen.status == 'unknown']
@@ -785,6 +833,9 @@ def screened_lambdas(arguments: tuple[Any, ...], lambdas: Sequence[float],
         proofs = solve_lambdas(arguments, [(lambdas[i], lambdas[i], cutoff) for i in unknown],
                                pool, round_key, say, f'{label} (proof)', workers, kind='proof',
                                cache=cache)
+        verdicts.update((float(lambdas[i]), INFEASIBLE if cutoff is None else
+                         'not better than the best screened lambda')
+                        for i, proven in zip(unknown, proofs) if proven)
         unknown = [i for i, proven in zip(unknown, proofs) if not proven]
     while True:
         pending = [i for i in ranked if i not in solved]
@@ -827,9 +878,11 @@ def _best(tubes: dict[int, Optional[Tube]],
     return next((tube for _, tube in feasible if accept is None or accept(tube)), None)
 
 
-def _status(result: Optional[Tube] | Screen | bool) -> str:
+def _status(result: Optional[Tube] | Screen | FullSolve | bool) -> str:
     if result is True or result is False:
         return 'proven infeasible' if result else 'not proven infeasible'
+    if isinstance(result, FullSolve):
+        return result.outcome if result.tube is None else _status(result.tube)
     if isinstance(result, Screen):
         return (f'screened trace(Q_xy) = {result.objective:.4f} m^2'
                 if result.objective is not None else f'screened {result.status}')
@@ -1057,26 +1110,30 @@ def synthesize_tube(scenario: Scenario,
                          scenario.tube.corner_level_max,
                          departure_states(model, scenario.initial_error), lmi_models)
             label = f'tube synthesis round {round_index + 1}'
+            outcomes: dict[float, str] = {}
             if screen:
                 tubes = screened_lambdas(arguments, grid, pool, label, say, label, workers,
-                                         accept)
+                                         accept, outcomes)
             else:
-                tubes = solve_lambdas(arguments, grid, pool, label, say, label, workers)
+                tubes = solve_lambdas(arguments, grid, pool, label, say, label, workers,
+                                      outcomes=outcomes)
             feasible = [tube for tube in tubes if tube is not None]
+            open_lambdas = no_verdict_text(outcomes)
             if not feasible and signals is not None:
                 raise SynthesisError(
                     'the tube LMIs with the nonlinear terms are infeasible (assumed |dv| <= '
                     f'{signals.speed_deviation:.4f} m/s, |dw| <= {signals.yaw_deviation:.4f} '
                     f'rad/s, |e_theta| <= {math.degrees(signals.heading):.2f} deg over the '
-                    'tube)', file=scenario.source, key='control.slip_band')
+                    f'tube){open_lambdas}', file=scenario.source, key='control.slip_band')
             if not feasible:
                 if round_index == 0:
                     key, message = _diagnose_infeasible(scenario, say, diagnosis_budget)
-                    raise SynthesisError(message, file=scenario.source, key=key)
+                    raise SynthesisError(message + open_lambdas, file=scenario.source,
+                                         key=key)
                 raise SynthesisError(
                     'the tube LMIs become infeasible once the odometry noise is accounted for '
-                    f'(command disturbance {assumed[0]:.4f} m/s, {assumed[1]:.4f} rad/s)',
-                    file=scenario.source, key='control.odometry_noise_xy_m')
+                    f'(command disturbance {assumed[0]:.4f} m/s, {assumed[1]:.4f} rad/s)'
+                    f'{open_lambdas}', file=scenario.source, key='control.odometry_noise_xy_m')
             feasible.sort(key=lambda candidate: candidate.objective)
             chosen = next((tube for tube in feasible if accept is None or accept(tube)), None)
             if chosen is None:
@@ -1094,6 +1151,22 @@ def synthesize_tube(scenario: Scenario,
     raise SynthesisError('the odometry-noise command bound did not settle; reduce the '
                          'odometry noise bound',
                          file=scenario.source, key='control.odometry_noise_xy_m')
+
+
+def no_verdict_text(outcomes: dict[float, str]) -> str:
+    """
+    Return the refusal's note on the lambdas the solver gave no verdict for ('' if none).
+
+    A refusal must not present a solver failure as a proof that no tube exists: the note
+    names each such lambda and what the solver ended with.
+    """
+    failed = [(lam, outcome) for lam, outcome in sorted(outcomes.items())
+              if outcome == SOLVER_FAILED or outcome.startswith(NO_VERDICT)]
+    if not failed:
+        return ''
+    named = '; '.join(f'lambda = {lam:.3f}: {outcome}' for lam, outcome in failed)
+    return (f' (not proven for every lambda: {named}; the LMIs may be feasible there, '
+            'a tighter lambda_grid or other bounds may get a verdict)')
 
 
 def _covers(assumed: SignalBounds, needed: SignalBounds) -> bool:
