@@ -431,3 +431,17 @@ def test_published_bytes_read_back_as_the_messages(text: str) -> None:
                                         values)
         assert deserialize_message(data, DiagnosticStatus) == status
         assert len(data) == len(serialize_message(status))
+
+
+def test_controller_level_schedule_is_the_delays_files() -> None:
+    """TrackingController.level_at gives DelaysData.level_at's level, at and between rows."""
+    delays = make_delays({'robot1': [[0.0, 0.0], [4.0, 0.0]]})
+    table = np.array([[0.0, 1.6], [0.5, 1.3], [1.25, 1.0], [7.0, 1.2]])
+    delays.tube_levels['robot1'] = table
+    controller = TrackingController(delays, 'robot1', 0.1)
+    taus = [-1.0, -1e-12, 0.0, 0.25, 0.5 - 1e-12, 0.5, 0.5 + 1e-12, 1.25, 3.0, 7.0, 99.0]
+    for tau in taus:
+        assert controller.level_at(tau) == delays.level_at('robot1', tau)
+    assert [controller.level_at(tau) for tau in (0.5, 1.25, 7.0)] == [1.3, 1.0, 1.2]
+    assert math.isnan(controller.level_at(math.nan)) == math.isnan(
+        delays.level_at('robot1', math.nan))

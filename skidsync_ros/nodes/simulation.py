@@ -452,7 +452,13 @@ class Simulation(Node):
         return robots + participants
 
     def _ready(self) -> bool:
-        return self.started and not self.finished and not self.waiting_for()
+        """Tell whether the step is complete: :meth:`waiting_for` empty, without building it."""
+        if not self.started or self.finished:
+            return False
+        if not self._expected <= self._answered | self.not_running:
+            return False
+        return all(name in self._acked or 'participant:' + name in self.not_running
+                   for name in self.config.lockstep_participants)
 
     def _kick(self) -> None:
         """Advance at once when the step is complete (called from input callbacks)."""

@@ -50,6 +50,7 @@ Departures from the printed paper and modelling choices:
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
 import math
 from typing import Optional, Sequence
@@ -293,6 +294,10 @@ class TrackingController:
         self._speed_box = (float(data.speed_min), float(data.speed_max),
                            float(data.yaw_rate_max))
         self._gear = (float(data.gear_radius), float(data.track_gauge))
+        #: The robot's level schedule of the delays data as (times, levels) lists, and the
+        #: array they were read from (read again when the data holds another one).
+        self._level_table: tuple[list[float], list[float]] = ([], [])
+        self._level_source: Optional[np.ndarray] = None
         self._gain = np.asarray(data.tube.gain, dtype=float)
         self._shape = np.asarray(data.tube.shape_matrix, dtype=float)
         self._steps = int(data.delay_steps)
@@ -415,7 +420,16 @@ class TrackingController:
             return schedule_level(self._levels, tau)
         if self._plan_levels:
             return math.nan
-        return self._data.level_at(self._robot, tau)
+        if tau != tau:                 # NaN: numpy's answer, as DelaysData.level_at gives it
+            return self._data.level_at(self._robot, tau)
+        # DelaysData.level_at's rule (the row of the last time <= tau, else the first) by a
+        # bisection on plain floats: the same comparisons, without numpy per step.
+        table = self._data.tube_levels[self._robot]
+        if table is not self._level_source:
+            self._level_source = table
+            self._level_table = (table[:, 0].tolist(), table[:, 1].tolist())
+        times, levels = self._level_table
+        return float(levels[max(bisect.bisect_right(times, tau) - 1, 0)])
 
     def _level(self, xi: np.ndarray, tau: float) -> float:
         return float(xi @ self._shape @ xi) / self.level_at(tau)
