@@ -312,3 +312,193 @@ def test_a_parked_robot_in_a_zone_gives_no_schedule(fleet) -> None:
                                                    'robot3': 60.0}, stop_margin=STOP)
     assert schedule.starts == {} and 'no feasible departure' in schedule.note
     assert math.isnan(schedule.makespan) and math.isnan(schedule.total_wait)
+
+
+# ------------------------------------------------------------------------ tasks given at run time
+
+#: Three robots of the paper's type, two tasks each, on the paper's floor (shipped tube):
+#: robot2's first route crosses robot1's at (10, 2) and robot3's at (10, 6); robot1's
+#: second route passes (19, 6), where robot3 is parked after its first task until its
+#: second. With these first requests all three reach a crossing together without
+#: coordination (robot1 and robot2 at (10, 2) at t = 45 s).
+TASK_ROUTES = {'robot1': [[[1.0, 2.0], [19.0, 2.0]], [[19.0, 2.0], [19.0, 10.0]]],
+               'robot2': [[[10.0, 0.5], [10.0, 11.0]], [[10.0, 11.0], [1.0, 11.0]]],
+               'robot3': [[[1.0, 6.0], [19.0, 6.0]], [[19.0, 6.0], [13.0, 9.5]]]}
+FIRST_REQUESTS = {'robot1': 0.0, 'robot2': 37.5, 'robot3': 20.0}
+TASK_ROBOTS = list(TASK_ROUTES)
+DWELL, RETRY, PERIOD, LIMIT = 2.0, 5.0, 0.1, 3600.0
+
+
+@pytest.fixture(scope='module')
+def paper_type():
+    """Return the shipped delays file and the paper's robot type (config/paper_*.yaml)."""
+    from pathlib import Path
+
+    from skidsync_ros.core.io.delays import load_delays
+    from skidsync_ros.core.io.scenario import load_scenario
+    from skidsync_ros.core.online.routes import RobotTube, tube_from_delays
+    root = Path(__file__).resolve().parents[1]
+    data = load_delays(root / 'config' / 'paper_delays.yaml')
+    scenario = load_scenario(root / 'config' / 'paper_scenario.yaml')
+    return data, RobotTube(scenario, tube_from_delays(data, scenario))
+
+
+def task_list(paper_type, first_requests=FIRST_REQUESTS):
+    """Return the TaskRoutes of TASK_ROUTES with the given first requests."""
+    from skidsync_ros.core.offline.pipeline import stop_margin
+    data, robot_tube = paper_type
+    return [baselines.task_route(robot, k + 1, first_requests[robot], route, robot_tube,
+                                 data.tube.xy_shape, data.tube.margin,
+                                 stop_margin(robot_tube.scenario))
+            for robot, routes in TASK_ROUTES.items() for k, route in enumerate(routes)]
+
+
+def rule_of(method, data):
+    """Return the start rule of a method for the shipped delays file."""
+    tolerance = data.departure_tolerance
+    return {'exact': lambda: baselines.route_rule('exact', tolerance),
+            'hull': lambda: baselines.route_rule('hull', tolerance),
+            'zones': lambda: baselines.zone_rule(baselines.uniform_safety(data), tolerance),
+            'none': baselines.no_coordination_rule}[method]()
+
+
+def schedule_tasks(method, paper_type, first_requests=FIRST_REQUESTS):
+    """Schedule TASK_ROUTES with one method; return (schedule, tasks)."""
+    tasks = task_list(paper_type, first_requests)
+    schedule = baselines.sequential_schedule(method, tasks, rule_of(method, paper_type[0]),
+                                             DWELL, PERIOD, RETRY, LIMIT, TASK_ROBOTS)
+    return schedule, tasks
+
+
+def task_padded_gap(schedule, tasks, safety_distance, step=0.05):
+    """
+    Brute force: min over dense times and pairs of |c_i - c_j| - r_i - r_j - S.
+
+    The reference points and tube radii of every robot's granted tasks in its order
+    (before its first task at its start with the pre-departure radius, between and after
+    tasks at the goal with the after-arrival radius).
+    """
+    by_task = {(t.robot, t.task): t for t in tasks}
+    end = max(g.finish for g in schedule.grants) + 10.0
+    times = np.arange(0.0, end, step)
+    points, radii = {}, {}
+    for robot in TASK_ROBOTS:
+        grants = sorted((g for g in schedule.grants if g.robot == robot), key=lambda g: g.task)
+        xy = np.empty((len(times), 2))
+        r = np.empty(len(times))
+        for index, t in enumerate(times):
+            now = max((g for g in grants if g.start <= t), key=lambda g: g.task, default=None)
+            grant = now or grants[0]
+            task = by_task[(robot, grant.task)]
+            tau = t - grant.start
+            xy[index] = task.trajectory.position_at(min(max(tau, 0.0), task.trajectory.duration))
+            r[index] = task.radius.at(tau)
+        points[robot], radii[robot] = xy, r
+    gaps = [np.linalg.norm(points[a] - points[b], axis=1) - radii[a] - radii[b]
+            for a, b in PAIRS]
+    return float(min(np.min(g) for g in gaps)) - safety_distance
+
+
+@pytest.mark.parametrize('method', ['exact', 'hull', 'zones', 'none'])
+def test_each_robot_keeps_its_task_order(method: str, paper_type) -> None:
+    """A robot's next task is asked for the dwell after the instant its last one ends."""
+    schedule, tasks = schedule_tasks(method, paper_type)
+    assert schedule.complete and schedule.note == ''
+    for robot in TASK_ROBOTS:
+        grants = sorted((g for g in schedule.grants if g.robot == robot), key=lambda g: g.task)
+        assert [g.task for g in grants] == [1, 2]
+        assert grants[0].first_request == FIRST_REQUESTS[robot]
+        for before, after in zip(grants, grants[1:]):
+            assert after.first_request == pytest.approx(
+                math.ceil(round(before.finish / PERIOD, 6)) * PERIOD + DWELL)
+        for grant in grants:
+            duration = next(t for t in tasks if (t.robot, t.task) == (robot, grant.task)
+                            ).trajectory.duration
+            assert grant.start >= grant.first_request
+            assert grant.finish == pytest.approx(grant.start + duration)
+    assert schedule.makespan == pytest.approx(max(g.finish for g in schedule.grants))
+    assert schedule.throughput_per_hour == pytest.approx(6 * 3600.0 / schedule.makespan)
+    assert schedule.wait_max == max(schedule.waits) and schedule.wait_mean >= 0.0
+
+
+def test_a_refused_task_is_asked_again_until_the_parked_robot_leaves(paper_type) -> None:
+    """robot1's second route passes robot3's parking place: refused until robot3 departs."""
+    for method in ('exact', 'hull', 'zones'):
+        schedule, _ = schedule_tasks(method, paper_type)
+        grant = {(g.robot, g.task): g for g in schedule.grants}
+        second, leaves = grant[('robot1', 2)], grant[('robot3', 2)]
+        assert second.refusals > 0, method
+        assert second.start == pytest.approx(second.first_request + second.refusals * RETRY)
+        # The ask before the grant came no later than robot3's grant (ties: fleet order).
+        assert second.start > leaves.start and second.start - RETRY <= leaves.start
+    free, _ = schedule_tasks('none', paper_type)
+    assert free.refusals == 0 and all(g.wait == 0.0 for g in free.grants)
+
+
+def test_coordinated_schedules_keep_pairs_apart_and_none_does_not(paper_type) -> None:
+    """On the nominal timelines: every pair at its safety distance or more, but without."""
+    data, _ = paper_type
+    safety_of = baselines.uniform_safety(data)
+    for method in ('exact', 'hull', 'zones'):
+        schedule, tasks = schedule_tasks(method, paper_type)
+        lines = baselines.task_timelines(schedule, tasks)
+        approaches = baselines.timeline_approaches(lines, safety_of, TASK_ROBOTS)
+        assert not [p for p in approaches if p.closer_than_safety], method
+    schedule, tasks = schedule_tasks('none', paper_type)
+    lines = baselines.task_timelines(schedule, tasks)
+    closer = [p.label for p in baselines.timeline_approaches(lines, safety_of, TASK_ROBOTS)
+              if p.closer_than_safety]
+    assert closer == ['robot1-robot2', 'robot1-robot3', 'robot2-robot3']
+
+
+def test_timeline_approach_is_the_exact_minimum(paper_type) -> None:
+    """One task each: the closed-form minimum of padded_minimum; two: dense sampling."""
+    data, _ = paper_type
+    schedule, tasks = schedule_tasks('none', paper_type)
+    firsts = [t for t in tasks if t.task == 1]
+    single = baselines.TaskSchedule('none', tuple(g for g in schedule.grants if g.task == 1),
+                                    len(firsts))
+    lines = baselines.task_timelines(single, firsts)
+    starts = {g.robot: g.start for g in single.grants}
+    for a, b in PAIRS:
+        mine = baselines.timeline_approach(a, b, lines, 0.86)
+        reference = baselines.nominal_approach(a, b, {t.robot: t.trajectory for t in firsts},
+                                               starts, 0.86)
+        assert mine.distance == pytest.approx(reference.distance, abs=1e-9)
+    lines = baselines.task_timelines(schedule, tasks)
+    times, distances = baselines.timeline_distances(lines, list(PAIRS), 0.01)
+    for column, (a, b) in enumerate(PAIRS):
+        exact = baselines.timeline_approach(a, b, lines, 0.86)
+        assert exact.distance <= float(np.min(distances[:, column])) + 1e-12
+        assert float(np.min(distances[:, column])) - exact.distance < 0.2 * 0.01 * 2
+        assert np.hypot(exact.first_position[0] - exact.second_position[0],
+                        exact.first_position[1] - exact.second_position[1]) == \
+            pytest.approx(exact.distance, abs=1e-9)
+
+
+def test_adversarial_first_requests_find_no_conflict_under_zone_reservation(
+        paper_type) -> None:
+    """The first requests that bring the tube discs closest still keep them S apart."""
+    data, _ = paper_type
+    safety_distance = float(data.safety_distance)
+
+    def gap(firsts, method):
+        requests = dict(zip(TASK_ROBOTS, (float(v) for v in firsts)))
+        schedule, tasks = schedule_tasks(method, paper_type, requests)
+        return task_padded_gap(schedule, tasks, safety_distance, step=0.1)
+
+    zones = differential_evolution(lambda x: gap(x, 'zones'), [(0.0, 60.0)] * 3, seed=4,
+                                   popsize=5, maxiter=4, polish=False, tol=0.0)
+    assert zones.fun >= -1e-9
+    # The same search without coordination finds the discs overlapping by far.
+    free = differential_evolution(lambda x: gap(x, 'none'), [(0.0, 60.0)] * 3, seed=4,
+                                  popsize=5, maxiter=4, polish=False, tol=0.0)
+    assert free.fun < -safety_distance
+
+
+def test_tasks_out_of_order_are_refused(paper_type) -> None:
+    """A robot's tasks must be 1, 2, ... (each starting where the one before ended)."""
+    tasks = [t for t in task_list(paper_type) if t.task != 1 or t.robot != 'robot2']
+    with pytest.raises(baselines.InputError, match=r"robot 'robot2'.*expected the tasks 1..1"):
+        baselines.sequential_schedule('none', tasks, baselines.no_coordination_rule(), DWELL,
+                                      PERIOD, RETRY, LIMIT, TASK_ROBOTS)

@@ -8,7 +8,9 @@ stations rule), two tasks each, run twice with one seed in separate processes (D
 sent (its digest recomputed here from the route's poses, and its pose count); the routes
 leave the robot's bay forward and enter the goal's (each departs as it arrived); no pair came
 closer than its safety distance at any instant; the same seed gives the same routes,
-requests, starts and arrivals.
+requests, starts and arrivals. The report's baselines (exact windows replayed, conflict-zone
+reservation, hull, no coordination) schedule the same tasks in each robot's order, the
+replay grants the first tasks the coordinator's starts, and the figure is written.
 """
 
 from __future__ import annotations
@@ -137,6 +139,41 @@ def test_the_same_seed_gives_the_same_routes_and_starts(runs: tuple[dict, dict])
     assert decisions(first) == decisions(second)
     assert first['min_distance'] == second['min_distance']
     assert first['max_tube_level'] == second['max_tube_level']
+    assert first['baselines'] == second['baselines']
+
+
+def test_baselines_schedule_the_same_tasks_in_each_robots_order(
+        runs: tuple[dict, dict]) -> None:
+    """Every method grants every task of the run, each robot's tasks one after another."""
+    summary = runs[0]
+    base = summary['baselines']
+    assert list(base) == ['exact', 'zones', 'hull', 'none']
+    routes = {(t['robot'], t['task']) for t in summary['tasks']}
+    for method, entry in base.items():
+        assert entry['complete'] and entry['granted'] == ROBOTS * TASKS, (method, entry['note'])
+        assert {(g['robot'], g['task']) for g in entry['grants']} == routes
+        for robot in summary['robots']:
+            grants = sorted((g for g in entry['grants'] if g['robot'] == robot),
+                            key=lambda g: g['task'])
+            assert [g['task'] for g in grants] == list(range(1, TASKS + 1))
+            for before, after in zip(grants, grants[1:]):
+                assert after['first_request'] >= before['finish'] + summary['dwell']
+            for grant in grants:
+                assert grant['first_request'] <= grant['start'] < grant['finish']
+        assert entry['makespan'] > 0 and entry['throughput_per_hour'] > 0
+        if method != 'none':
+            assert not entry['pairs_below_safety'], method
+    # The replay of the coordinator's rule gives the first tasks (asked at the run's own
+    # first requests, against the same grants) the starts the coordinator granted.
+    starts = {(t['robot'], t['task']): t['start_time'] for t in summary['tasks']}
+    replay = {(g['robot'], g['task']): g['start'] for g in base['exact']['grants']}
+    for robot in summary['robots']:
+        assert replay[(robot, 1)] == pytest.approx(starts[(robot, 1)], abs=1e-6)
+    assert summary['no_coordination']['min_distance'] == base['none']['min_distance']
+    figure = list(Path(summary['scenario']['file']).parent.glob(summary['baseline_figure']))
+    assert len(figure) == 1 and figure[0].stat().st_size > 0
+    report = (Path(summary['scenario']['file']).parent / 'routes_report.md').read_text()
+    assert f'| conflict-zone reservation | {ROBOTS * TASKS} of {ROBOTS * TASKS} |' in report
 
 
 def _moved_station(path: Path) -> Path:

@@ -51,6 +51,22 @@ The exact windows instead forbid only the offsets at which the two tubes really 
 
 The safety distance of a pair is an argument (``safety_of(first, second)``): ``2 gamma``
 for one robot type (:func:`uniform_safety`), ``gamma_i + gamma_j`` for a mixed fleet.
+
+**Tasks given at run time** (route mode, ``experiment --routes online``). Each robot drives
+a sequence of tasks (:class:`TaskRoute`: its route's filleted, timed reference as the
+coordinator has it, :func:`~skidsync_ros.core.online.routes.prepare_route`, and the disc
+radius of its level schedule). :func:`sequential_schedule` grants them first come first
+served with one method's start rule: a robot asks for its first task at the run's first
+request and for each later one ``dwell`` after the control instant at which the one before
+ends under *this method's own* grants (nominal: start + duration), so each robot keeps its
+task order; a refusal is asked again ``retry_wait`` later, as the experiment's driver does.
+The grants that count at a request are every robot's last grant (a robot stands at its
+start before departure and at its goal after arrival until its next grant replaces it, as
+in the coordinator). The rules: :func:`route_rule` (the coordinator's
+:func:`~skidsync_ros.core.online.routes.certify_route`, exact windows or the hull),
+:func:`zone_rule` (the locks above, between the asking task's route and each granted one)
+and :func:`no_coordination_rule`. :func:`timeline_approaches` gives the exact closest
+approach of every pair over the nominal timelines of a schedule.
 """
 
 from __future__ import annotations
@@ -65,6 +81,8 @@ from skidsync_ros.core.common.errors import InputError
 from skidsync_ros.core.common.intervals import interval_union
 from skidsync_ros.core.common.trajectory import TimedTrajectory
 from skidsync_ros.core.io.delays import DelaysData, Interval
+from skidsync_ros.core.online.routes import (certify_route, prepare_route, PreparedRoute,
+                                             RobotTube, RouteGrant)
 from skidsync_ros.core.online.scheduler import (earliest_start, NoFeasibleStartError,
                                                 windows_for_mode, WindowsOf)
 
@@ -73,7 +91,10 @@ __all__ = ('SafetyOf', 'uniform_safety', 'PairApproach', 'padded_minimum', 'nomi
            'point_route_distance', 'capsule_intervals', 'segment_capsule_interval',
            'RouteCapsules', 'zone_holds', 'ZoneLock',
            'zone_locks', 'zone_windows', 'Schedule', 'schedule_of', 'schedule_in_request_order',
-           'zone_reservation', 'hull_schedule', 'exact_schedule', 'no_coordination_schedule')
+           'zone_reservation', 'hull_schedule', 'exact_schedule', 'no_coordination_schedule',
+           'TaskRoute', 'task_route', 'Counting', 'StartRule', 'no_coordination_rule',
+           'zone_rule', 'route_rule', 'TaskGrant', 'TaskSchedule', 'sequential_schedule',
+           'task_timelines', 'timeline_approach', 'timeline_approaches', 'timeline_distances')
 
 #: ``safety_of(first, second)``: the safety distance of a pair of robots, metres.
 SafetyOf = Callable[[str, str], float]
@@ -481,16 +502,45 @@ def zone_holds(trajectory: TimedTrajectory, radius: TubeRadius, other: RouteCaps
     if other.distance_margin(goal, safety_distance + radius.at(math.inf))[0] < 0.0:
         holds.append((trajectory.duration, math.inf))
     times = sorted(set([float(t) for t in trajectory.times] + list(radius.break_times)))
-    for t0, t1 in zip(times[:-1], times[1:]):
-        if t1 - t0 <= 0.0:
-            continue
-        threshold = safety_distance + radius.at(0.5 * (t0 + t1)) + other.radius
-        p0, p1 = trajectory.position_at(t0), trajectory.position_at(t1)
-        lo, hi = capsule_intervals(p0, p1, other.a, other.b, threshold)
+    pieces = [(t0, t1) for t0, t1 in zip(times[:-1], times[1:]) if t1 - t0 > 0.0]
+    if not pieces:
+        return interval_union(holds, max_gap=0.0, what='zone holds')
+    ends = np.array([[trajectory.position_at(t0), trajectory.position_at(t1)]
+                     for t0, t1 in pieces])                          # (pieces, 2, 2)
+    pads = np.array([safety_distance + radius.at(0.5 * (t0 + t1)) for t0, t1 in pieces])
+    near = _near_capsules(ends, pads, other)
+    for index in np.flatnonzero(near.any(axis=1)):
+        t0, t1 = pieces[index]
+        k = np.flatnonzero(near[index])
+        lo, hi = capsule_intervals(ends[index, 0], ends[index, 1], other.a[k], other.b[k],
+                                   pads[index] + other.radius[k])
         lo, hi = np.maximum(lo, 0.0), np.minimum(hi, 1.0)
+        inside = lo < hi
         holds += [(t0 + low * (t1 - t0), t0 + high * (t1 - t0))
-                  for low, high in zip(lo, hi) if low < high]
+                  for low, high in zip(lo[inside], hi[inside])]
     return interval_union(holds, max_gap=0.0, what='zone holds')
+
+
+def _near_capsules(ends: np.ndarray, pads: np.ndarray, other: RouteCapsules,
+                   chunk: int = 256) -> np.ndarray:
+    """
+    Return (pieces, capsules): True where a piece's box may come within its threshold.
+
+    A piece (segment ``ends[p]``) can be closer than ``pads[p] + R_k`` to capsule k only
+    if its bounding box, grown by that threshold, meets the capsule's segment box: the
+    test only skips pairs :func:`capsule_intervals` would find empty.
+    """
+    piece_lo, piece_hi = ends.min(axis=1), ends.max(axis=1)         # (pieces, 2)
+    capsule_lo = np.minimum(other.a, other.b)                       # (capsules, 2)
+    capsule_hi = np.maximum(other.a, other.b)
+    near = np.zeros((len(ends), len(other.a)), dtype=bool)
+    for start in range(0, len(ends), chunk):
+        rows = slice(start, start + chunk)
+        grow = pads[rows, None] + other.radius[None, :]             # (chunk, capsules)
+        near[rows] = np.all(
+            (piece_lo[rows, None, :] - grow[:, :, None] < capsule_hi[None, :, :])
+            & (piece_hi[rows, None, :] + grow[:, :, None] > capsule_lo[None, :, :]), axis=2)
+    return near
 
 
 @dataclass(frozen=True)
@@ -665,3 +715,385 @@ def exact_schedule(delays: DelaysData, requests: Mapping[str, float]) -> Schedul
 def no_coordination_schedule(delays: DelaysData, requests: Mapping[str, float]) -> Schedule:
     """Return the schedule without coordination: every robot departs at its request."""
     return schedule_of('none', requests, requests, _durations(delays, requests))
+
+
+# ------------------------------------------------------------------------ tasks given at run time
+
+
+@dataclass(frozen=True)
+class TaskRoute:
+    """
+    One task of one robot whose route was given at run time (route mode).
+
+    Attributes
+    ----------
+    robot, task
+        the robot and the task's place in its order (1, 2, ...).
+    first_request
+        the sim time at which the robot asked for its first task, s (the baselines use it
+            for task 1 only: a later task is asked for when the one before ends).
+    trajectory
+        the filleted, timed reference the coordinator would send (eq. 34).
+    radius
+        the disc that holds the robot's tube along it (:class:`TubeRadius`).
+    prepared
+        the route prepared for :func:`~skidsync_ros.core.online.routes.certify_route`
+            (None: only the zone and no-coordination rules can schedule it).
+
+    """
+
+    robot: str
+    task: int
+    first_request: float
+    trajectory: TimedTrajectory
+    radius: TubeRadius
+    prepared: Optional[PreparedRoute] = field(default=None, compare=False, repr=False)
+
+
+def task_route(robot: str, task: int, first_request: float,
+               poses: Sequence[Sequence[float]] | np.ndarray, robot_tube: RobotTube,
+               xy_shape: np.ndarray, margin: float, stop_margin: float) -> TaskRoute:
+    """
+    Return a :class:`TaskRoute`: the route's reference and levels as the coordinator has them.
+
+    ``xy_shape``, ``margin`` are the robot type's tube (the delays file's ``tube.xy_shape``,
+    ``tube.margin``), ``stop_margin`` its motion after arrival
+    (:func:`~skidsync_ros.core.offline.pipeline.stop_margin`).
+
+    Raises
+    ------
+    InputError
+        a route the coordinator refuses (:func:`~skidsync_ros.core.online.routes.
+            route_reference`), a bad stop margin.
+
+    """
+    if not (math.isfinite(stop_margin) and stop_margin >= 0.0):
+        raise InputError(f'expected a stop margin >= 0 m, got {stop_margin}', key='stop_margin',
+                         robot=robot)
+    prepared = prepare_route(robot, poses, robot_tube)
+    shape = np.asarray(xy_shape, dtype=float)
+    semi = float(np.linalg.eigvalsh(0.5 * (shape + shape.T)).max())
+    radius = TubeRadius(np.asarray(prepared.levels, dtype=float), semi, float(margin),
+                        float(stop_margin), prepared.trajectory.duration)
+    return TaskRoute(robot, int(task), float(first_request), prepared.trajectory, radius,
+                     prepared)
+
+
+#: The grants that count when a task asks: robot -> (its last granted task, its start).
+Counting = Mapping[str, tuple[TaskRoute, float]]
+#: ``rule(task, request_time, counting)`` -> the start a method grants (or raises
+#: :class:`~skidsync_ros.core.online.scheduler.NoFeasibleStartError`).
+StartRule = Callable[[TaskRoute, float, Counting], float]
+
+
+def no_coordination_rule() -> StartRule:
+    """Return the rule without coordination: every task departs at its request."""
+    return lambda task, request_time, counting: float(request_time)
+
+
+def zone_rule(safety_of: SafetyOf, departure_tolerance: float) -> StartRule:
+    """
+    Return the conflict-zone reservation rule for tasks given at run time.
+
+    The zones of the asking task and of every robot's last grant are those of
+    :func:`zone_locks` (the task's route against the granted route, padded by both tubes),
+    computed at the request; the earliest start at which the task holds every lock when
+    it is in the zone, first come first served (:func:`zone_windows`, the production
+    scheduler). A granted robot stands at its start before departure and at its goal after
+    arrival until its next grant replaces the last one, as in the coordinator.
+    """
+    tolerance = float(departure_tolerance)
+    capsules: dict[int, RouteCapsules] = {}
+    #: (granted task, asking task) -> their widened holds, or None without a zone: they
+    #: depend on the two routes only, not on the starts (a refusal asks again).
+    holds: dict[tuple[int, int], Optional[tuple[list[Interval], list[Interval]]]] = {}
+
+    def capsules_of(task: TaskRoute) -> RouteCapsules:
+        key = id(task)
+        if key not in capsules:
+            capsules[key] = RouteCapsules.of(task.trajectory, task.radius)
+        return capsules[key]
+
+    def widened(holds: list[Interval]) -> list[Interval]:
+        return interval_union([(lo, hi + tolerance) for lo, hi in holds], max_gap=0.0)
+
+    def rule(task: TaskRoute, request_time: float, counting: Counting) -> float:
+        locks: dict[tuple[str, str], ZoneLock] = {}
+        granted: dict[str, float] = {}
+        for other, (granted_task, start) in sorted(counting.items()):
+            if other == task.robot:
+                continue
+            granted[other] = float(start)
+            key = (id(granted_task), id(task))
+            if key not in holds:
+                safety = float(safety_of(other, task.robot))
+                hold_other = zone_holds(granted_task.trajectory, granted_task.radius,
+                                        capsules_of(task), safety)
+                hold_task = zone_holds(task.trajectory, task.radius,
+                                       capsules_of(granted_task), safety)
+                holds[key] = ((widened(hold_other), widened(hold_task))
+                              if hold_other and hold_task else None)
+            if holds[key] is not None:
+                locks[(other, task.robot)] = ZoneLock(other, task.robot, {
+                    other: holds[key][0], task.robot: holds[key][1]})
+        decision = earliest_start(float(request_time), granted, task.robot,
+                                  zone_windows(locks))
+        return float(decision.start_time)
+    return rule
+
+
+def route_rule(mode: str, departure_tolerance: float) -> StartRule:
+    """
+    Return the coordinator's rule in route mode: ``'exact'`` windows or the ``'hull'``.
+
+    :func:`~skidsync_ros.core.online.routes.certify_route` of the task's route against
+    every robot's last grant (the grants that count), in ``mode``: the exact rule replays
+    the coordinator, the hull is the paper's one interval per pair (eq. 36).
+
+    Raises
+    ------
+    InputError
+        an unknown mode (when a task is scheduled), a task without its prepared route.
+
+    """
+    def rule(task: TaskRoute, request_time: float, counting: Counting) -> float:
+        if task.prepared is None:
+            raise InputError('expected the prepared route of the task (task_route)',
+                             key='prepared', robot=task.robot)
+        grants = []
+        for other, (granted_task, start) in sorted(counting.items()):
+            if other == task.robot:
+                continue
+            prepared = granted_task.prepared
+            grant = RouteGrant(other, prepared.pieces, float(start),
+                               prepared.robot_tube.gamma, prepared.route_digest)
+            grant.__dict__['prepared_pieces'] = prepared.prepared_pieces   # prepared once
+            grants.append(grant)
+        certified = certify_route(task.robot, task.prepared.poses, task.prepared.robot_tube,
+                                  float(request_time), grants, departure_tolerance, mode,
+                                  route=task.prepared)
+        return float(certified.start_time)
+    return rule
+
+
+@dataclass(frozen=True)
+class TaskGrant:
+    """One task as a method schedules it: asked, refused, granted, ended (nominal), s."""
+
+    robot: str
+    task: int
+    first_request: float
+    start: float
+    finish: float
+    refusals: int = 0
+
+    @property
+    def wait(self) -> float:
+        """Return the task's wait: its start minus its first request, s."""
+        return self.start - self.first_request
+
+
+@dataclass(frozen=True)
+class TaskSchedule:
+    """
+    The tasks of a fleet as one method schedules them (:func:`sequential_schedule`).
+
+    ``grants`` in the order they were granted; ``note`` says why some task has no grant
+    (then :attr:`complete` is False).
+    """
+
+    method: str
+    grants: tuple[TaskGrant, ...]
+    tasks: int
+    note: str = ''
+
+    @property
+    def complete(self) -> bool:
+        """Return True when every task was granted."""
+        return len(self.grants) == self.tasks
+
+    @property
+    def makespan(self) -> float:
+        """Return the last nominal end minus the first request, s (nan without grants)."""
+        if not self.grants:
+            return math.nan
+        return (max(g.finish for g in self.grants)
+                - min(g.first_request for g in self.grants))
+
+    @property
+    def throughput_per_hour(self) -> float:
+        """Return the tasks granted per hour of makespan (nan without grants)."""
+        span = self.makespan
+        return 3600.0 * len(self.grants) / span if span > 0 else math.nan
+
+    @property
+    def waits(self) -> list[float]:
+        """Return every task's wait (start - its first request), s, in grant order."""
+        return [g.wait for g in self.grants]
+
+    @property
+    def wait_mean(self) -> float:
+        """Return the mean wait, s (nan without grants)."""
+        return float(np.mean(self.waits)) if self.grants else math.nan
+
+    @property
+    def wait_max(self) -> float:
+        """Return the longest wait, s (nan without grants)."""
+        return float(max(self.waits)) if self.grants else math.nan
+
+    @property
+    def refusals(self) -> int:
+        """Return how many requests were refused and asked again."""
+        return sum(g.refusals for g in self.grants)
+
+
+def _on_grid(t: float, period: float) -> float:
+    """Return the first control instant at or after ``t`` (to 1 ns)."""
+    return math.ceil(round(t / period, 6)) * period
+
+
+def sequential_schedule(method: str, tasks: Sequence[TaskRoute], rule: StartRule,
+                        dwell: float, period: float, retry_wait: float, limit: float,
+                        robots: Optional[Sequence[str]] = None) -> TaskSchedule:
+    """
+    Schedule every robot's tasks in its order with one method, first come first served.
+
+    A robot asks for its first task at that task's ``first_request`` and for each later
+    one ``dwell`` after the control instant at which the one before ends under this
+    method's own grants (its nominal end: start + duration), as the experiment's driver
+    asks. Requests are handled in time order, ties in fleet order (``robots``, default the
+    order of first appearance in ``tasks``). A refusal
+    (:class:`~skidsync_ros.core.online.scheduler.NoFeasibleStartError`) is asked again
+    ``retry_wait`` later, as the driver does; a request after ``limit`` is not made (the
+    note says which tasks are left). The grants that count at a request are every
+    robot's last grant.
+
+    Raises
+    ------
+    InputError
+        tasks of one robot not numbered 1, 2, ... in order; a non-positive period, dwell
+            below 0 or retry wait of 0 or less.
+
+    """
+    if not (period > 0.0 and dwell >= 0.0 and retry_wait > 0.0):
+        raise InputError(f'expected period > 0, dwell >= 0 and retry_wait > 0, got {period}, '
+                         f'{dwell}, {retry_wait}', key='period')
+    order = list(robots) if robots is not None else list(dict.fromkeys(t.robot for t in tasks))
+    queues: dict[str, list[TaskRoute]] = {robot: [] for robot in order}
+    for task in tasks:
+        if task.robot not in queues:
+            raise InputError(f'a task of a robot not in the fleet {order}', robot=task.robot,
+                             key='tasks')
+        queues[task.robot].append(task)
+    for robot, queue in queues.items():
+        queue.sort(key=lambda t: t.task)
+        if [t.task for t in queue] != list(range(1, len(queue) + 1)):
+            raise InputError(f'expected the tasks 1..{len(queue)} in order, got '
+                             f'{[t.task for t in queue]}', robot=robot, key='tasks')
+    asks = {robot: (queue[0].first_request, queue[0].first_request, 0)
+            for robot, queue in queues.items() if queue}     # (request, first, refusals)
+    counting: dict[str, tuple[TaskRoute, float]] = {}
+    grants: list[TaskGrant] = []
+    while asks:
+        robot = min(asks, key=lambda r: (asks[r][0], order.index(r)))
+        request, first, refused = asks[robot]
+        if request > limit:
+            break
+        task = queues[robot][0]
+        try:
+            start = rule(task, request, counting)
+        except NoFeasibleStartError:
+            asks[robot] = (request + retry_wait, first, refused + 1)
+            continue
+        finish = start + task.trajectory.duration
+        grants.append(TaskGrant(robot, task.task, first, start, finish, refused))
+        counting[robot] = (task, start)
+        queues[robot].pop(0)
+        if queues[robot]:
+            following = _on_grid(finish, period) + dwell
+            asks[robot] = (following, following, 0)
+        else:
+            del asks[robot]
+    left = [f'{robot}#{queue[0].task}' for robot, queue in queues.items() if queue]
+    note = (f'no grant by the sim-time limit {limit:g} s for {len(left)} tasks (first: '
+            f'{", ".join(left[:4])})' if left else '')
+    return TaskSchedule(method, tuple(grants), len(tasks), note)
+
+
+def task_timelines(schedule: TaskSchedule, tasks: Sequence[TaskRoute]
+                   ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """
+    Return each robot's nominal timeline under a schedule: (times, positions).
+
+    The breakpoints of its granted tasks' references, each shifted by its start, in task
+    order: the position is piecewise linear in time, the robot stands still between two
+    tasks and before the first (at its start) and after the last (at its goal).
+    """
+    by_task = {(t.robot, t.task): t for t in tasks}
+    pieces: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for grant in sorted(schedule.grants, key=lambda g: (g.robot, g.task)):
+        trajectory = by_task[(grant.robot, grant.task)].trajectory
+        pieces.setdefault(grant.robot, []).append(
+            (grant.start + np.asarray(trajectory.times, dtype=float),
+             np.asarray(trajectory.waypoints, dtype=float)))
+    return {robot: (np.concatenate([t for t, _ in parts]), np.vstack([p for _, p in parts]))
+            for robot, parts in pieces.items()}
+
+
+def _timeline_positions(timeline: tuple[np.ndarray, np.ndarray], times: np.ndarray
+                        ) -> np.ndarray:
+    at, xy = timeline
+    return np.column_stack([np.interp(times, at, xy[:, 0]), np.interp(times, at, xy[:, 1])])
+
+
+def timeline_approach(first: str, second: str,
+                      timelines: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                      safety_distance: float) -> PairApproach:
+    """
+    Return the exact closest approach of two nominal timelines (:func:`task_timelines`).
+
+    Between two consecutive breakpoints of either timeline both positions are affine in
+    time, so is their difference: each piece's minimum is closed-form (vectorised over the
+    pieces); the first smallest is returned.
+    """
+    times = np.union1d(timelines[first][0], timelines[second][0])
+    p = _timeline_positions(timelines[first], times)
+    q = _timeline_positions(timelines[second], times)
+    d0, d1 = (p - q)[:-1], (p - q)[1:]
+    if len(times) < 2:
+        gap = float(np.linalg.norm(p[0] - q[0]))
+        return PairApproach(first, second, gap, float(times[0]), tuple(map(float, p[0])),
+                            tuple(map(float, q[0])), float(safety_distance))
+    delta = d1 - d0
+    square = np.einsum('ij,ij->i', delta, delta)
+    s = np.where(square > 0.0, -np.einsum('ij,ij->i', d0, delta)
+                 / np.where(square > 0.0, square, 1.0), 0.0)
+    s = np.clip(s, 0.0, 1.0)
+    gaps = np.linalg.norm(d0 + s[:, None] * delta, axis=1)
+    k = int(np.argmin(gaps))
+    t = float(times[k] + s[k] * (times[k + 1] - times[k]))
+    at = np.array([t])
+    a, b = _timeline_positions(timelines[first], at)[0], _timeline_positions(
+        timelines[second], at)[0]
+    return PairApproach(first, second, float(gaps[k]), t, (float(a[0]), float(a[1])),
+                        (float(b[0]), float(b[1])), float(safety_distance))
+
+
+def timeline_approaches(timelines: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                        safety_of: SafetyOf,
+                        robots: Optional[Sequence[str]] = None) -> list[PairApproach]:
+    """Return every pair's exact closest approach on the nominal timelines."""
+    robots = [r for r in (robots if robots is not None else timelines) if r in timelines]
+    return [timeline_approach(a, b, timelines, safety_of(a, b)) for a, b in _pairs(robots)]
+
+
+def timeline_distances(timelines: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                       pairs: Sequence[tuple[str, str]], period: float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Return (times, (n, pairs) distances) of the timelines sampled every ``period``."""
+    end = max((float(t[-1]) for t, _ in timelines.values()), default=0.0)
+    times = np.arange(0.0, end + period, period)
+    xy = {robot: _timeline_positions(line, times) for robot, line in timelines.items()}
+    distances = np.column_stack([np.linalg.norm(xy[a] - xy[b], axis=1) for a, b in pairs]) \
+        if pairs else np.empty((len(times), 0))
+    return times, distances

@@ -75,10 +75,11 @@ from skidsync_ros.core.io.fileio import atomic_write_text
 from skidsync_ros.core.io.scenario import load_scenario, Scenario
 from skidsync_ros.core.offline.pipeline import default_cache_dir, run_offline, TubeCache
 from skidsync_ros.core.online.grants import parse_message
-from skidsync_ros.core.common.trajectory import TimedTrajectory
-from skidsync_ros.core.online.routes import (RobotTube, route_digest, route_reference,
-                                             tube_from_delays)
+from skidsync_ros.core.online.plans import load_robot_types
+from skidsync_ros.core.online.routes import route_digest
 from skidsync_ros.core.online.tasks import draw_goal, Station, Warehouse
+from skidsync_ros.core.report import comparison, figures
+from skidsync_ros.core.report.comparison import RouteComparison
 from skidsync_ros.nodes.rosconv import LATCHED, nanoseconds_from_stamp, quaternion_from_yaw
 from skidsync_ros.nodes.runtime import events_executor_class
 from skidsync_ros.tools.experiment.lockstep import CONFIRM_WAIT, DRIVER, LockstepParticipant
@@ -292,6 +293,9 @@ class Measures:
     min_margin: float = math.inf       # distance - the pair's safety distance
     pair_min: dict[str, float] = field(default_factory=dict)
     below: dict[str, float] = field(default_factory=dict)     # pairs below their distance
+    #: Every pair's closest approach and its first instant (``pairs`` order of the driver).
+    pair_closest: Optional[np.ndarray] = None
+    pair_closest_time: Optional[np.ndarray] = None
     max_tube_level: float = -math.inf
     max_tube_robot: str = ''
     max_tube_time: float = math.nan
@@ -336,6 +340,8 @@ class RouteDriver(LockstepParticipant):
         self.requests: list[RequestRecord] = []
         self.notes: list[str] = []
         self.measures = Measures()
+        #: Task draws put off because no station was free (:meth:`_begin_task`).
+        self.deferred_draws = 0
         self._init_lockstep(data.sampling_time)
         self._measured: Optional[int] = None
         self._ask: Optional[_Ask] = None
@@ -368,10 +374,15 @@ class RouteDriver(LockstepParticipant):
 
     def pair_safety(self, first: str, second: str) -> float:
         """Return a pair's safety distance: gamma_i + gamma_j (2 gamma for one type)."""
-        pair = getattr(self.data, 'pair_safety_distance', None)
-        if callable(pair):
-            return float(pair(first, second))
-        return 2.0 * float(self.data.gamma)
+        return float(self.data.pair_safety_distance(first, second))
+
+    def pair_closest(self) -> dict[str, tuple[float, float]]:
+        """Return every pair's closest approach of the true poses: label -> (m, s)."""
+        m = self.measures
+        if m.pair_closest is None:
+            return {}
+        return {'-'.join(pair): (float(m.pair_closest[k]), float(m.pair_closest_time[k]))
+                for k, pair in enumerate(self._pairs)}
 
     # -------------------------------------------------------------- lockstep hooks
 
@@ -487,6 +498,12 @@ class RouteDriver(LockstepParticipant):
             m.min_pair = '-'.join(self._pairs[index])
             m.min_time = _seconds(tick)
         m.min_margin = min(m.min_margin, float(np.min(margin)))
+        if m.pair_closest is None:
+            m.pair_closest = np.full(len(self._pairs), math.inf)
+            m.pair_closest_time = np.full(len(self._pairs), math.nan)
+        closer = distance < m.pair_closest
+        m.pair_closest[closer] = distance[closer]
+        m.pair_closest_time[closer] = _seconds(tick)
         for k in np.flatnonzero(distance < self._safety + 1.0):
             label = '-'.join(self._pairs[k])
             m.pair_min[label] = min(m.pair_min.get(label, math.inf), float(distance[k]))
@@ -509,7 +526,7 @@ class RouteDriver(LockstepParticipant):
         for robot in self.state.values():
             if not robot.done and robot.task is None and robot.next_request_ns <= tick:
                 self._begin_task(robot, tick)
-            if (not robot.done and robot.granted_start_ns is None
+            if (not robot.done and robot.task is not None and robot.granted_start_ns is None
                     and robot.next_request_ns <= tick):
                 self._ask = _Ask(robot.name, tick)
                 self._call(self._ask)
@@ -520,15 +537,25 @@ class RouteDriver(LockstepParticipant):
         self._acknowledge(tick)
 
     def _begin_task(self, robot: _Robot, tick: int) -> None:
-        """Draw the robot's next goal and route and publish the route."""
+        """
+        Draw the robot's next goal and route and publish the route.
+
+        When every other station is taken (parked at or bound for: with 20 robots on 30
+        stations, after ten draws at one instant), the draw waits ``--retry-wait`` sim
+        seconds and is made again (counted in :attr:`deferred_draws`).
+        """
         index = robot.tasks_done
-        rng = task_rng(self.settings.seed, robot.index, index)
         taken = set()
         for other in self.state.values():
             if other.name != robot.name:
                 taken.add(other.station.name)
                 if other.task is not None:
                     taken.add(other.task.goal)
+        if all(s.name in taken or s.name == robot.station.name for s in self.all_stations):
+            self.deferred_draws += 1
+            robot.next_request_ns = tick + int(round(self.settings.retry_wait * 1e9))
+            return
+        rng = task_rng(self.settings.seed, robot.index, index)
         goal = draw_goal(self.all_stations, robot.station, sorted(taken), rng)
         poses = self.warehouse.route(robot.station, goal, rng)
         robot.poses = poses
@@ -893,7 +920,49 @@ class RoutesRun:
 # ------------------------------------------------------------------------ report
 
 
-def summarise(run: RoutesRun, driver: RouteDriver, command: str) -> dict[str, Any]:
+#: The baseline figure in the run's directory.
+BASELINE_FIGURE = 'routes_baselines.png'
+#: The report's names of the methods, in its order.
+METHOD_NAMES = {'exact': 'exact windows, replayed', 'zones': 'conflict-zone reservation',
+                'hull': 'hull windows (eq. 36)', 'none': 'no coordination'}
+
+
+def route_baselines(run: RoutesRun, driver: RouteDriver) -> Optional[RouteComparison]:
+    """
+    Return the run's tasks under every baseline (None before the first task).
+
+    Every task the driver drew (its route, its robot's task order, the first request of
+    the robot's first task), scheduled by
+    :func:`~skidsync_ros.core.report.comparison.compare_route_tasks` with the run's dwell,
+    retry wait and sim-time limit and each pair's ``gamma_i + gamma_j``.
+    """
+    if not driver.tasks:
+        return None
+    _, robot_tubes = load_robot_types(str(run.delays_path), str(run.scenario_path),
+                                      list(run.data.robots))
+    tasks = comparison.route_tasks([asdict(t) for t in driver.tasks], run.data, robot_tubes)
+    return comparison.compare_route_tasks(tasks, run.data, driver.pair_safety, run.args.dwell,
+                                          run.args.retry_wait, run.limit_ns * 1e-9,
+                                          list(run.data.robots))
+
+
+def draw_baselines(path: Path, result: RouteComparison, driver: RouteDriver,
+                   period: float) -> None:
+    """
+    Draw what the coordinator prevented (:func:`.figures.plot_no_coordination`).
+
+    Left: the closest approach of each pair that would have come closer than its safety
+    distance without coordination (at most 12, the closest first; the closest pair if
+    none), coordinated (the run's true poses) and without coordination (the nominal
+    timelines); right: those pairs' distances over time without coordination.
+    """
+    free = comparison.route_no_coordination_run(result, period)
+    figures.plot_no_coordination([comparison.RunComparison(1, free, {})],
+                                 {1: driver.pair_closest()}, path)
+
+
+def summarise(run: RoutesRun, driver: RouteDriver, command: str,
+              baselines: Optional[RouteComparison] = None) -> dict[str, Any]:
     """Return every number of the report (routes_summary.json)."""
     done = [t for t in driver.tasks if t.arrival_time is not None]
     granted = [r for r in driver.requests if r.outcome == 'granted']
@@ -909,6 +978,9 @@ def summarise(run: RoutesRun, driver: RouteDriver, command: str) -> dict[str, An
         if task.start_time is not None:
             per_request_waits[f'{task.robot}#{task.task}'] = task.start_time - task.first_request
     safety = {label: driver.pair_safety(*label.split('-')) for label in m.pair_min}
+    data = run.data
+    base = comparison.route_comparison_json(baselines) if baselines is not None else None
+    free = base['none'] if base is not None else None
     return _finite({
         'format': 'skidsync_ros routes run', 'format_version': 1, 'command': command,
         'scenario': {'file': str(run.scenario_path), 'name': run.scenario.name,
@@ -918,17 +990,21 @@ def summarise(run: RoutesRun, driver: RouteDriver, command: str) -> dict[str, An
         'sim_limit': run.limit_ns * 1e-9, 'dwell': run.args.dwell,
         'retry_wait': run.args.retry_wait, 'windows_mode': run.args.windows,
         'tracker_mode': 'route (tube_file)' if run.tracker_route_mode else 'delays file',
-        'domain_id': run.domain, 'gamma': run.data.gamma,
+        'domain_id': run.domain, 'gamma': None if data.mixed else data.gamma,
+        'gammas': {robot: data.gamma_of(robot) for robot in data.robots},
         'tasks_done': len(done), 'tasks_total': len(run.data.robots) * run.args.tasks,
         'all_done': len(done) == len(run.data.robots) * run.args.tasks,
         'sim_time': sim_end, 'makespan': makespan,
         'throughput_per_hour': (len(done) / (makespan / 3600.0) if makespan else None),
         'requests': len(driver.requests), 'granted': len(granted),
+        'deferred_draws': driver.deferred_draws,
         'refused': len(driver.requests) - len(granted),
         'wait_mean': float(np.mean(waits)) if waits else None,
         'wait_max': max(waits) if waits else None,
         'wait_median': float(np.median(waits)) if waits else None,
         'task_wait_max': max(per_request_waits.values(), default=None),
+        'task_wait_mean': (float(np.mean(list(per_request_waits.values())))
+                           if per_request_waits else None),
         'min_distance': m.min_distance, 'min_distance_pair': m.min_pair,
         'min_distance_time': m.min_time,
         'min_distance_safety': (driver.pair_safety(*m.min_pair.split('-'))
@@ -936,6 +1012,9 @@ def summarise(run: RoutesRun, driver: RouteDriver, command: str) -> dict[str, An
         'min_margin': m.min_margin, 'pairs_below_safety': m.below,
         'close_pairs': {k: {'min_distance': v, 'safety_distance': safety[k]}
                         for k, v in sorted(m.pair_min.items())},
+        'pair_closest': {k: {'min_distance': v[0], 'time': v[1],
+                             'safety_distance': driver.pair_safety(*k.split('-'))}
+                         for k, v in driver.pair_closest().items()},
         'monitor_min_distance': m.monitor_min,
         'max_tube_level': m.max_tube_level, 'max_tube_robot': m.max_tube_robot,
         'max_tube_time': m.max_tube_time,
@@ -945,74 +1024,16 @@ def summarise(run: RoutesRun, driver: RouteDriver, command: str) -> dict[str, An
         'instants': m.instants, 'wall_time': run.wall_time,
         'tasks': [asdict(t) for t in driver.tasks],
         'request_log': [asdict(r) for r in driver.requests], 'notes': list(driver.notes),
-        'baselines': baseline_note(),
-        'no_coordination': (no_coordination(
-            [asdict(t) for t in driver.tasks if t.arrival_time is not None], run.scenario,
-            run.data, list(run.data.robots), run.args.dwell, driver.pair_safety)
-            if done else None),
+        'baselines_timing': ('nominal: each task ends at start + duration, the next is '
+                             'asked for the dwell after the instant it ends; closest '
+                             'approaches on the nominal references'),
+        'baselines': base,
+        'baseline_figure': BASELINE_FIGURE if base is not None else None,
+        'no_coordination': (None if free is None else {
+            key: free[key] for key in ('makespan', 'tasks', 'throughput_per_hour',
+                                       'min_distance', 'min_distance_pair',
+                                       'min_distance_time', 'pairs_below_safety')}),
     })
-
-
-def baseline_note() -> str:
-    """Say which baselines were compared."""
-    return ('no coordination (below, nominal references) only; the conflict-zone '
-            'reservation and hull baselines are not compared: they take the fixed routes '
-            'of a delays file, not tasks given at run time')
-
-
-def no_coordination(tasks: Sequence[dict[str, Any]], scenario: Scenario, data: DelaysData,
-                    robots: Sequence[str], dwell: float,
-                    safety_of: Callable[[str, str], float]) -> dict[str, Any]:
-    """
-    Return the same tasks without coordination: every task departs at its request.
-
-    Each robot's first task departs at its first request, every later one ``dwell`` after
-    the nominal arrival of the one before (as the driver asks), on the task's filleted,
-    timed reference (:func:`route_reference`, the plan the coordinator would send). The
-    references (not a closed loop) are sampled every control period: the pairs whose
-    reference points come closer than the pair's safety distance, the closest approach,
-    the makespan and the throughput.
-    """
-    robot_tube = RobotTube(scenario, tube_from_delays(data, scenario))
-    period = float(data.sampling_time)
-    sequences: dict[str, list[tuple[float, TimedTrajectory]]] = {r: [] for r in robots}
-    end = 0.0
-    for robot in robots:
-        clock = None
-        for task in sorted((t for t in tasks if t['robot'] == robot), key=lambda t: t['task']):
-            _, trajectory, _, _ = route_reference(robot, np.array(task['route']), robot_tube)
-            depart = task['first_request'] if clock is None else clock + dwell
-            sequences[robot].append((depart, trajectory))
-            clock = depart + trajectory.duration
-            end = max(end, clock)
-    times = np.arange(0.0, end + period, period)
-    positions = {}
-    for robot, sequence in sequences.items():
-        xy = np.empty((len(times), 2))
-        for index, t in enumerate(times):
-            active = [item for item in sequence if item[0] <= t]
-            depart, trajectory = active[-1] if active else sequence[0]
-            xy[index] = trajectory.position_at(min(max(t - depart, 0.0), trajectory.duration))
-        positions[robot] = xy
-    below: dict[str, dict[str, float]] = {}
-    closest = (math.inf, '', math.nan)
-    for i, first in enumerate(robots):
-        for second in robots[i + 1:]:
-            distance = np.hypot(*(positions[first] - positions[second]).T)
-            k = int(np.argmin(distance))
-            label = f'{first}-{second}'
-            if distance[k] < closest[0]:
-                closest = (float(distance[k]), label, float(times[k]))
-            if distance[k] < safety_of(first, second):
-                below[label] = {'min_distance': float(distance[k]), 'time': float(times[k]),
-                                'safety_distance': safety_of(first, second)}
-    first_request = min((t['first_request'] for t in tasks), default=0.0)
-    makespan = end - first_request
-    return {'makespan': makespan, 'tasks': len(tasks),
-            'throughput_per_hour': len(tasks) / (makespan / 3600.0) if makespan > 0 else None,
-            'min_distance': closest[0], 'min_distance_pair': closest[1],
-            'min_distance_time': closest[2], 'pairs_below_safety': below,
-            'sample_period': period}
 
 
 def _finite(value: Any) -> Any:
@@ -1027,6 +1048,56 @@ def _finite(value: Any) -> Any:
 
 def _fmt(value: Any, digits: int = 3) -> str:
     return 'n/a' if value is None else f'{value:.{digits}f}'
+
+
+def _baseline_lines(s: dict[str, Any]) -> list[str]:
+    """Return the report's baseline section (none before the first task)."""
+    base = s.get('baselines')
+    if not base:
+        return []
+    lines = ['## The same tasks under the baselines', '',
+             'Every task of this run (its route, in its robot\'s order) scheduled first come '
+             'first served by each method, a robot asking for its next task the dwell after '
+             'its last one ends under that method\'s own grants, a refusal asked again after '
+             'the retry wait (core/online/baselines.py, `sequential_schedule`). Timing and '
+             f'distances are nominal ({s["baselines_timing"]}); the coordinated row is the '
+             'run itself (true poses, every instant). Waits: start - first request of the '
+             'task.', '',
+             '| method | tasks granted | makespan [s] | throughput [tasks/h] | wait mean, max '
+             '[s] | refusals | closest approach [m] | pairs closer than gamma_i + gamma_j |',
+             '|---|---:|---:|---:|---:|---:|---:|---:|',
+             f'| coordinated (this run) | {s["tasks_done"]} done | {_fmt(s["makespan"], 1)} | '
+             f'{_fmt(s["throughput_per_hour"], 1)} | {_fmt(s["task_wait_mean"], 2)}, '
+             f'{_fmt(s["task_wait_max"], 2)} | {s["refused"]} | {_fmt(s["min_distance"])} '
+             f'({s["min_distance_pair"]}) | {len(s["pairs_below_safety"])} |']
+    for method, entry in base.items():
+        lines.append(f'| {METHOD_NAMES.get(method, method)} | {entry["granted"]} of '
+                     f'{entry["tasks"]} | {_fmt(entry["makespan"], 1)} | '
+                     f'{_fmt(entry["throughput_per_hour"], 1)} | {_fmt(entry["wait_mean"], 2)}'
+                     f', {_fmt(entry["wait_max"], 2)} | {entry["refusals"]} | '
+                     f'{_fmt(entry["min_distance"])} ({entry["min_distance_pair"]}) | '
+                     f'{len(entry["pairs_below_safety"])} |')
+    lines.append('')
+    notes = [f'{METHOD_NAMES.get(m, m)}: {e["note"]}' for m, e in base.items() if e['note']]
+    if notes:
+        lines += [f'- {note}' for note in notes] + ['']
+    free = base.get('none', {}).get('pairs_below_safety', {})
+    if free:
+        lines += ['Pairs that would have come closer than their safety distance without '
+                  f'coordination ({len(free)}; figure `{s["baseline_figure"]}`, the 12 '
+                  'closest):', '',
+                  '| pair | closest without coordination [m] | at [s] | safety [m] | '
+                  'coordinated (this run) [m] |', '|---|---:|---:|---:|---:|']
+        closest = s.get('pair_closest', {})
+        for label, v in sorted(free.items(), key=lambda item: item[1]['min_distance']):
+            mine = closest.get(label, {}).get('min_distance')
+            lines.append(f'| {label} | {_fmt(v["min_distance"])} | {_fmt(v["time"], 1)} | '
+                         f'{_fmt(v["safety_distance"], 4)} | {_fmt(mine)} |')
+        lines.append('')
+    else:
+        lines += [f'No pair would have come closer than its safety distance without '
+                  f'coordination (figure `{s["baseline_figure"]}`: the closest pair).', '']
+    return lines
 
 
 def report_text(summary: dict[str, Any]) -> str:
@@ -1048,6 +1119,7 @@ def report_text(summary: dict[str, Any]) -> str:
              f'| throughput | {_fmt(s["throughput_per_hour"], 1)} tasks per hour of sim time |',
              f'| requests answered | {s["requests"]} ({s["granted"]} granted, {s["refused"]} '
              'refused and asked again) |',
+             f'| task draws put off (no free station) | {s["deferred_draws"]} |',
              f'| wait per grant (start - request): mean, median, max | '
              f'{_fmt(s["wait_mean"], 2)}, {_fmt(s["wait_median"], 2)}, '
              f'{_fmt(s["wait_max"], 2)} s |',
@@ -1065,31 +1137,8 @@ def report_text(summary: dict[str, Any]) -> str:
              f'({s["max_tube_robot"]}, t = {_fmt(s["max_tube_time"], 1)} s) |',
              f'| largest heading error at a departure | '
              f'{_fmt(s["max_departure_heading_error_deg"], 1)} deg |', '',
-             f'Baselines: {s["baselines"]}.', '']
-    base = s.get('no_coordination')
-    if base:
-        lines += ['### The same tasks without coordination', '',
-                  'Every task departs at its request (the first task at its first request, '
-                  'each later one the dwell after the nominal arrival of the one before), '
-                  'on the plan the coordinator would send; the references (not a closed '
-                  f'loop) sampled every {base["sample_period"]:g} s.', '',
-                  '| measure | coordinated (this run) | without coordination |',
-                  '|---|---:|---:|',
-                  f'| makespan | {_fmt(s["makespan"], 1)} s | {_fmt(base["makespan"], 1)} s |',
-                  f'| throughput [tasks/h] | {_fmt(s["throughput_per_hour"], 1)} | '
-                  f'{_fmt(base["throughput_per_hour"], 1)} |',
-                  f'| minimum pair distance | {_fmt(s["min_distance"])} m | '
-                  f'{_fmt(base["min_distance"])} m ({base["min_distance_pair"]}, t = '
-                  f'{_fmt(base["min_distance_time"], 1)} s) |',
-                  f'| pairs closer than their safety distance | '
-                  f'{len(s["pairs_below_safety"])} | {len(base["pairs_below_safety"])} |', '']
-        if base['pairs_below_safety']:
-            lines += ['| pair (without coordination) | closest [m] | at [s] | safety [m] |',
-                      '|---|---:|---:|---:|']
-            lines += [f'| {label} | {_fmt(v["min_distance"])} | {_fmt(v["time"], 1)} | '
-                      f'{_fmt(v["safety_distance"], 4)} |'
-                      for label, v in sorted(base['pairs_below_safety'].items())]
-            lines.append('')
+             '']
+    lines += _baseline_lines(s)
     lines += ['## Requests', '',
               '| robot | task | goal | route digest | poses | request [s] | outcome | '
               'start [s] | wait [s] | binding |',
@@ -1115,11 +1164,24 @@ def report_text(summary: dict[str, Any]) -> str:
 
 
 def write_routes_outputs(run: RoutesRun, driver: RouteDriver, command: str) -> dict[str, Any]:
-    """Write routes_summary.json and routes_report.md atomically; return the summary."""
-    summary = summarise(run, driver, command)
-    atomic_write_text(run.out_dir / 'routes_summary.json',
-                      json.dumps(summary, indent=1, sort_keys=False) + '\n')
-    atomic_write_text(run.out_dir / 'routes_report.md', report_text(summary))
+    """
+    Write routes_summary.json, routes_report.md and the baseline figure; return the summary.
+
+    The run's own measures are written first, then again with the baselines (their
+    schedules take a while on a large fleet), so what was measured is on disk either way.
+    """
+    def write(summary: dict[str, Any]) -> None:
+        atomic_write_text(run.out_dir / 'routes_summary.json',
+                          json.dumps(summary, indent=1, sort_keys=False) + '\n')
+        atomic_write_text(run.out_dir / 'routes_report.md', report_text(summary))
+
+    write(summarise(run, driver, command))
+    result = route_baselines(run, driver)
+    if result is None:
+        return summarise(run, driver, command)
+    draw_baselines(run.out_dir / BASELINE_FIGURE, result, driver, run.data.sampling_time)
+    summary = summarise(run, driver, command, result)
+    write(summary)
     return summary
 
 
