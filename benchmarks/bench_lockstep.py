@@ -260,6 +260,82 @@ def bench_inprocess(scenario_path: Path, delays: DelaysData, seconds: float, see
         case.close()
 
 
+def bench_breakdown(scenario_path: Path, delays: DelaysData, seconds: float, seed: int,
+                    domain_id: int, executor: str) -> list[tuple[str, float]]:
+    """
+    Run the ``inprocess`` case with timers around the nodes' callbacks; return ms per step.
+
+    CPU time of the main thread (``time.thread_time``), where the executor runs every
+    callback and rclpy's publish delivers to the subscriptions of the same process. The
+    wrappers cost about a microsecond per call, so this run is a little slower than the
+    measured one.
+    """
+    from rclpy.parameter import Parameter
+    from skidsync_ros.core.online.control import TrackingController
+    from skidsync_ros.nodes.simulation import Simulation
+    from skidsync_ros.nodes.tracker import TrackerNode
+    spent: dict[str, float] = {}
+    targets = [(Simulation, '_on_cmd_vel_bytes', 'sim'), (FleetSimulator, 'step_to', 'physics'),
+               (Simulation, '_publish', 'sim publish'), (TrackerNode, '_on_odom_bytes', 'odom'),
+               (TrackingController, 'step', 'control'),
+               (TrackerNode, '_publish_status', 'status'),
+               (TrackerNode, '_publish_command', 'command')]
+    originals = [(owner, name, getattr(owner, name)) for owner, name, _ in targets]
+
+    def timed(function: Any, label: str) -> Any:
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            begin = time.thread_time()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                spent[label] = spent.get(label, 0.0) + time.thread_time() - begin
+        return wrapper
+
+    for (owner, name, label), (_, _, function) in zip(targets, originals):
+        setattr(owner, name, timed(function, label))
+    case = RosCase(domain_id, executor)
+    try:
+        case.add(plan_node(case, delays))
+        for node in trackers(case, TrackerNode, delays):
+            subscription = node._time_source._clock_sub     # rclpy's /clock subscription
+            subscription.callback = timed(subscription.callback, 'clock')
+        values = flat_parameters(delays)
+        values.update({'scenario_file': str(scenario_path), 'seed': seed,
+                       'end_time': seconds, 'startup_wait': 30.0})
+        sim = case.add(Simulation(context=case.context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in values.items()]))
+        while not sim.started:
+            case.spin_once()
+        spent.clear()
+        begin, cpu = time.perf_counter(), time.thread_time()
+        while not sim.finished:
+            case.spin_once()
+        wall, cpu = time.perf_counter() - begin, time.thread_time() - cpu
+    finally:
+        case.close()
+        for owner, name, function in originals:
+            setattr(owner, name, function)
+    per_step = {label: value / sim.step * 1e3 for label, value in spent.items()}
+    get = per_step.get
+    rows = [
+        ('main thread CPU per step (all below)', cpu / sim.step * 1e3),
+        ('simulation: physics (FleetSimulator.step_to)', get('physics', 0.0)),
+        ('simulation: /clock, odom, pose encoded and published', get('sim publish', 0.0)),
+        ('simulation: cmd_vel decoded, lockstep bookkeeping',
+         get('sim', 0.0) - get('physics', 0.0) - get('sim publish', 0.0)),
+        ('trackers: control law (TrackingController.step)', get('control', 0.0)),
+        ('trackers: tracker_status built and published', get('status', 0.0)),
+        ('trackers: cmd_vel published', get('command', 0.0)),
+        ('trackers: odom decoded, checks, tracking_error, tube_level, wheel_speeds',
+         get('odom', 0.0) - get('control', 0.0) - get('status', 0.0) - get('command', 0.0)),
+        ('trackers: /clock callbacks (time source)', get('clock', 0.0)),
+        ('executor, DDS delivery, timers (the rest)',
+         cpu / sim.step * 1e3 - get('sim', 0.0) - get('odom', 0.0) - get('clock', 0.0)),
+        (f'(this run: RTF {seconds / wall:.1f} with the timers)', math.nan),
+    ]
+    return rows
+
+
 def bench_split(scenario_path: Path, delays_path: Path, delays: DelaysData, seconds: float,
                 seed: int, domain_id: int, executor: str) -> tuple[float, str]:
     """Measure the lockstep real time factor: simulation process, trackers in this one."""
@@ -385,6 +461,9 @@ def main(argv: Optional[list[str]] = None) -> int:
                         help='also run every case with the tree at this git commit (its own '
                              'benchmark, in a subprocess, alternating with this tree) and '
                              'print the ratio of the real time factors')
+    parser.add_argument('--breakdown', action='store_true',
+                        help='after each inprocess case, one more run with timers around '
+                             'the callbacks: CPU ms per step of each part')
     parser.add_argument('--repeat', type=int, default=1,
                         help='runs of every case (alternating with --against); the median '
                              'real time factor is printed')
@@ -413,6 +492,12 @@ def main(argv: Optional[list[str]] = None) -> int:
                     print(f'{"":>6} {"  ratio":<10} {rtf / old_rtf:8.2f}  this tree / '
                           f'{args.against[:10]} (medians of {len(new_runs)} runs each, '
                           'alternating)', flush=True)
+                if args.breakdown and mode == 'inprocess':
+                    for label, value in bench_breakdown(scenario_path, delays,
+                                                        args.sim_seconds, args.seed,
+                                                        args.domain_id, args.executor):
+                        shown = '' if math.isnan(value) else f'{value:8.3f} ms'
+                        print(f'{"":>6}   {shown:>11}  {label}', flush=True)
     return 0
 
 
