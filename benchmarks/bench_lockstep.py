@@ -5,7 +5,8 @@ Usage::
 
     ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python benchmarks/bench_lockstep.py \
         [--robots 3 10] [--sim-seconds 60] [--modes physics echo inprocess split]
-        [--seed S] [--domain-id D]
+        [--seed S] [--domain-id D] [--executor single|events] [--repeat N]
+        [--against GIT_REF] [--breakdown]
 
 Fleet: N robots on parallel straight lines 2 m apart (20 m each, vD = 0.2 m/s, Ts = 0.1 s,
 tau_max = 0.4 s, two slip areas), delays data from ``test/support/fixtures.make_delays`` (a
@@ -17,18 +18,24 @@ Modes (the real time factor is simulated seconds per wall second, from the first
 
 * ``physics``: :class:`skidsync_ros.core.sim.physics.FleetSimulator` alone, one command per robot
   and period, no ROS.
-* ``echo``: the simulation node with a trivial echo tracker (one cmd_vel per odom), all in
-  one process and one SingleThreadedExecutor: the cost of the simulation node itself.
+* ``echo``: the simulation node with a trivial echo tracker (one cmd_vel per odom, raw
+  subscription and a serialized command, so that it costs only its callbacks), all in one
+  process and one executor: the cost of the simulation node itself.
 * ``inprocess``: the simulation node and N real tracker nodes
-  (``skidsync_ros.nodes.tracker``, use_sim_time true) in one process and one
-  SingleThreadedExecutor.
+  (``skidsync_ros.nodes.tracker``, use_sim_time true) in one process and one executor.
 * ``split``: the simulation node in its own process (``python -m
   skidsync_ros.nodes.simulation`` with the delays file as ``--params-file``), the N trackers
-  in this process on one SingleThreadedExecutor: two processes, one per core.
+  in this process on one executor: two processes, one per core.
 
 Each lockstep run also checks that the simulation waited for every tracker at every step
 (``not running`` must stay empty) and prints robot 1's final x (it must have moved).
-Target: lockstep real time factor >= 20 for 3 robots.
+``--against GIT_REF`` runs every case also with the tree at that commit (``git archive`` of
+the package, the benchmarks and test/support, run by its own copy of this benchmark in a
+subprocess with ``PYTHONPATH`` on it), alternating with this tree, and prints the ratio of
+the real time factors; ``--repeat N`` takes the median of N runs of each. ``--breakdown``
+adds, after each ``inprocess`` case, one run with timers around the nodes' callbacks: the
+main thread's CPU per step in each part (docs/benchmarks.md, lockstep).
+Targets: lockstep real time factor >= 20 for 3 robots, >= 25 for 20 robots (issue 13).
 """
 
 from __future__ import annotations
