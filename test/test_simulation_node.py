@@ -681,8 +681,8 @@ def test_odometry_pose_and_clock_bytes_read_back_as_the_messages(robot: str) -> 
     from geometry_msgs.msg import Point, Pose
     from rclpy.serialization import deserialize_message, serialize_message
     from skidsync_ros.nodes.rosconv import quaternion_from_yaw
-    from skidsync_ros.nodes.simulation import (clock_to_cdr, odometry_covariance, OdometryWire,
-                                               PoseWire)
+    from skidsync_ros.nodes.simulation import odometry_covariance
+    from skidsync_ros.nodes.wire import clock_to_cdr, OdometryWire, PoseWire
     rng = np.random.default_rng(len(robot))
     covariance = odometry_covariance(0.01, 0.02)
     odometry_wire = OdometryWire(f'{robot}/odom', f'{robot}/base_link', covariance)
@@ -714,7 +714,7 @@ def test_twist_bytes_are_decoded_and_other_encodings_left_to_rclpy() -> None:
     """twist_from_cdr reads linear.x and angular.z; big endian or short data gives None."""
     from geometry_msgs.msg import Vector3
     from rclpy.serialization import serialize_message
-    from skidsync_ros.nodes.simulation import twist_from_cdr
+    from skidsync_ros.nodes.wire import twist_from_cdr
     twist = Twist(linear=Vector3(x=0.25, y=1.0, z=2.0), angular=Vector3(x=3.0, y=4.0, z=-0.5))
     data = serialize_message(twist)
     assert twist_from_cdr(data) == (0.25, -0.5)

@@ -382,7 +382,7 @@ def test_main_exits_with_status_2_on_bad_parameters(tmp_path: FilePath) -> None:
 def test_odometry_decoder_matches_rclpy(frames: tuple[str, str]) -> None:
     """odometry_from_cdr reads what rclpy serialized; other encodings and short data: None."""
     from rclpy.serialization import serialize_message
-    from skidsync_ros.nodes.tracker import odometry_fields, odometry_from_cdr
+    from skidsync_ros.nodes.wire import odometry_fields, odometry_from_cdr
     rng = np.random.default_rng(7)
     for _ in range(10):
         msg = Odometry()
@@ -408,9 +408,8 @@ def test_published_bytes_read_back_as_the_messages(text: str) -> None:
     from geometry_msgs.msg import Vector3
     from rclpy.serialization import deserialize_message, serialize_message
     from std_msgs.msg import MultiArrayDimension
-    from skidsync_ros.nodes.tracker import (diagnostic_status_to_cdr, float64_to_cdr,
-                                            twist_to_cdr, Vector3StampedWire,
-                                            wheel_speeds_to_cdr)
+    from skidsync_ros.nodes.wire import (diagnostic_status_to_cdr, float64_to_cdr,
+                                         twist_to_cdr, Vector3StampedWire, wheel_speeds_to_cdr)
     assert deserialize_message(twist_to_cdr(0.3, -0.2), Twist) == Twist(
         linear=Vector3(x=0.3), angular=Vector3(z=-0.2))
     assert deserialize_message(float64_to_cdr(1.25), Float64) == Float64(data=1.25)

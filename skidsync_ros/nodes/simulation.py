@@ -47,7 +47,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
-import struct
 import time
 from typing import Any, Optional
 
@@ -64,11 +63,11 @@ from std_msgs.msg import Bool, Header
 
 from skidsync_ros.core.io.delays import DelaysData, parse_delays
 from skidsync_ros.core.common.errors import InputError
-from skidsync_ros.core.common.orientation import quaternion_of_yaw
 from skidsync_ros.core.sim.physics import DELAY_MODES, FleetSimulator, SLIP_MODES
 from skidsync_ros.core.io.scenario import load_scenario, Scenario
 from skidsync_ros.core.io.schema import SchemaReader
 from skidsync_ros.nodes.params import declare_parameters, ParameterSpec
+from skidsync_ros.nodes.wire import clock_to_cdr, OdometryWire, PoseWire, twist_from_cdr
 from skidsync_ros.nodes.rosconv import LATCHED, nanoseconds_from_stamp, stamp_from_nanoseconds
 # make_executor is re-exported: benchmarks and tools build the same executor as main.
 from skidsync_ros.nodes.runtime import (  # noqa: F401
@@ -582,118 +581,6 @@ def odometry_covariance(noise_xy: float, noise_theta: float) -> list[float]:
     covariance[0] = covariance[7] = noise_xy ** 2 / 3.0
     covariance[35] = noise_theta ** 2 / 3.0
     return covariance
-
-
-# ------------------------------------------------------------------------ wire format
-#
-# The node publishes its per-step topics as serialized messages (rclpy's publish of bytes)
-# and reads cmd_vel through a raw subscription: building and converting the message objects
-# cost more than everything else the node does per step (docs/benchmarks.md, lockstep).
-# The bytes are plain CDR, little endian (XCDR1), what rmw_fastrtps and rmw_cyclonedds
-# write; test_simulation_node checks every encoder against rclpy's deserializer.
-
-#: The encapsulation header of little-endian plain CDR.
-CDR_LE = b'\x00\x01\x00\x00'
-_UINT32 = struct.Struct('<I')
-_STAMP = struct.Struct('<iI')         # builtin_interfaces/Time: sec, nanosec
-_POSE = struct.Struct('<7d')          # geometry_msgs/Pose: position xyz, orientation xyzw
-_TWIST = struct.Struct('<6d')         # geometry_msgs/Twist: linear xyz, angular xyz
-_COVARIANCE = struct.Struct('<36d')   # a row-major 6x6 covariance
-
-
-class CdrTemplate:
-    """
-    A serialized message built field by field: plain CDR, little endian.
-
-    Alignment is relative to the payload (after the 4-byte encapsulation header), as CDR
-    requires; padding is zero. :meth:`field` returns the offset of what it appended, so that
-    the variable fields can be packed into a copy of the template later.
-    """
-
-    def __init__(self) -> None:
-        """Start with the encapsulation header only."""
-        self.data = bytearray(CDR_LE)
-
-    def field(self, form: struct.Struct, *values: Any, align: int) -> int:
-        """Append ``values`` packed by ``form`` at the next multiple of ``align``."""
-        self.data += bytes(-(len(self.data) - len(CDR_LE)) % align)
-        offset = len(self.data)
-        self.data += form.pack(*values)
-        return offset
-
-    def string(self, text: str) -> None:
-        """Append a CDR string: uint32 length with the terminating NUL, UTF-8, NUL."""
-        encoded = text.encode('utf-8') + b'\0'
-        self.field(_UINT32, len(encoded), align=4)
-        self.data += encoded
-
-
-class OdometryWire:
-    """
-    One robot's nav_msgs/Odometry as serialized CDR: frames and pose covariance are fixed.
-
-    :meth:`encode` packs the stamp, the pose (yaw as a quaternion about z) and the twist
-    ``[v, 0, 0, 0, 0, w]`` into a copy of the template; the twist covariance is zero.
-    """
-
-    def __init__(self, frame_id: str, child_frame_id: str, covariance: list[float]) -> None:
-        """Build the template of the frames and the pose covariance (36 numbers)."""
-        template = CdrTemplate()
-        template.field(_STAMP, 0, 0, align=4)
-        template.string(frame_id)
-        template.string(child_frame_id)
-        self._pose_at = template.field(_POSE, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, align=8)
-        template.field(_COVARIANCE, *covariance, align=8)
-        self._twist_at = template.field(_TWIST, *([0.0] * 6), align=8)
-        template.field(_COVARIANCE, *([0.0] * 36), align=8)
-        self._template = template.data
-
-    def encode(self, sec: int, nanosec: int, pose: Any, v: float, w: float) -> bytes:
-        """Return the serialized message at stamp (sec, nanosec), pose [x, y, theta]."""
-        data = self._template
-        _STAMP.pack_into(data, 4, sec, nanosec)
-        _POSE.pack_into(data, self._pose_at, float(pose[0]), float(pose[1]), 0.0,
-                        *quaternion_of_yaw(pose[2]))
-        _TWIST.pack_into(data, self._twist_at, float(v), 0.0, 0.0, 0.0, 0.0, float(w))
-        return bytes(data)
-
-
-class PoseWire:
-    """geometry_msgs/PoseStamped in one frame as serialized CDR (stamp and pose vary)."""
-
-    def __init__(self, frame_id: str) -> None:
-        """Build the template of ``frame_id``."""
-        template = CdrTemplate()
-        template.field(_STAMP, 0, 0, align=4)
-        template.string(frame_id)
-        self._pose_at = template.field(_POSE, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, align=8)
-        self._template = template.data
-
-    def encode(self, sec: int, nanosec: int, pose: Any) -> bytes:
-        """Return the serialized message at stamp (sec, nanosec), pose [x, y, theta]."""
-        data = self._template
-        _STAMP.pack_into(data, 4, sec, nanosec)
-        _POSE.pack_into(data, self._pose_at, float(pose[0]), float(pose[1]), 0.0,
-                        *quaternion_of_yaw(pose[2]))
-        return bytes(data)
-
-
-def clock_to_cdr(sec: int, nanosec: int) -> bytes:
-    """Return a serialized rosgraph_msgs/Clock."""
-    return CDR_LE + _STAMP.pack(sec, nanosec)
-
-
-def twist_from_cdr(data: bytes) -> Optional[tuple[float, float]]:
-    """
-    Return ``(linear.x, angular.z)`` of a serialized geometry_msgs/Twist.
-
-    None when ``data`` is not little-endian plain CDR of at least a Twist's size (the
-    caller then uses rclpy's deserializer, which knows the other encodings).
-    """
-    if len(data) < len(CDR_LE) + _TWIST.size or data[:2] != CDR_LE[:2]:
-        return None
-    linear_x, _, _, _, _, angular_z = _TWIST.unpack_from(data, len(CDR_LE))
-    return linear_x, angular_z
 
 
 def main(args: Optional[list[str]] = None) -> None:

@@ -116,7 +116,6 @@ from __future__ import annotations
 
 import functools
 import math
-import struct
 import time
 from typing import Any, Callable, Optional
 import uuid
@@ -152,6 +151,9 @@ from skidsync_ros.nodes.rosconv import format_nanoseconds, LATCHED, nanoseconds_
 from skidsync_ros.nodes.runtime import (
     DELAYS_FILE, DELAYS_KEYS, delays_from_node, guard_clock, parameter_overrides,
     refuse_unknown_parameters, run_node, StampCheck)
+from skidsync_ros.nodes.wire import (diagnostic_status_to_cdr, float64_to_cdr,
+                                     odometry_fields, odometry_from_cdr, OdometryFields,
+                                     twist_to_cdr, Vector3StampedWire, wheel_speeds_to_cdr)
 
 NODE_NAME = 'tracker'
 SPECS = (
@@ -809,141 +811,6 @@ class TrackerNode(Node):
                 self.get_logger().error(f'request_start refused: {message}')
         else:
             self.get_logger().info(f'request_start granted: {response.message}')
-
-
-# ---------------------------------------------------------------------- wire format
-#
-# The odometry comes through a raw subscription and the per-step topics go out as
-# serialized messages (rclpy's publish of bytes): building and converting the message
-# objects cost more than the control law (docs/benchmarks.md, lockstep). The bytes are plain
-# CDR, little endian (XCDR1), what rmw_fastrtps and rmw_cyclonedds write; other encodings
-# of the odometry go through rclpy's deserializer. test_tracker_node checks every encoder
-# and the decoder against rclpy's serialization.
-
-#: The encapsulation header of little-endian plain CDR.
-CDR_LE = b'\x00\x01\x00\x00'
-_UINT32 = struct.Struct('<I')
-_STAMP = struct.Struct('<iI')        # builtin_interfaces/Time: sec, nanosec
-_POSE = struct.Struct('<7d')         # geometry_msgs/Pose: position xyz, orientation xyzw
-_TWIST = struct.Struct('<6d')        # geometry_msgs/Twist: linear xyz, angular xyz
-_DOUBLE = struct.Struct('<d')
-_VECTOR = struct.Struct('<3d')
-_WHEELS = struct.Struct('<2d')
-#: Odometry's stamp, pose position (x, y) and orientation (x, y, z, w).
-OdometryFields = tuple[int, int, float, float, float, float, float, float]
-
-
-def _aligned(offset: int, size: int) -> int:
-    """Return ``offset`` (from the start of the data) rounded up to CDR alignment ``size``."""
-    return offset + (-(offset - len(CDR_LE)) % size)
-
-
-def _cdr_string(data: bytearray, text: str) -> None:
-    """Append a CDR string (aligned uint32 length with the NUL, UTF-8 bytes, NUL)."""
-    encoded = text.encode('utf-8') + b'\0'
-    data += bytes(_aligned(len(data), 4) - len(data))
-    data += _UINT32.pack(len(encoded))
-    data += encoded
-
-
-def odometry_fields(msg: Odometry) -> OdometryFields:
-    """Return the fields the tracker uses of a nav_msgs/Odometry message."""
-    pose = msg.pose.pose
-    return (msg.header.stamp.sec, msg.header.stamp.nanosec, pose.position.x,
-            pose.position.y, pose.orientation.x, pose.orientation.y, pose.orientation.z,
-            pose.orientation.w)
-
-
-def odometry_from_cdr(data: bytes) -> Optional[OdometryFields]:
-    """
-    Return the fields the tracker uses of a serialized nav_msgs/Odometry.
-
-    None when ``data`` is not little-endian plain CDR or too short for its frame ids and
-    pose (the caller then uses rclpy's deserializer, which knows the other encodings and
-    refuses a malformed message).
-    """
-    if data[:2] != CDR_LE[:2] or len(data) < 16:
-        return None
-    sec, nanosec = _STAMP.unpack_from(data, 4)
-    offset = 12
-    for _ in range(2):                  # header.frame_id, child_frame_id
-        offset = _aligned(offset, 4)
-        if offset + 4 > len(data):
-            return None
-        offset += 4 + _UINT32.unpack_from(data, offset)[0]
-    offset = _aligned(offset, 8)
-    if offset + _POSE.size > len(data):
-        return None
-    x, y, _, qx, qy, qz, qw = _POSE.unpack_from(data, offset)
-    return sec, nanosec, x, y, qx, qy, qz, qw
-
-
-def twist_to_cdr(v: float, w: float) -> bytes:
-    """Return a serialized geometry_msgs/Twist ``[v, 0, 0, 0, 0, w]``."""
-    return CDR_LE + _TWIST.pack(float(v), 0.0, 0.0, 0.0, 0.0, float(w))
-
-
-def float64_to_cdr(value: float) -> bytes:
-    """Return a serialized std_msgs/Float64."""
-    return CDR_LE + _DOUBLE.pack(float(value))
-
-
-#: std_msgs/Float64MultiArray of wheel_speeds up to its data: one dimension
-#: ``rho_r,rho_l`` (size 2, stride 2), data_offset 0, two numbers.
-_WHEELS_PREFIX = bytearray(CDR_LE + _UINT32.pack(1))
-_cdr_string(_WHEELS_PREFIX, 'rho_r,rho_l')
-_WHEELS_PREFIX += struct.pack('<4I', 2, 2, 0, 2)
-_WHEELS_PREFIX += bytes(_aligned(len(_WHEELS_PREFIX), 8) - len(_WHEELS_PREFIX))
-_WHEELS_PREFIX = bytes(_WHEELS_PREFIX)
-
-
-def wheel_speeds_to_cdr(rho_right: float, rho_left: float) -> bytes:
-    """Return the serialized wheel_speeds message ``[rho_r, rho_l]`` (eq. 3)."""
-    return _WHEELS_PREFIX + _WHEELS.pack(float(rho_right), float(rho_left))
-
-
-class Vector3StampedWire:
-    """geometry_msgs/Vector3Stamped in one frame as serialized CDR (stamp, vector vary)."""
-
-    def __init__(self, frame_id: str) -> None:
-        """Build the template of ``frame_id``."""
-        data = bytearray(CDR_LE + _STAMP.pack(0, 0))
-        _cdr_string(data, frame_id)
-        data += bytes(_aligned(len(data), 8) - len(data))
-        self._vector_at = len(data)
-        self._template = data + _VECTOR.pack(0.0, 0.0, 0.0)
-
-    def encode(self, sec: int, nanosec: int, x: float, y: float, z: float) -> bytes:
-        """Return the serialized message at stamp (sec, nanosec)."""
-        data = self._template
-        _STAMP.pack_into(data, 4, sec, nanosec)
-        _VECTOR.pack_into(data, self._vector_at, float(x), float(y), float(z))
-        return bytes(data)
-
-
-@functools.lru_cache(maxsize=512)
-def _padded_cdr_string(text: str) -> bytes:
-    """Return a CDR string padded to a multiple of 4 bytes (cached: most texts repeat)."""
-    encoded = text.encode('utf-8') + b'\0'
-    return _UINT32.pack(len(encoded)) + encoded + bytes(-len(encoded) % 4)
-
-
-def diagnostic_status_to_cdr(level: bytes | int, name: str, message: str, hardware_id: str,
-                             values: list[tuple[str, str]]) -> bytes:
-    """Return a serialized diagnostic_msgs/DiagnosticStatus; ``values``: (key, value)."""
-    # Every field after the level byte is 4-aligned: the padding after a string is the
-    # alignment of the next field, except after the last one (cut off).
-    octet = level[0] if isinstance(level, bytes) else int(level)
-    pieces = [CDR_LE, bytes((octet, 0, 0, 0)),
-              *map(_padded_cdr_string, (name, message, hardware_id)),
-              _UINT32.pack(len(values))]
-    for key, value in values:
-        pieces.append(_padded_cdr_string(key))
-        pieces.append(_padded_cdr_string(value))
-    data = b''.join(pieces)
-    if values:
-        data = data[:len(data) - (-(len(values[-1][1].encode('utf-8')) + 1) % 4)]
-    return data
 
 
 def main(args: list[str] | None = None) -> None:
