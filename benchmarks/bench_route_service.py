@@ -4,7 +4,7 @@ Benchmark of route mode through the real coordinator: request latency with certi
 Run from the repository root::
 
     ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python benchmarks/bench_route_service.py
-        [--grants 10 20 50] [--repeats R] [--seed S] 2> /dev/null
+        [--grants 10 20 50] [--repeats R] [--seed S] [--max-draws D] 2> /dev/null
 
 (the coordinator logs every grant on stderr; the table goes to stdout).
 
@@ -22,9 +22,14 @@ publishes ``--repeats`` new routes, one at a time, the k-th asked at sim time
 CPU time of this whole process: coordinator, executor and client); a granted probe is
 released (``<robot>/release``, untimed) 9000 s later, when it has certainly arrived (a
 grant counts until released, so the N grants count at every request), and the next
-request meets the same N grants. A refused probe (no safe start) is timed and counted.
-The computation per request is the same at every request time (windows against every
-counting grant); only the scheduler's answer depends on it.
+request meets the same N grants.
+
+By then every granted robot is parked at its goal, so a probe route that passes near one
+of the N goals is refused (no safe start), and the coordinator refuses it at the first
+such grant without computing the windows of the rest. Granted and refused requests are
+therefore reported apart: probes are drawn until ``--repeats`` of them are granted (at
+most ``--max-draws`` per grant count), each granted one certified against every one of
+the N counting grants, and the refused ones (timed the same way) form their own rows.
 
 Side by side, in the same run, each probe's certification is repeated as a pure call
 (:func:`skidsync_ros.core.online.routes.certify_route` on the grants rebuilt from the
@@ -137,12 +142,15 @@ def percentiles(samples: list[float]) -> str:
     return f'p50 {np.percentile(values, 50):6.0f} p99 {np.percentile(values, 99):6.0f} ms'
 
 
-def run(count: int, repeats: int, rng: np.random.Generator) -> int:
+def run(count: int, repeats: int, max_draws: int, rng: np.random.Generator) -> int:
     """Measure the probe requests against ``count`` counting grants; 1 on a mismatch."""
     robot_tube = routes_bench.robot_types()[0]
     tolerance = 1.0     # the shipped delays file's departure tolerance
     names = [f'grant{index}' for index in range(count)]
     status = 0
+    kinds = ('granted', 'refused')
+    samples = {kind: {'wall': [], 'cpu': [], 'pure': []} for kind in kinds}
+    draws = 0
     with tempfile.TemporaryDirectory() as directory:
         service = Service(names + [PROBE], Path(directory))
         try:
@@ -159,9 +167,9 @@ def run(count: int, repeats: int, rng: np.random.Generator) -> int:
                         break
                 else:
                     raise RuntimeError(f'no grantable route for {name} in 100 draws')
-            samples: dict[str, list[float]] = {'wall': [], 'cpu': [], 'pure': []}
-            refused = 0
-            for request in range(repeats + 1):      # request 0 warms up, not counted
+            request = 0
+            # Request 0 warms up and is not counted.
+            while len(samples['granted']['wall']) < repeats and draws < max_draws:
                 request_time = REQUEST_TIME + 1e4 * (request + 1)
                 service.set_clock(request_time)
                 poses = routes_bench.random_route(rng, robot_tube)
@@ -186,16 +194,27 @@ def run(count: int, repeats: int, rng: np.random.Generator) -> int:
                     released, _, _ = service.call(service.releases[PROBE])
                     if not released.success:
                         raise RuntimeError(f'release refused: {released.message}')
-                if request == 0:
+                request += 1
+                if request == 1:
                     continue
-                refused += not answer.success
-                samples['wall'].append(wall)
-                samples['cpu'].append(cpu)
-                samples['pure'].append(pure_cpu)
+                draws += 1
+                kind = samples['granted' if answer.success else 'refused']
+                kind['wall'].append(wall)
+                kind['cpu'].append(cpu)
+                kind['pure'].append(pure_cpu)
         finally:
             service.close()
-    print(f'  {count:6d} | {percentiles(samples["wall"])}, {percentiles(samples["cpu"])} | '
-          f'{percentiles(samples["pure"])} | {refused}/{repeats}')
+    for kind in kinds:
+        found = samples[kind]
+        if found['wall']:
+            print(f'  {count:6d} | {kind:7s} | {len(found["wall"]):4d}/{draws:<4d} | '
+                  f'{percentiles(found["wall"])}, {percentiles(found["cpu"])} | '
+                  f'{percentiles(found["pure"])}')
+        else:
+            print(f'  {count:6d} | {kind:7s} | {0:4d}/{draws:<4d} | - | -')
+    if len(samples['granted']['wall']) < repeats:
+        print(f'  only {len(samples["granted"]["wall"])} of {repeats} probes granted in '
+              f'{max_draws} draws at {count} grants')
     return status
 
 
@@ -204,19 +223,22 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--grants', type=int, nargs='+', default=[10, 20, 50])
     parser.add_argument('--repeats', type=int, default=20,
-                        help='probe requests per grant count (default 20)')
+                        help='granted probe requests per grant count (default 20)')
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--max-draws', type=int, default=1000,
+                        help='probe routes drawn at most per grant count (default 1000)')
     args = parser.parse_args(argv)
-    if args.repeats < 1 or any(count < 1 for count in args.grants):
-        parser.error('expected --repeats >= 1 and grant counts >= 1')
+    if args.repeats < 1 or args.max_draws < 1 or any(count < 1 for count in args.grants):
+        parser.error('expected --repeats >= 1, --max-draws >= 1 and grant counts >= 1')
     rng = np.random.default_rng(args.seed)
-    print(f'route service, seed {args.seed}, {args.repeats} probe requests per grant count, '
-          f'coordinator in process (DDS domain {DOMAIN}), sim time {REQUEST_TIME:g} s')
-    print('  grants | request_start round trip wall, cpu (whole process) | pure '
-          'certify_route cpu | refused')
+    print(f'route service, seed {args.seed}, probes drawn until {args.repeats} are granted '
+          f'(at most {args.max_draws}) per grant count, coordinator in process (DDS domain '
+          f'{DOMAIN}), sim time {REQUEST_TIME:g} s')
+    print('  grants | answer  | probes/drawn | request_start round trip wall, cpu (whole '
+          'process) | pure certify_route cpu')
     status = 0
     for count in args.grants:
-        status |= run(count, args.repeats, rng)
+        status |= run(count, args.repeats, args.max_draws, rng)
     return status
 
 

@@ -305,3 +305,41 @@ def test_direct_windows_against_brute_force() -> None:
         if inner is not None:
             assert inner[0] >= window[0] - 1e-6 and inner[1] <= window[1] + 1e-6
     assert compared >= 10
+
+
+#: A piece pair's parameter vector (float.hex) on which Clarabel stalls (AlmostSolved at
+#: the threshold) although the conflict set has an interior: piece j is stationary (no
+#: displacement: its fraction is free and costs nothing), the cost is on alpha alone. It
+#: came from bench_route_certification.py's fleets (seed 0, 50 grants), where the first
+#: rescue re-solved the same problem and exact_window raised RuntimeError.
+STALLED = ['0x1.01620e0c4f140p-1', '0x1.1e2deaca58500p+0', '-0x1.cbe53e2f83120p-1',
+           '0x1.0a52a5502abc0p+0', '0x0.0p+0', '0x0.0p+0', '0x1.c05262077ad23p-3',
+           '-0x1.499f325fa363dp-9', '-0x1.499f325fa363dp-9', '0x1.c24f055b72ee8p-3',
+           '0x1.356591d7511dap-3', '0x1.cd3116d0933bep-10', '0x1.cd3116d0933bep-10',
+           '0x1.34f83963e31e0p-3', '0x1.70c04cbdc4b30p+0', '0x1.0000000000000p+0', '0x0.0p+0']
+
+
+@pytest.mark.parametrize('solver', ['direct', 'cvxpy'])
+def test_a_stall_with_an_interior_is_rescued_and_matches_brute_force(solver: str) -> None:
+    """The second rescue (threshold + RESCUE_SLACK) solves it; the range is the grid's."""
+    values = np.array([float.fromhex(text) for text in STALLED])
+    problem = exact_module._pair_problem()
+    form = problem._conic_forms()
+    assert form is not None
+    assert form[0].solve(values)[0] == 'AlmostSolved'    # the stall this test is about
+    assert problem.run(values, solver)
+    low = exact_module.unit_fraction(problem.alphas[0].value)
+    high = exact_module.unit_fraction(problem.alphas[1].value)
+    # Brute force: the fractions alpha at which the centre gap lies in the Minkowski sum
+    # of both ellipses and the threshold ball (support functions on 4096 directions).
+    offset, direction = values[0:2], values[2:4]
+    root_i, root_j = values[6:10].reshape(2, 2), values[10:14].reshape(2, 2)
+    angles = np.linspace(0.0, 2.0 * math.pi, 4096, endpoint=False)
+    normals = np.column_stack([np.cos(angles), np.sin(angles)])
+    reach = (np.linalg.norm(normals @ root_i, axis=1) + np.linalg.norm(normals @ root_j, axis=1)
+             + values[14])
+    fractions = np.linspace(0.0, 1.0, 4001)
+    gaps = offset[None, :] + fractions[:, None] * direction[None, :]
+    inside = fractions[np.all(gaps @ normals.T <= reach[None, :], axis=1)]
+    assert inside.size and 0.0 < high < 1.0
+    assert abs(low - inside.min()) <= 3e-4 and abs(high - inside.max()) <= 3e-4

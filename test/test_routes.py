@@ -30,10 +30,14 @@ from skidsync_ros.core.common.trajectory import TubePiece
 from skidsync_ros.core.io.delays import DelaysData, load_delays
 from skidsync_ros.core.io.scenario import load_scenario
 from skidsync_ros.core.offline.windows import candidate_piece_pairs, pair_windows
-from skidsync_ros.core.offline.windows.exact import windows_solver
+from skidsync_ros.core.common.intervals import interval_union
+from skidsync_ros.core.offline.windows import fleet
+from skidsync_ros.core.offline.windows.exact import exact_window, windows_solver
 from skidsync_ros.core.offline.windows.fleet import prepared_pair_windows
+from skidsync_ros.core.offline.windows.outer import outer_window
 from skidsync_ros.core.offline.windows.pieces import RobotPieces
-from skidsync_ros.core.offline.windows.pruning import swept_boxes_apart
+from skidsync_ros.core.offline.windows.pruning import candidate_pairs, swept_boxes_apart
+from skidsync_ros.core.offline.windows.unions import MERGE_TOLERANCE
 from skidsync_ros.core.online import routes
 from skidsync_ros.core.online.grants import RouteCertifier
 from skidsync_ros.core.online.routes import (certify_route, CertifiedRoute, prepare_route,
@@ -698,3 +702,56 @@ def test_the_swept_box_skip_at_its_boundary(mixed: tuple[RobotTube, RobotTube]) 
         assert (answer('p', route, paper, 0.0, [grant], prepared=True)
                 == answer('p', route, paper, 0.0, [grant], prepared=False))
     assert outcomes == {True, False}
+
+
+def greedy_windows_recomputed(robot_i: RobotPieces, robot_j: RobotPieces,
+                              safety_distance: float) -> tuple[list[tuple[float, float]], int]:
+    """
+    Return windows and SOCP count of the covered-pair skip as first written (no kept lengths).
+
+    The reference for :func:`skidsync_ros.core.offline.windows.fleet._solve_robot_pair`,
+    which keeps the lengths and recomputes only those of the pairs its new window meets.
+    """
+    pending = []
+    for a, b in candidate_pairs(robot_i, robot_j, safety_distance):
+        outer = outer_window(robot_i.pieces[a], robot_j.pieces[b], safety_distance)
+        if outer is not None:
+            pending.append((outer, a, b))
+    union: list[tuple[float, float]] = []
+    solved = 0
+    while True:
+        pending = [item for item in pending if not fleet._covered(item[0], union)]
+        if not pending:
+            break
+        chosen = max(range(len(pending)),
+                     key=lambda k: fleet._uncovered_length(pending[k][0], union))
+        _, a, b = pending.pop(chosen)
+        solved += 1
+        window = exact_window(robot_i.pieces[a], robot_j.pieces[b], safety_distance)
+        if window is not None:
+            union = interval_union(union + [window], MERGE_TOLERANCE)
+    return union, solved
+
+
+@pytest.mark.parametrize('seed', [5, 19])
+def test_the_kept_lengths_solve_the_same_pairs_in_the_same_order(
+        mixed: tuple[RobotTube, RobotTube], seed: int) -> None:
+    """Random mixed fleets: the same windows to the bit and the same number of SOCPs."""
+    rng = np.random.default_rng(seed)
+    robots = []
+    for index in range(6):
+        robot_tube = mixed[index % 2]
+        route = random_route(rng, robot_tube, (10.0, 10.0), int(rng.integers(4, 8)))
+        robots.append((RobotPieces(route_reference(f'r{index}', route, robot_tube)[3]),
+                       robot_tube.gamma))
+    compared = conflicting = 0
+    for first in range(len(robots)):
+        for second in range(first + 1, len(robots)):
+            (pieces_i, gamma_i), (pieces_j, gamma_j) = robots[first], robots[second]
+            distance = gamma_i + gamma_j
+            found = fleet._solve_robot_pair(pieces_i, pieces_j, distance, 'exact', None, None,
+                                            True)
+            assert found == greedy_windows_recomputed(pieces_i, pieces_j, distance)
+            compared += 1
+            conflicting += bool(found[0]) and found[1] > 1
+    assert compared == 15 and conflicting >= 5, conflicting

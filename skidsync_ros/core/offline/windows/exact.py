@@ -30,6 +30,10 @@ from cvxpy.lin_ops.lin_op import CONSTANT_ID
 from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import dims_to_solver_cones
 import numpy as np
 import scipy.sparse as sp
+try:    # scipy's CSR kernel (private module): ConicForm's products without the dispatch
+    from scipy.sparse._sparsetools import csr_matvec as _CSR_MATVEC
+except ImportError:     # pragma: no cover - another scipy: the products go through '@'
+    _CSR_MATVEC = None
 
 from skidsync_ros.core.common.errors import InputError
 
@@ -78,6 +82,35 @@ def windows_solver(solver: str) -> Iterator[None]:
 #: Clarabel's status names, as cvxpy maps them for these problems (anything else,
 #: including ``AlmostSolved``, is unreliable: the rescue path decides).
 _SOLVED, _INFEASIBLE = 'Solved', 'PrimalInfeasible'
+
+
+def _matvec(matrix: sp.csr_matrix | sp.csr_array, vector: np.ndarray) -> np.ndarray:
+    """
+    Return ``matrix @ vector`` for a CSR matrix with scipy's own kernel, called directly.
+
+    ``csr_matvec`` is the routine scipy's ``@`` runs for a CSR matrix and a vector (the
+    same loop, the same floats) without its dispatch, which costs more than the product at
+    these sizes; another format, or a scipy without the kernel, takes ``@``.
+    """
+    if _CSR_MATVEC is None or matrix.format != 'csr' or matrix.dtype != np.float64:
+        return np.asarray(matrix @ vector)
+    rows, columns = matrix.shape
+    result = np.zeros(rows)
+    _CSR_MATVEC(rows, columns, matrix.indptr, matrix.indices, matrix.data, vector, result)
+    return result
+
+
+@functools.cache
+def _settings() -> clarabel.DefaultSettings:
+    """
+    Return Clarabel's default settings, quiet, built once (cvxpy's defaults for Clarabel).
+
+    The solver copies them when it is built and never changes them, so one object serves
+    every solve.
+    """
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    return settings
 
 
 class ConicForm:
@@ -135,21 +168,19 @@ class ConicForm:
         vector = np.zeros(self._size)
         vector[self._column:self._column + self._length] = values
         vector[self._constant] = 1
-        flat = self._tensor @ vector
+        flat = _matvec(self._tensor, vector)
         # cvxpy negates A after slicing it from the CSC array (ConicSolver.apply).
         np.negative(flat[:self._split], out=self._matrix.data)
         offset = np.zeros(self._rows)
         offset[self._b_rows] = flat[self._split:]
-        cost = self._cost @ vector
+        cost = _matvec(self._cost, vector)
         return cost[:-1], float(cost[-1]), self._matrix, offset
 
     def solve(self, values: np.ndarray) -> tuple[str, Optional[np.ndarray], float]:
         """Return Clarabel's status, its primal solution and cvxpy's objective value."""
         cost, constant, matrix, offset = self.data(values)
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
         solution = clarabel.DefaultSolver(self._quadratic, cost, matrix, offset, self._cones,
-                                          settings).solve()
+                                          _settings()).solve()
         status = str(solution.status)
         if status != _SOLVED:
             return status, None, float('nan')
@@ -171,9 +202,12 @@ class StackedProblem:
     feasible) minimises ``||gap||`` over the same variables. When Clarabel fails or is
     inaccurate on ``problem`` (near-tangent sets), :meth:`run` decides with ``distance``:
     farther than the threshold means no conflict; otherwise ``problem`` is re-solved with
-    the threshold raised to ``distance + RESCUE_SLACK`` so that the set has an interior.
+    the threshold raised to ``distance + RESCUE_SLACK`` so that the set has an interior
+    (when the set has one already and Clarabel still fails, to ``threshold +
+    RESCUE_SLACK``).
     Subclasses build both problems, then call :meth:`_compile`; after a successful
-    :meth:`run` the variables of ``problem`` hold the solution on either solver path.
+    :meth:`run` the variables of ``problem`` hold the solution on either solver path (on
+    the direct path, those of :meth:`loaded_variables`).
     """
 
     RADIUS = 0      # index of the threshold in the parameter vector (set by subclasses)
@@ -209,8 +243,17 @@ class StackedProblem:
                 warnings.warn(f'forbidden windows: the direct SOCP path is not available with '
                               f'cvxpy {cp.__version__} ({error}); solving through cvxpy',
                               RuntimeWarning, stacklevel=2)
-            self._variables = self.problem.variables()
+            self._variables = self.loaded_variables()
         return self._forms
+
+    def loaded_variables(self) -> list[cp.Variable]:
+        """
+        Return the variables of ``problem`` whose values :meth:`run` stores (the direct path).
+
+        All of them by default; a subclass that reads only some returns those (the values
+        are the same, fewer are copied).
+        """
+        return self.problem.variables()
 
     def run(self, values: np.ndarray, solver: Optional[str] = None) -> bool:
         """
@@ -237,6 +280,12 @@ class StackedProblem:
         widened = values.copy()
         widened[self.RADIUS] = max(radius, closest + RESCUE_SLACK)
         status, _ = solve(widened, False)
+        if status is None and widened[self.RADIUS] == radius:
+            # The set has an interior and Clarabel still stalls on it (AlmostSolved: seen
+            # with a stationary piece, whose fraction is free and costs nothing): once more
+            # with the threshold RESCUE_SLACK larger, which can only forbid more.
+            widened[self.RADIUS] = radius + RESCUE_SLACK
+            status, _ = solve(widened, False)
         if status is None:
             raise RuntimeError('forbidden-window SOCP failed even with a widened threshold')
         return status
@@ -304,6 +353,10 @@ class _PairProblem(StackedProblem):
                                      cp.norm(gaps[1], 2) <= radius])
         assert self.problem.is_dpp()
         self._build_distance(gaps[2], bounds[2])
+
+    def loaded_variables(self) -> list[cp.Variable]:
+        """Return the fractions :meth:`extremes` reads: alpha and beta of both copies."""
+        return [self.alphas[0], self.betas[0], self.alphas[1], self.betas[1]]
 
     def extremes(self, piece_i: PreparedPiece, piece_j: PreparedPiece, radius: float,
                  cost_alpha: float, cost_beta: float, solver: Optional[str] = None

@@ -168,17 +168,32 @@ def _solve_robot_pair(robot_i: RobotPieces, robot_j: RobotPieces, safety_distanc
             pending.append((outer, a, b))
     union: list[Interval] = []
     solved = 0
-    while True:
-        pending = [item for item in pending if not _covered(item[0], union)]
-        if not pending:
-            break
-        chosen = max(range(len(pending)),
-                     key=lambda k: _uncovered_length(pending[k][0], union))
+    # Each pending pair's uncovered length, kept up to date: a new window changes the union
+    # only within its new intervals, and a pair that meets none of them has the same
+    # covered test and the same uncovered length (the same intervals, the same floats),
+    # so the pairs are solved in the same order as recomputing every length each time.
+    lengths = [_uncovered_length(item[0], union) for item in pending]
+    while pending:
+        chosen = max(range(len(pending)), key=lengths.__getitem__)
         _, a, b = pending.pop(chosen)
+        lengths.pop(chosen)
         solved += 1
         window = exact_window(robot_i.pieces[a], robot_j.pieces[b], safety_distance)
-        if window is not None:
-            union = interval_union(union + [window], MERGE_TOLERANCE)
+        if window is None:
+            continue
+        merged = interval_union(union + [window], MERGE_TOLERANCE)
+        changed = [interval for interval in merged if interval not in union]
+        union = merged
+        kept_pending, kept_lengths = [], []
+        for item, length in zip(pending, lengths):
+            lo, hi = item[0]
+            if any(not (u_hi < lo or u_lo > hi) for u_lo, u_hi in changed):
+                if _covered(item[0], union):
+                    continue
+                length = _uncovered_length(item[0], union)
+            kept_pending.append(item)
+            kept_lengths.append(length)
+        pending, lengths = kept_pending, kept_lengths
     return union, solved
 
 

@@ -131,8 +131,7 @@ def _mapped(s00: float, s01: float, s11: float, piece: PreparedPiece) -> tuple[f
     """Return ``S @ displacement`` of a piece (zero for an unbounded one), plain floats."""
     if not piece.bounded:
         return 0.0, 0.0
-    dx = float(piece.end[0]) - float(piece.start[0])
-    dy = float(piece.end[1]) - float(piece.start[1])
+    _, _, dx, dy = piece.plain
     return s00 * dx + s01 * dy, s11 * dy
 
 
@@ -154,9 +153,8 @@ def outer_window(piece_i: PreparedPiece, piece_j: PreparedPiece,
     """
     s00, s01, s11 = _outer_metric(piece_i, piece_j,
                                   conflict_threshold(piece_i, piece_j, safety_distance))
-    start_i, start_j = piece_i.start, piece_j.start
-    gap_x = float(start_i[0]) - float(start_j[0])
-    gap_y = float(start_i[1]) - float(start_j[1])
+    gap_x = piece_i.plain[0] - piece_j.plain[0]
+    gap_y = piece_i.plain[1] - piece_j.plain[1]
     offset = (s00 * gap_x + s01 * gap_y, s11 * gap_y)
     dir_i, dir_j = _mapped(s00, s01, s11, piece_i), _mapped(s00, s01, s11, piece_j)
     window = window_of_times(

@@ -42,6 +42,9 @@ class PreparedPiece:
     dwell: bool             # start == end
     entries: tuple[float, float, float] = (0.0, 0.0, 0.0)    # shape (xx, xy, yy), floats
     size: float = 0.0       # sqrt(trace(shape)), the outer bound's weight
+    #: start x, start y, and the displacement x, y (zero for an unbounded piece) as plain
+    #: floats, for the closed-form outer bound
+    plain: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     @property
     def span(self) -> float:
@@ -97,9 +100,12 @@ def prepare_piece(piece: TubePiece) -> PreparedPiece:
     low, high = piece.bounding_box()
     shape = piece.shape
     entries = (float(shape[0, 0]), 0.5 * float(shape[0, 1] + shape[1, 0]), float(shape[1, 1]))
+    start_x, start_y = float(start[0]), float(start[1])
+    moves = ((float(end[0]) - start_x, float(end[1]) - start_y) if bounded else (0.0, 0.0))
     return PreparedPiece(piece, start, end, root, reach, np.asarray(low, float),
                          np.asarray(high, float), bounded, dwell, entries,
-                         math.sqrt(max(entries[0] + entries[2], 0.0)))
+                         math.sqrt(max(entries[0] + entries[2], 0.0)),
+                         (start_x, start_y) + moves)
 
 
 class RobotPieces:
