@@ -502,3 +502,62 @@ def test_tasks_out_of_order_are_refused(paper_type) -> None:
     with pytest.raises(baselines.InputError, match=r"robot 'robot2'.*expected the tasks 1..1"):
         baselines.sequential_schedule('none', tasks, baselines.no_coordination_rule(), DWELL,
                                       PERIOD, RETRY, LIMIT, TASK_ROBOTS)
+
+
+def naive_schedule(tasks, rule):
+    """Brute force: every refused robot asks again every RETRY seconds, no ask skipped."""
+    from skidsync_ros.core.online.scheduler import NoFeasibleStartError
+    queues = {r: sorted((t for t in tasks if t.robot == r), key=lambda t: t.task)
+              for r in TASK_ROBOTS}
+    asks = {r: (q[0].first_request, q[0].first_request, 0) for r, q in queues.items()}
+    counting, grants = {}, []
+    while asks:
+        robot = min(asks, key=lambda r: (asks[r][0], TASK_ROBOTS.index(r)))
+        request, first, refused = asks[robot]
+        task = queues[robot][0]
+        try:
+            start = rule(task, request, counting)
+        except NoFeasibleStartError:
+            asks[robot] = (request + RETRY, first, refused + 1)
+            continue
+        grants.append((robot, task.task, first, start, refused))
+        counting[robot] = (task, start)
+        queues[robot].pop(0)
+        if queues[robot]:
+            following = math.ceil(round((start + task.trajectory.duration) / PERIOD, 6)) \
+                * PERIOD + DWELL
+            asks[robot] = (following, following, 0)
+        else:
+            del asks[robot]
+    return grants
+
+
+@pytest.mark.parametrize('method', ['exact', 'zones'])
+def test_skipped_asks_give_the_grants_of_asking_every_retry(method: str, paper_type) -> None:
+    """Skipping a refused robot's asks until the next grant changes no grant nor count."""
+    tasks = task_list(paper_type)
+    schedule = baselines.sequential_schedule(method, tasks, rule_of(method, paper_type[0]),
+                                             DWELL, PERIOD, RETRY, LIMIT, TASK_ROBOTS)
+    reference = naive_schedule(tasks, rule_of(method, paper_type[0]))
+    assert len(reference) == len(schedule.grants)
+    for mine, theirs in zip(schedule.grants, reference):
+        assert (mine.robot, mine.task, mine.refusals) == (theirs[0], theirs[1], theirs[4])
+        assert mine.first_request == pytest.approx(theirs[2], abs=1e-9)
+        assert mine.start == pytest.approx(theirs[3], abs=1e-9)
+    assert sum(g[4] for g in reference) > 0
+
+
+def test_robots_refused_for_good_are_named(paper_type) -> None:
+    """A route through where a robot stays parked for good is never granted: the note says."""
+    data, robot_tube = paper_type
+    from skidsync_ros.core.offline.pipeline import stop_margin
+    margin = stop_margin(robot_tube.scenario)
+    parked = baselines.task_route('robot1', 1, 0.0, [[1.0, 2.0], [10.0, 2.0]], robot_tube,
+                                  data.tube.xy_shape, data.tube.margin, margin)
+    through = baselines.task_route('robot2', 1, 50.0, [[10.0, 0.5], [10.0, 11.0]],
+                                   robot_tube, data.tube.xy_shape, data.tube.margin, margin)
+    schedule = baselines.sequential_schedule('zones', [parked, through],
+                                             rule_of('zones', data), DWELL, PERIOD, RETRY,
+                                             LIMIT, ['robot1', 'robot2'])
+    assert not schedule.complete and [g.robot for g in schedule.grants] == ['robot1']
+    assert 'refused for good' in schedule.note and 'robot2#1' in schedule.note

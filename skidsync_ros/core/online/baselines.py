@@ -968,6 +968,13 @@ def sequential_schedule(method: str, tasks: Sequence[TaskRoute], rule: StartRule
     note says which tasks are left). The grants that count at a request are every
     robot's last grant.
 
+    A refusal comes from an unbounded window (``(lo, inf)``, a granted robot that waits
+    or is parked on the route): it stands until a grant changes the grants that count,
+    and a later request only forbids more. So a refused robot's asks before the next
+    grant are not made but counted as refusals (the next one made is the first of its
+    retry times after that grant, in the order of time and fleet); when every robot left
+    is refused, none can be granted again (the note says so).
+
     Raises
     ------
     InputError
@@ -994,8 +1001,12 @@ def sequential_schedule(method: str, tasks: Sequence[TaskRoute], rule: StartRule
             for robot, queue in queues.items() if queue}     # (request, first, refusals)
     counting: dict[str, tuple[TaskRoute, float]] = {}
     grants: list[TaskGrant] = []
+    blocked: set[str] = set()     # refused since the last grant: refused until the next
     while asks:
-        robot = min(asks, key=lambda r: (asks[r][0], order.index(r)))
+        ready = [r for r in asks if r not in blocked]
+        if not ready:
+            break                 # every robot left is refused and no grant can change it
+        robot = min(ready, key=lambda r: (asks[r][0], order.index(r)))
         request, first, refused = asks[robot]
         if request > limit:
             break
@@ -1004,6 +1015,7 @@ def sequential_schedule(method: str, tasks: Sequence[TaskRoute], rule: StartRule
             start = rule(task, request, counting)
         except NoFeasibleStartError:
             asks[robot] = (request + retry_wait, first, refused + 1)
+            blocked.add(robot)
             continue
         finish = start + task.trajectory.duration
         grants.append(TaskGrant(robot, task.task, first, start, finish, refused))
@@ -1014,9 +1026,25 @@ def sequential_schedule(method: str, tasks: Sequence[TaskRoute], rule: StartRule
             asks[robot] = (following, following, 0)
         else:
             del asks[robot]
+        for other in sorted(blocked):
+            # Its asks until this grant would all be refused again (the grants that count
+            # are the same and a later request only forbids more): skip to the first ask
+            # made after it, counting the skipped ones as refusals.
+            ask, first_other, refused_other = asks[other]
+            skipped = 0
+            while (ask, order.index(other)) < (request, order.index(robot)):
+                ask, skipped = ask + retry_wait, skipped + 1
+            asks[other] = (ask, first_other, refused_other + skipped)
+        blocked.clear()
     left = [f'{robot}#{queue[0].task}' for robot, queue in queues.items() if queue]
-    note = (f'no grant by the sim-time limit {limit:g} s for {len(left)} tasks (first: '
-            f'{", ".join(left[:4])})' if left else '')
+    stuck = [f'{robot}#{queues[robot][0].task}' for robot in order if robot in blocked]
+    note = ''
+    if stuck:
+        note = (f'{len(stuck)} tasks refused for good (every robot left refused, no grant '
+                f'to change it; first: {", ".join(stuck[:4])})')
+    elif left:
+        note = (f'no grant by the sim-time limit {limit:g} s for {len(left)} tasks (first: '
+                f'{", ".join(left[:4])})')
     return TaskSchedule(method, tuple(grants), len(tasks), note)
 
 
