@@ -33,11 +33,18 @@ its tasks:
 The requests are handled one at a time in fleet order at exact instants, so the same seed
 gives the same routes, grants and motions (checked by ``test/test_experiment_routes.py``).
 At every instant the driver takes the true poses: the closest approach of every pair
-against its safety distance (2 gamma), and the trackers' tube levels while tracking.
+against its safety distance (``gamma_i + gamma_j``; 2 gamma for one robot type, and a
+mixed fleet such as ``config/warehouse_mixed_scenario.yaml`` works the same), and the
+trackers' tube levels while tracking. A draw that finds no free station waits
+``--retry-wait`` sim seconds.
 
 Outputs in ``DIR/<UTC timestamp>/``: ``routes_report.md`` and ``routes_summary.json``
 (written atomically), the scenario and delays file the nodes loaded, the nodes' logs
-(``logs/``). No bag is recorded in this mode.
+(``logs/``). No bag is recorded in this mode. The report compares the run with the same
+tasks under the baselines (:func:`route_baselines`: the exact windows replayed,
+conflict-zone reservation, the hull, no coordination; makespan, waits, throughput, the
+closest approach and the pairs closer than their safety distance) and draws the pairs
+that would have come closer without coordination in ``routes_baselines.png``.
 """
 
 from __future__ import annotations
