@@ -79,16 +79,26 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, dict]:
 
 
 def test_every_task_is_done(runs: tuple[dict, dict]) -> None:
-    """Each robot drove TASKS tasks, each granted, departed and arrived in order."""
+    """
+    Each robot drove TASKS tasks, each granted, departed and arrived in order.
+
+    A robot past its quota keeps taking tasks until the last robot is done: only such an
+    extra task, its robot's last, may be unfinished when the run ends.
+    """
     summary = runs[0]
-    assert summary['all_done'] and summary['tasks_done'] == ROBOTS * TASKS
+    assert summary['all_done'] and summary['quota_done'] == ROBOTS * TASKS
+    assert summary['tasks_done'] == ROBOTS * TASKS + summary['extra_tasks_done']
     for robot in summary['robots']:
         tasks = [t for t in summary['tasks'] if t['robot'] == robot]
-        assert [t['task'] for t in tasks] == list(range(1, TASKS + 1))
+        assert [t['task'] for t in tasks] == list(range(1, len(tasks) + 1))
+        assert len(tasks) >= TASKS
+        finished = [t for t in tasks if t['arrival_time'] is not None]
+        assert finished == tasks[:len(finished)] and len(finished) >= TASKS
+        assert len(tasks) - len(finished) <= 1
         for before, after in zip(tasks, tasks[1:]):
             assert after['start_station'] == before['goal']
             assert after['first_request'] > before['arrival_time']
-        for task in tasks:
+        for task in finished:
             assert (task['first_request'] <= task['request_time'] <= task['start_time']
                     <= task['departure_time'] < task['arrival_time'])
 
@@ -100,7 +110,8 @@ def test_every_answer_names_the_route_sent(runs: tuple[dict, dict]) -> None:
     stations = {s.name: s for s in house.stations()}
     tasks = {(t['robot'], t['task']): t for t in summary['tasks']}
     granted = [r for r in summary['request_log'] if r['outcome'] == 'granted']
-    assert len(granted) == ROBOTS * TASKS
+    assert len(granted) == len([t for t in summary['tasks'] if t['start_time'] is not None])
+    assert len(granted) >= ROBOTS * TASKS
     for request in granted:
         task = tasks[(request['robot'], request['task'])]
         poses = np.array(task['route'])
@@ -144,18 +155,27 @@ def test_the_same_seed_gives_the_same_routes_and_starts(runs: tuple[dict, dict])
 
 def test_baselines_schedule_the_same_tasks_in_each_robots_order(
         runs: tuple[dict, dict]) -> None:
-    """Every method grants every task of the run, each robot's tasks one after another."""
+    """
+    Every method grants every task of the run, each robot's tasks one after another.
+
+    The run's tasks are those it finished and the quota's (an extra task under way when
+    the last robot finished its quota is not part of the makespan).
+    """
     summary = runs[0]
     base = summary['baselines']
     assert list(base) == ['exact', 'zones', 'hull', 'none']
-    routes = {(t['robot'], t['task']) for t in summary['tasks']}
+    routes = {(t['robot'], t['task']) for t in summary['tasks']
+              if t['task'] <= TASKS or t['arrival_time'] is not None}
+    count = len(routes)
+    assert count >= ROBOTS * TASKS
     for method, entry in base.items():
-        assert entry['complete'] and entry['granted'] == ROBOTS * TASKS, (method, entry['note'])
+        assert entry['complete'] and entry['granted'] == count, (method, entry['note'])
         assert {(g['robot'], g['task']) for g in entry['grants']} == routes
         for robot in summary['robots']:
             grants = sorted((g for g in entry['grants'] if g['robot'] == robot),
                             key=lambda g: g['task'])
-            assert [g['task'] for g in grants] == list(range(1, TASKS + 1))
+            assert [g['task'] for g in grants] == list(range(1, len(grants) + 1))
+            assert len(grants) >= TASKS
             for before, after in zip(grants, grants[1:]):
                 assert after['first_request'] >= before['finish'] + summary['dwell']
             for grant in grants:
@@ -173,7 +193,7 @@ def test_baselines_schedule_the_same_tasks_in_each_robots_order(
     figure = list(Path(summary['scenario']['file']).parent.glob(summary['baseline_figure']))
     assert len(figure) == 1 and figure[0].stat().st_size > 0
     report = (Path(summary['scenario']['file']).parent / 'routes_report.md').read_text()
-    assert f'| conflict-zone reservation | {ROBOTS * TASKS} of {ROBOTS * TASKS} |' in report
+    assert f'| conflict-zone reservation | {count} of {count} |' in report
 
 
 def _moved_station(path: Path) -> Path:

@@ -272,6 +272,7 @@ class _Robot:
     poses: Optional[np.ndarray] = None
     tasks_done: int = 0
     granted_start_ns: Optional[int] = None
+    #: The robot has done its ``--tasks``; it keeps taking tasks until every robot has.
     done: bool = False
 
 
@@ -530,17 +531,21 @@ class RouteDriver(LockstepParticipant):
             return
         if self._measured != tick:
             self._measure(tick)
+        # Every robot keeps taking tasks until every robot has done its --tasks: a robot
+        # parked for good in its last bay would block, with an unbounded window, every
+        # route that passes it (the coordinator refuses them, rightly), as a real fleet's
+        # idle robot does not. The run ends when the last robot has done its quota.
+        if all(r.done for r in self.state.values()) or tick >= self.limit_ns:
+            self.finished = True
+            return
         for robot in self.state.values():
-            if not robot.done and robot.task is None and robot.next_request_ns <= tick:
+            if robot.task is None and robot.next_request_ns <= tick:
                 self._begin_task(robot, tick)
-            if (not robot.done and robot.task is not None and robot.granted_start_ns is None
+            if (robot.task is not None and robot.granted_start_ns is None
                     and robot.next_request_ns <= tick):
                 self._ask = _Ask(robot.name, tick)
                 self._call(self._ask)
                 return
-        if all(r.done for r in self.state.values()) or tick >= self.limit_ns:
-            self.finished = True
-            return
         self._acknowledge(tick)
 
     def _begin_task(self, robot: _Robot, tick: int) -> None:
@@ -666,6 +671,10 @@ class RouteDriver(LockstepParticipant):
         if self._ask is not None:
             return f'the request of {self._ask.robot} ({self._ask.phase})'
         return ', '.join(self._missing_steps()[:6]) or 'the monitor or the simulation'
+
+    def quota_done(self) -> int:
+        """Count the tasks done within each robot's ``--tasks`` (the run's progress)."""
+        return sum(min(r.tasks_done, self.settings.tasks) for r in self.state.values())
 
     def tasks_done(self) -> int:
         """Return the number of tasks completed so far."""
@@ -920,7 +929,7 @@ class RoutesRun:
         total = len(self.data.robots) * self.args.tasks
         granted = sum(1 for r in driver.requests if r.outcome == 'granted')
         self.say(f'routes: sim {sim:.1f} s (limit {self.limit_ns * 1e-9:g} s), real-time '
-                 f'factor {factor:.1f}x; tasks done {driver.tasks_done()}/{total}, '
+                 f'factor {factor:.1f}x; tasks done {driver.quota_done()}/{total}, '
                  f'{granted} granted, {len(driver.requests) - granted} refused')
 
 
@@ -934,20 +943,32 @@ METHOD_NAMES = {'exact': 'exact windows, replayed', 'zones': 'conflict-zone rese
                 'hull': 'hull windows (eq. 36)', 'none': 'no coordination'}
 
 
+def baseline_records(tasks: Sequence[TaskRecord], quota: int) -> list[TaskRecord]:
+    """
+    Return the tasks the baselines schedule: every task but the unfinished extra ones.
+
+    A robot past its quota keeps taking tasks until the run ends (:meth:`RouteDriver.advance`);
+    the one it has under way when the last robot finishes its quota is not part of the
+    run's makespan, so the baselines do not schedule it either.
+    """
+    return [task for task in tasks if task.task <= quota or task.arrival_time is not None]
+
+
 def route_baselines(run: RoutesRun, driver: RouteDriver) -> Optional[RouteComparison]:
     """
     Return the run's tasks under every baseline (None before the first task).
 
-    Every task the driver drew (its route, its robot's task order, the first request of
-    the robot's first task), scheduled by
+    Every task of :func:`baseline_records` (its route, its robot's task order, the first
+    request of the robot's first task), scheduled by
     :func:`~skidsync_ros.core.report.comparison.compare_route_tasks` with the run's dwell,
     retry wait and sim-time limit and each pair's ``gamma_i + gamma_j``.
     """
-    if not driver.tasks:
+    records = baseline_records(driver.tasks, run.args.tasks)
+    if not records:
         return None
     _, robot_tubes = load_robot_types(str(run.delays_path), str(run.scenario_path),
                                       list(run.data.robots))
-    tasks = comparison.route_tasks([asdict(t) for t in driver.tasks], run.data, robot_tubes)
+    tasks = comparison.route_tasks([asdict(t) for t in records], run.data, robot_tubes)
     return comparison.compare_route_tasks(tasks, run.data, driver.pair_safety, run.args.dwell,
                                           run.args.retry_wait, run.limit_ns * 1e-9,
                                           list(run.data.robots))
@@ -1000,7 +1021,9 @@ def summarise(run: RoutesRun, driver: RouteDriver, command: str,
         'domain_id': run.domain, 'gamma': None if data.mixed else data.gamma,
         'gammas': {robot: data.gamma_of(robot) for robot in data.robots},
         'tasks_done': len(done), 'tasks_total': len(run.data.robots) * run.args.tasks,
-        'all_done': len(done) == len(run.data.robots) * run.args.tasks,
+        'quota_done': driver.quota_done(),
+        'extra_tasks_done': len(done) - driver.quota_done(),
+        'all_done': driver.quota_done() == len(run.data.robots) * run.args.tasks,
         'sim_time': sim_end, 'makespan': makespan,
         'throughput_per_hour': (len(done) / (makespan / 3600.0) if makespan else None),
         'requests': len(driver.requests), 'granted': len(granted),
@@ -1121,7 +1144,9 @@ def report_text(summary: dict[str, Any]) -> str:
              f'{s["sim_limit"]:g} s; domain {s["domain_id"]}; {_fmt(s["wall_time"], 1)} s '
              'wall.', '',
              '| measure | value |', '|---|---|',
-             f'| tasks done | {s["tasks_done"]} of {s["tasks_total"]} |',
+             f'| tasks done | {s["quota_done"]} of {s["tasks_total"]}, and '
+             f'{s["extra_tasks_done"]} more by robots past their quota (they keep working '
+             'until the last robot is done) |',
              f'| makespan (last arrival - first request) | {_fmt(s["makespan"], 1)} s |',
              f'| throughput | {_fmt(s["throughput_per_hour"], 1)} tasks per hour of sim time |',
              f'| requests answered | {s["requests"]} ({s["granted"]} granted, {s["refused"]} '
@@ -1230,7 +1255,7 @@ def run_routes(args: argparse.Namespace, out_dir: Path, command: str,
         return 1
     summary = write_routes_outputs(run, driver, command)
     ok = summary['all_done'] and not summary['pairs_below_safety']
-    print(f'{out_dir}: {summary["tasks_done"]} of {summary["tasks_total"]} tasks, min distance '
+    print(f'{out_dir}: {summary["quota_done"]} of {summary["tasks_total"]} tasks, min distance '
           f'{_fmt(summary["min_distance"])} m (safety {_fmt(summary["min_distance_safety"])} '
           f'm), max tube level {_fmt(summary["max_tube_level"])} (routes_report.md); '
           f'{run.wall_time:.1f} s')
