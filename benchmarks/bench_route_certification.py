@@ -101,28 +101,60 @@ def robot_types() -> tuple[RobotTube, RobotTube]:
     return paper, RobotTube(dataclasses.replace(scenario, geometry=geometry), paper.tube)
 
 
-def random_walk(rng: np.random.Generator, segments: int) -> np.ndarray:
-    """Draw a walk of ``segments`` segments (1.8-3.5 m, turns up to 45 deg) in the area."""
-    points = [rng.uniform(2.0, AREA - 2.0, 2)]
+def _clear(first: np.ndarray, second: np.ndarray, avoid: np.ndarray, clearance: float
+           ) -> bool:
+    """Return True if the segment [first, second] stays ``clearance`` from every point."""
+    if avoid.size == 0:
+        return True
+    step = second - first
+    length2 = float(step @ step)
+    fraction = np.clip((avoid - first) @ step / length2, 0.0, 1.0) if length2 > 0.0 \
+        else np.zeros(len(avoid))
+    nearest = first[None, :] + fraction[:, None] * step[None, :]
+    return bool(np.all(np.hypot(*(avoid - nearest).T) > clearance))
+
+
+def random_walk(rng: np.random.Generator, segments: int,
+                avoid: Optional[np.ndarray] = None, clearance: float = 0.0) -> np.ndarray:
+    """
+    Draw a walk of ``segments`` segments (1.8-3.5 m, turns up to 45 deg) in the area.
+
+    With ``avoid`` ((n, 2) points), every segment keeps ``clearance`` metres from each
+    (steps that do not are drawn again, like steps that leave the area).
+    """
+    points_to_avoid = np.zeros((0, 2)) if avoid is None else np.asarray(avoid, float)
+    start = rng.uniform(2.0, AREA - 2.0, 2)
+    for _ in range(1000):
+        if _clear(start, start, points_to_avoid, clearance):
+            break
+        start = rng.uniform(2.0, AREA - 2.0, 2)
+    points = [start]
     heading = rng.uniform(-math.pi, math.pi)
-    while len(points) <= segments:
+    boxed = 0
+    while len(points) <= segments and boxed < 100:
         for _ in range(100):
             turn = heading + rng.uniform(-math.pi / 4.0, math.pi / 4.0)
             step = rng.uniform(1.8, 3.5)
             candidate = points[-1] + step * np.array([math.cos(turn), math.sin(turn)])
-            if np.all(candidate >= 0.0) and np.all(candidate <= AREA):
+            if np.all(candidate >= 0.0) and np.all(candidate <= AREA) \
+                    and _clear(points[-1], candidate, points_to_avoid, clearance):
                 points.append(candidate)
                 heading = turn
                 break
         else:   # boxed in: turn towards the centre (the next corner may be refused)
+            boxed += 1
             heading = math.atan2(*(AREA / 2.0 - points[-1])[::-1])
     return np.round(np.asarray(points), 3)
 
 
-def random_route(rng: np.random.Generator, robot_tube: RobotTube) -> np.ndarray:
+def random_route(rng: np.random.Generator, robot_tube: RobotTube,
+                 avoid: Optional[np.ndarray] = None, clearance: float = 0.0) -> np.ndarray:
     """Draw random walks of 10-20 segments until the tube absorbs every corner."""
     for _ in range(1000):
-        route = random_walk(rng, int(rng.integers(10, 21)))
+        segments = int(rng.integers(10, 21))
+        route = random_walk(rng, segments, avoid, clearance)
+        if len(route) <= segments:      # boxed in by the points to avoid: drawn again
+            continue
         try:
             route_reference('draw', route, robot_tube)
         except InputError:

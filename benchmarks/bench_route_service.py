@@ -30,6 +30,17 @@ such grant without computing the windows of the rest. Granted and refused reques
 therefore reported apart: probes are drawn until ``--repeats`` of them are granted (at
 most ``--max-draws`` per grant count), each granted one certified against every one of
 the N counting grants, and the refused ones (timed the same way) form their own rows.
+Probe routes keep ``--goal-clearance`` metres (default 2.0) from every parked robot's
+goal (the walk's steps that do not are drawn again), so that most probes are granted; 0
+draws them freely (at 50 grants then almost every probe is refused).
+
+The probe's route is published, and the request sent only once the coordinator has
+prepared it (fillets, timing, levels, pieces: ``RouteCertifier.prepare``, done when a
+route arrives), so the request's time is the certification against the grants, the
+scheduler and the service; a request sent together with its route waits for the
+preparation too (the route's reference and pieces, ``bench_route_certification.py``'s
+column). The pure call repeats the certification with the request time the service
+reports, from the poses (preparation included).
 
 Side by side, in the same run, each probe's certification is repeated as a pure call
 (:func:`skidsync_ros.core.online.routes.certify_route` on the grants rebuilt from the
@@ -65,8 +76,8 @@ routes_bench = module_from_spec(_ROUTES)
 _ROUTES.loader.exec_module(routes_bench)
 
 from skidsync_ros.core.online.grants import parse_message  # noqa: E402
-from skidsync_ros.core.online.routes import (certify_route, route_grant,  # noqa: E402
-                                             RouteGrant)
+from skidsync_ros.core.online.routes import (certify_route, route_digest,  # noqa: E402
+                                             route_grant, RouteGrant)
 from skidsync_ros.core.online.scheduler import NoFeasibleStartError  # noqa: E402
 from support.ros_harness import ThreadedRosHarness  # noqa: E402
 
@@ -117,11 +128,18 @@ class Service(ThreadedRosHarness):
         self.releases = {r: tester.create_client(Trigger, f'/{r}/release') for r in robots}
 
     def publish_route(self, robot: str, poses: np.ndarray) -> None:
-        """Publish a route and wait until the coordinator holds it."""
+        """Publish a route and wait until the coordinator holds it, prepared."""
         message = route_message(poses)
         self.route_pubs[robot].publish(message)
-        self.spin_until(lambda: self.coordinator.routes.get(robot) == message,
-                        what=f'the route of {robot}')
+        digest = route_digest(robot, poses)
+
+        def prepared() -> bool:
+            # RouteCertifier keeps the latest prepared route per robot (private state, read
+            # here only to time the request after the preparation, as documented above).
+            route = self.coordinator.certifier._prepared.get(robot)
+            return (self.coordinator.routes.get(robot) == message and route is not None
+                    and route.route_digest == digest)
+        self.spin_until(prepared, what=f'the prepared route of {robot}')
 
     def call(self, client: Any) -> tuple[Any, float, float]:
         """Call a Trigger service; return the answer, wall-clock and process CPU seconds."""
@@ -142,7 +160,8 @@ def percentiles(samples: list[float]) -> str:
     return f'p50 {np.percentile(values, 50):6.0f} p99 {np.percentile(values, 99):6.0f} ms'
 
 
-def run(count: int, repeats: int, max_draws: int, rng: np.random.Generator) -> int:
+def run(count: int, repeats: int, max_draws: int, clearance: float,
+        rng: np.random.Generator) -> int:
     """Measure the probe requests against ``count`` counting grants; 1 on a mismatch."""
     robot_tube = routes_bench.robot_types()[0]
     tolerance = 1.0     # the shipped delays file's departure tolerance
@@ -156,6 +175,7 @@ def run(count: int, repeats: int, max_draws: int, rng: np.random.Generator) -> i
         try:
             service.set_clock(REQUEST_TIME)
             grants: list[RouteGrant] = []
+            goals = []
             for name in names:
                 for _ in range(100):
                     poses = routes_bench.random_route(rng, robot_tube)
@@ -164,6 +184,7 @@ def run(count: int, repeats: int, max_draws: int, rng: np.random.Generator) -> i
                     if answer.success:
                         start = float(parse_message(answer.message)['start_time'])
                         grants.append(route_grant(name, poses, robot_tube, start))
+                        goals.append(poses[-1])
                         break
                 else:
                     raise RuntimeError(f'no grantable route for {name} in 100 draws')
@@ -172,12 +193,15 @@ def run(count: int, repeats: int, max_draws: int, rng: np.random.Generator) -> i
             while len(samples['granted']['wall']) < repeats and draws < max_draws:
                 request_time = REQUEST_TIME + 1e4 * (request + 1)
                 service.set_clock(request_time)
-                poses = routes_bench.random_route(rng, robot_tube)
+                poses = routes_bench.random_route(rng, robot_tube, np.asarray(goals),
+                                                  clearance)
                 service.publish_route(PROBE, poses)
                 answer, wall, cpu = service.call(service.requests[PROBE])
+                asked = (float(parse_message(answer.message)['request_time'])
+                         if answer.success else request_time)
                 begin = time.process_time()
                 try:
-                    pure = certify_route(PROBE, poses, robot_tube, request_time, grants,
+                    pure = certify_route(PROBE, poses, robot_tube, asked, grants,
                                          tolerance)
                     expected = f'{pure.start_time:.9f}'
                 except NoFeasibleStartError:
@@ -227,18 +251,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--max-draws', type=int, default=1000,
                         help='probe routes drawn at most per grant count (default 1000)')
+    parser.add_argument('--goal-clearance', type=float, default=2.0,
+                        help='metres every probe route keeps from the parked robots\' goals '
+                             '(default 2.0; 0: none)')
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.max_draws < 1 or any(count < 1 for count in args.grants):
         parser.error('expected --repeats >= 1, --max-draws >= 1 and grant counts >= 1')
     rng = np.random.default_rng(args.seed)
     print(f'route service, seed {args.seed}, probes drawn until {args.repeats} are granted '
           f'(at most {args.max_draws}) per grant count, coordinator in process (DDS domain '
-          f'{DOMAIN}), sim time {REQUEST_TIME:g} s')
+          f'{DOMAIN}), sim time {REQUEST_TIME:g} s, probe routes {args.goal_clearance:g} m '
+          'from the parked goals')
     print('  grants | answer  | probes/drawn | request_start round trip wall, cpu (whole '
           'process) | pure certify_route cpu')
     status = 0
     for count in args.grants:
-        status |= run(count, args.repeats, args.max_draws, rng)
+        status |= run(count, args.repeats, args.max_draws, args.goal_clearance, rng)
     return status
 
 
