@@ -134,11 +134,9 @@ class Service(ThreadedRosHarness):
         digest = route_digest(robot, poses)
 
         def prepared() -> bool:
-            # RouteCertifier keeps the latest prepared route per robot (private state, read
-            # here only to time the request after the preparation, as documented above).
-            route = self.coordinator.certifier._prepared.get(robot)
-            return (self.coordinator.routes.get(robot) == message and route is not None
-                    and route.route_digest == digest)
+            # The request is timed after the coordinator prepared the route (see above).
+            return (self.coordinator.routes.get(robot) == message
+                    and self.coordinator.certifier.prepared_digest(robot) == digest)
         self.spin_until(prepared, what=f'the prepared route of {robot}')
 
     def call(self, client: Any) -> tuple[Any, float, float]:

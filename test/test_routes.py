@@ -669,9 +669,12 @@ def test_the_certifier_prepares_good_routes_and_leaves_bad_ones_to_the_request(
     """RouteCertifier.prepare: True and used for a good route; False for a too-sharp one."""
     paper, _ = mixed
     certifier = RouteCertifier(paper, 0.5)
-    assert certifier.prepare('r1', [[0.0, 0.0], [4.0, 0.0], [4.0, 4.0]])
+    good = [[0.0, 0.0], [4.0, 0.0], [4.0, 4.0]]
+    assert certifier.prepared_digest('r1') is None
+    assert certifier.prepare('r1', good)
+    assert certifier.prepared_digest('r1') == route_digest('r1', good)
     assert not certifier.prepare('r1', [[0.0, 0.0], [1.0, 0.0], [0.0, 0.1]])
-    assert 'r1' not in certifier._prepared                 # the bad one replaced the good
+    assert certifier.prepared_digest('r1') is None         # the bad one replaced the good
 
 
 def test_the_swept_box_skip_at_its_boundary(mixed: tuple[RobotTube, RobotTube]) -> None:

@@ -1229,6 +1229,12 @@ class RouteCertifier:
             self._prepared[robot] = route
         return True
 
+    def prepared_digest(self, robot: str) -> Optional[str]:
+        """Return the digest of ``robot``'s route prepared on arrival, None if there is none."""
+        with self._lock:
+            route = self._prepared.get(robot)
+        return None if route is None else route.route_digest
+
     def certify(self, robot: str, poses: Sequence[Sequence[float]] | np.ndarray) -> Certify:
         """Return the ``certify`` of :meth:`GrantBook.request` for ``robot``'s route."""
         def certify(now: float, counting: Mapping[str, Grant],
