@@ -401,6 +401,30 @@ def test_odometry_decoder_matches_rclpy(frames: tuple[str, str]) -> None:
     assert odometry_from_cdr(data[:10]) is None
 
 
+def test_read_raw_falls_back_to_rclpy_and_reports_what_it_cannot_read() -> None:
+    """
+    read_raw: the fast decoder first; rclpy's deserializer where it gives up; errors reported.
+
+    A decoder that declines (None) hands the bytes to ``deserialize_message``, which reads
+    the same odometry; bytes that rclpy cannot read either reach ``unreadable`` and give
+    None, as a typed subscription would have dropped them.
+    """
+    from rclpy.serialization import serialize_message
+    from skidsync_ros.nodes.wire import odometry_fields, odometry_from_cdr, read_raw
+    msg = Odometry()
+    msg.header.frame_id, msg.child_frame_id = 'r/odom', 'r/base_link'
+    msg.pose.pose.position.x, msg.pose.pose.orientation.w = 1.5, 1.0
+    data = serialize_message(msg)
+    errors: list[Exception] = []
+    assert read_raw(data, odometry_from_cdr, Odometry, odometry_fields,
+                    errors.append) == odometry_fields(msg)
+    declined = read_raw(data, lambda _: None, Odometry, odometry_fields, errors.append)
+    assert declined == odometry_fields(msg) and not errors
+    assert read_raw(data[:20], lambda _: None, Odometry, odometry_fields,
+                    errors.append) is None
+    assert len(errors) == 1
+
+
 @pytest.mark.parametrize('text', ['', 'a', 'ab', 'abc', 'abcd', 'é', 'tracking, tube level'])
 def test_published_bytes_read_back_as_the_messages(text: str) -> None:
     """Every serialized message of the tracker decodes (rclpy) to the typed API's message."""

@@ -57,7 +57,6 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Bool, Header
 
@@ -67,7 +66,8 @@ from skidsync_ros.core.sim.physics import DELAY_MODES, FleetSimulator, SLIP_MODE
 from skidsync_ros.core.io.scenario import load_scenario, Scenario
 from skidsync_ros.core.io.schema import SchemaReader
 from skidsync_ros.nodes.params import declare_parameters, ParameterSpec
-from skidsync_ros.nodes.wire import clock_to_cdr, OdometryWire, PoseWire, twist_from_cdr
+from skidsync_ros.nodes.wire import (clock_to_cdr, OdometryWire, PoseWire, read_raw,
+                                     twist_from_cdr)
 from skidsync_ros.nodes.rosconv import LATCHED, nanoseconds_from_stamp, stamp_from_nanoseconds
 # make_executor is re-exported: benchmarks and tools build the same executor as main.
 from skidsync_ros.nodes.runtime import (  # noqa: F401
@@ -381,16 +381,13 @@ class Simulation(Node):
 
     def _on_cmd_vel_bytes(self, robot: str, data: bytes) -> None:
         """Take a serialized geometry_msgs/Twist (the raw subscription of cmd_vel)."""
-        velocity = twist_from_cdr(data)
-        if velocity is None:      # not little-endian plain CDR: rclpy's deserializer
-            try:
-                twist = deserialize_message(data, Twist)
-            except Exception as error:   # what a typed subscription would have dropped
-                self.get_logger().error(f'{robot}: cmd_vel not readable ({error})',
-                                        throttle_duration_sec=5.0)
-                return
-            velocity = (float(twist.linear.x), float(twist.angular.z))
-        self._on_command(robot, velocity[0], velocity[1], False)
+        velocity = read_raw(
+            data, twist_from_cdr, Twist,
+            lambda twist: (float(twist.linear.x), float(twist.angular.z)),
+            lambda error: self.get_logger().error(f'{robot}: cmd_vel not readable ({error})',
+                                                  throttle_duration_sec=5.0))
+        if velocity is not None:
+            self._on_command(robot, velocity[0], velocity[1], False)
 
     def _on_command(self, robot: str, v: float, w: float, stale: bool) -> None:
         """Apply one tracker answer [v, w]; ``stale``: a stamp before the current step."""

@@ -127,7 +127,6 @@ import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.serialization import deserialize_message
 from rclpy.task import Future
 from rclpy.time import Time
 from builtin_interfaces.msg import Time as TimeMsg
@@ -153,7 +152,8 @@ from skidsync_ros.nodes.runtime import (
     refuse_unknown_parameters, run_node, StampCheck)
 from skidsync_ros.nodes.wire import (diagnostic_status_to_cdr, float64_to_cdr,
                                      odometry_fields, odometry_from_cdr, OdometryFields,
-                                     twist_to_cdr, Vector3StampedWire, wheel_speeds_to_cdr)
+                                     read_raw, twist_to_cdr, Vector3StampedWire,
+                                     wheel_speeds_to_cdr)
 
 NODE_NAME = 'tracker'
 SPECS = (
@@ -583,16 +583,12 @@ class TrackerNode(Node):
 
     def _on_odom_bytes(self, data: bytes) -> None:
         """Take a serialized nav_msgs/Odometry (the raw subscription of ``odom``)."""
-        odometry = odometry_from_cdr(data)
-        if odometry is None:      # not little-endian plain CDR: rclpy's deserializer
-            try:
-                msg = deserialize_message(data, Odometry)
-            except Exception as error:   # what a typed subscription would have dropped
-                self.get_logger().error(f'odometry not readable ({error})',
-                                        throttle_duration_sec=5.0)
-                return
-            odometry = odometry_fields(msg)
-        self._on_odometry(odometry)
+        odometry = read_raw(
+            data, odometry_from_cdr, Odometry, odometry_fields,
+            lambda error: self.get_logger().error(f'odometry not readable ({error})',
+                                                  throttle_duration_sec=5.0))
+        if odometry is not None:
+            self._on_odometry(odometry)
 
     def _on_odom(self, msg: Odometry) -> None:
         """Take a nav_msgs/Odometry message (as a typed subscription would hand it)."""

@@ -8,16 +8,18 @@ per step (docs/benchmarks.md, lockstep). rclpy's own serialization is exact but 
 a Python message object field by field; here a template per topic is built once and only
 the changing fields are packed into a copy. The bytes are plain CDR, little endian (XCDR1),
 what rmw_fastrtps and rmw_cyclonedds write; a decoder returns None for anything else, and
-the caller then uses rclpy's deserializer. ``test_simulation_node.py`` and
-``test_tracker_node.py`` check every encoder and decoder against rclpy's serialization.
-No rclpy import: the functions take and return plain numbers and bytes.
+the caller then uses rclpy's deserializer (:func:`read_raw`). ``test_simulation_node.py``
+and ``test_tracker_node.py`` check every encoder and decoder against rclpy's
+serialization. The encoders and decoders take and return plain numbers and bytes.
 """
 
 from __future__ import annotations
 
 import functools
 import struct
-from typing import Any, Optional
+from typing import Any, Callable, Optional, TypeVar
+
+from rclpy.serialization import deserialize_message
 
 from skidsync_ros.core.common.orientation import quaternion_of_yaw
 
@@ -33,6 +35,7 @@ _VECTOR = struct.Struct('<3d')
 _WHEELS = struct.Struct('<2d')
 #: Odometry's stamp, pose position (x, y) and orientation (x, y, z, w).
 OdometryFields = tuple[int, int, float, float, float, float, float, float]
+Fields = TypeVar('Fields')
 
 
 def _aligned(offset: int, size: int) -> int:
@@ -245,3 +248,24 @@ def diagnostic_status_to_cdr(level: bytes | int, name: str, message: str, hardwa
     if values:
         data = data[:len(data) - (-(len(values[-1][1].encode('utf-8')) + 1) % 4)]
     return data
+
+
+def read_raw(data: bytes, decode: Callable[[bytes], Optional[Fields]], message_type: Any,
+             fields: Callable[[Any], Fields],
+             unreadable: Callable[[Exception], None]) -> Optional[Fields]:
+    """
+    Return the fields of a raw subscription's message: ``decode``, or rclpy's deserializer.
+
+    ``decode`` reads little-endian plain CDR (None otherwise); anything else goes through
+    ``deserialize_message`` and ``fields``. A message neither can read is what a typed
+    subscription would have dropped: ``unreadable`` gets the error and None is returned.
+    """
+    value = decode(data)
+    if value is not None:
+        return value
+    try:
+        msg = deserialize_message(data, message_type)
+    except Exception as error:
+        unreadable(error)
+        return None
+    return fields(msg)
