@@ -232,11 +232,24 @@ def trackers(case: RosCase, cls: type, delays: DelaysData) -> list[Any]:
             for robot in delays.robots]
 
 
+def started_simulation(case: Any, delays: DelaysData, scenario_path: Path, seed: int,
+                       seconds: float) -> Any:
+    """Add the lockstep simulation node (``seconds`` long) to ``case``; spin until it starts."""
+    from rclpy.parameter import Parameter
+    from skidsync_ros.nodes.simulation import Simulation
+    values = flat_parameters(delays)
+    values.update({'scenario_file': str(scenario_path), 'seed': seed, 'end_time': seconds,
+                   'startup_wait': 30.0})
+    sim = case.add(Simulation(context=case.context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in values.items()]))
+    while not sim.started:
+        case.spin_once()
+    return sim
+
+
 def bench_inprocess(scenario_path: Path, delays: DelaysData, seconds: float, seed: int,
                     domain_id: int, real: bool, executor: str) -> tuple[float, str]:
     """Measure the lockstep real time factor with everything on one executor in this process."""
-    from rclpy.parameter import Parameter
-    from skidsync_ros.nodes.simulation import Simulation
     case = RosCase(domain_id, executor)
     try:
         if real:
@@ -247,13 +260,7 @@ def bench_inprocess(scenario_path: Path, delays: DelaysData, seconds: float, see
             trackers(case, cls, delays)
         else:
             case.add(echo_node(case, delays.robots))
-        values = flat_parameters(delays)
-        values.update({'scenario_file': str(scenario_path), 'seed': seed,
-                       'end_time': seconds, 'startup_wait': 30.0})
-        sim = case.add(Simulation(context=case.context, parameter_overrides=[
-            Parameter(k, value=v) for k, v in values.items()]))
-        while not sim.started:
-            case.spin_once()
+        sim = started_simulation(case, delays, scenario_path, seed, seconds)
         begin, cpu = time.perf_counter(), time.process_time()
         while not sim.finished:
             case.spin_once()
@@ -277,7 +284,6 @@ def bench_breakdown(scenario_path: Path, delays: DelaysData, seconds: float, see
     wrappers cost about a microsecond per call, so this run is a little slower than the
     measured one.
     """
-    from rclpy.parameter import Parameter
     from skidsync_ros.core.online.control import TrackingController
     from skidsync_ros.nodes.simulation import Simulation
     from skidsync_ros.nodes.tracker import TrackerNode
@@ -306,13 +312,7 @@ def bench_breakdown(scenario_path: Path, delays: DelaysData, seconds: float, see
         for node in trackers(case, TrackerNode, delays):
             subscription = node._time_source._clock_sub     # rclpy's /clock subscription
             subscription.callback = timed(subscription.callback, 'clock')
-        values = flat_parameters(delays)
-        values.update({'scenario_file': str(scenario_path), 'seed': seed,
-                       'end_time': seconds, 'startup_wait': 30.0})
-        sim = case.add(Simulation(context=case.context, parameter_overrides=[
-            Parameter(k, value=v) for k, v in values.items()]))
-        while not sim.started:
-            case.spin_once()
+        sim = started_simulation(case, delays, scenario_path, seed, seconds)
         spent.clear()
         begin, cpu = time.perf_counter(), time.thread_time()
         while not sim.finished:

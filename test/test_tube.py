@@ -411,18 +411,9 @@ def test_synthesis_in_two_processes_gives_the_same_tube(tube: Tube, scenario: Sc
     np.testing.assert_array_equal(parallel.shape_matrix, tube.shape_matrix)
 
 
-def synthesizer_arguments(scenario: Scenario) -> tuple:
-    """Return the arguments of :class:`TubeSynthesizer` for a scenario, as synthesize_tube."""
-    model = tube_module.scenario_model(scenario)
-    return (model, list(scenario.limits.error_box), tube_module._input_box(scenario),
-            initial_corner_states(model, scenario.initial_error),
-            scenario.tube.corner_level_max, departure_states(model, scenario.initial_error),
-            tube_module.scenario_lmi_models(scenario))
-
-
 def test_solve_lambdas_reports_every_lambda_in_grid_order(scenario: Scenario) -> None:
     """The pool path and the in-process path answer each lambda alike, in grid order."""
-    arguments = synthesizer_arguments(scenario)
+    arguments = _arguments(scenario)
     # 0.2: too fast a contraction (no tube; Clarabel stops on a numerical error); 0.96 feasible
     grid = [0.2, 0.96]
     lines: list[str] = []
@@ -451,7 +442,7 @@ def test_a_solver_failure_is_not_reported_as_infeasible(
     :class:`MirroredSynthesizer` are verdicts); a certificate of infeasibility is
     simulated by setting the status cvxpy would set.
     """
-    arguments = synthesizer_arguments(scenario)
+    arguments = _arguments(scenario)
     synthesizer = tube_module.TubeSynthesizer(*arguments[:6], lmi_models=arguments[6])
     assert synthesizer.solve(0.96) is not None
     assert synthesizer.outcome == tube_module.SOLVED

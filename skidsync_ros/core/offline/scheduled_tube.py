@@ -163,15 +163,9 @@ def playback_departure(model: AugmentedErrorModel,
     The tracker sends the feed-forward ``[vD, 0]`` from ``tau_max`` before the granted
     start; the buffer applies the first of them exactly at the start, when the reference
     starts moving, so the history holds zero deviations and the error is the initial one.
+    (Its mirror images give the same level: ``initial_corner_states`` keeps one of each pair.)
     """
-    vertices = []
-    for sx in (1.0, -1.0):
-        for sy in (1.0, -1.0):
-            for st in (1.0, -1.0):
-                xi = np.zeros(model.state_dim)
-                xi[:3] = [sx * initial_error[0], sy * initial_error[1], st * initial_error[2]]
-                vertices.append(xi)
-    return vertices
+    return tube_module.initial_corner_states(model, initial_error)
 
 
 def ellipsoid_signal_bounds(tube: Tube, level: float) -> SignalBounds:
